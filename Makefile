@@ -12,7 +12,7 @@ JOBS   ?= $(shell nproc)
         test test-python demo clean
 
 help:
-	@echo "make demo    set up what is missing, then scan the simulated rig end to end"
+	@echo "make demo    set up what is missing, scan the simulated rig, train the fast field, export and preview it"
 	@echo "make test    set up what is missing, then run every test suite"
 	@echo "make setup   install missing Debian packages and sync .venv with requirements.lock"
 	@echo "make lock    re-pin Python dependencies (requirements.lock, hashed)"
@@ -61,6 +61,8 @@ test-python: python firmware
 
 # --- demo -----------------------------------------------------------------------------------
 # Part one: hostd with everything embedded scans the simulated gear (96 views + 8 held out).
+# Part two, each step a subprocess: train the fast field (3 min), export its ONNX previews, an
+# orbit GIF with each renderer and the preview table (`python -m hostd.demo --help`).
 demo: setup firmware
 	$(PY) -m hostd.demo --out $(BUILD)/demo --views 96 --holdout 8 --time-scale 50
 

@@ -1,24 +1,34 @@
-"""The demo (part one) from nothing: it starts hostd with everything embedded, scans, prints where
-the dataset is, writes a contact sheet, and leaves no process behind."""
+"""The demo from nothing: it starts hostd with everything embedded, scans, prints where the dataset
+is, writes a contact sheet and leaves no process behind (part one, `--no-train`); then trains the
+fast field, exports the ONNX previews, renders an orbit with each and prints the preview table,
+every step a subprocess (part two)."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import cv2
+from PIL import Image
 
+from hostd import demo
 from hostd.dataset import load_dataset
+
+
+def _paths(stdout: str) -> dict[str, str]:
+    """The `demo: <label> <path>` lines."""
+    return {line.split()[1]: line.split()[-1] for line in stdout.splitlines()
+            if line.startswith("demo: ") and len(line.split()) == 3}
 
 
 def test_demo_scans_the_simulated_gear_and_prints_the_dataset(tmp_path):
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(tmp_path / "demo"),
-                          "--views", "10", "--holdout", "2", "--size", "160x120"],
+                          "--views", "10", "--holdout", "2", "--size", "160x120", "--no-train"],
                          capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr
-    lines = {line.split()[1]: line.split()[-1] for line in out.stdout.splitlines()
-             if line.startswith("demo: ") and len(line.split()) == 3}
+    lines = _paths(out.stdout)
     dataset = load_dataset(Path(lines["dataset"]).parent)
     assert dataset.complete and len(dataset.frames) == 12
     assert sum(f.holdout for f in dataset.frames) == 2
@@ -26,3 +36,86 @@ def test_demo_scans_the_simulated_gear_and_prints_the_dataset(tmp_path):
     assert sheet is not None and sheet.shape[1] == 12 * 96
     assert "(10 train, 2 held out)" in out.stdout
     assert not (tmp_path / "demo" / "data" / "hostd.json").exists()  # hostd stopped cleanly
+    assert set(lines) == {"dataset", "overview"} and not (tmp_path / "demo" / "run").exists()
+
+
+def test_demo_trains_exports_and_renders_the_previews(tmp_path):
+    # Small everywhere but the export, whose Raymarcher fit draws its teacher over a fixed pool of
+    # rays: that pass alone is one to three minutes on 2 busy cores, hence the generous timeout.
+    root = tmp_path / "demo"
+    out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(root), "--views", "24",
+                          "--holdout", "2", "--size", "160x120", "--downscale", "2", "--preview-size", "80x60",
+                          "--train-minutes", "0.3", "--fit-iterations", "50"],
+                         capture_output=True, text=True, timeout=1200)
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
+    steps = [line.split(":")[1].strip() for line in out.stdout.splitlines()
+             if line.startswith("demo: ") and line.endswith(" ...")]
+    assert steps == ["train", "eval", "export", "orbit-raymarcher", "orbit-avr", "orbit-volume", "table"]
+    assert "step 1 " in out.stderr and "eta" in out.stderr  # training's progress lines came through
+    assert " onnxscript." not in out.stderr  # the exporter's log noise stays in logs/export.log
+
+    lines = _paths(out.stdout)
+    assert set(lines) >= {"dataset", "overview", "run", "train-plot", "eval", "onnx-volume", "onnx-raymarcher",
+                          "onnx-avr", "orbit-volume", "orbit-raymarcher", "orbit-avr", "table"}
+    for label, path in lines.items():
+        assert Path(path).exists(), f"{label}: {path}"
+    run = Path(lines["run"])
+    assert run == root.resolve() / "run"
+    assert load_dataset(Path(lines["dataset"]).parent).complete
+
+    for r in ("volume", "raymarcher", "avr"):
+        onnx = Path(lines[f"onnx-{r}"])
+        assert onnx == run / "onnx" / f"{r}.onnx" and onnx.stat().st_size > 10_000
+        with Image.open(lines[f"orbit-{r}"]) as gif:
+            assert gif.format == "GIF" and gif.n_frames == 24
+            # the slow volume baseline orbits at half size (see hostd.demo)
+            assert gif.size == ((40, 30) if r == "volume" else (80, 60))
+
+    assert json.loads(Path(lines["eval"]).read_text())
+    table = json.loads((run / "bench" / "previews.json").read_text())
+    assert {"volume", "raymarcher", "avr"} <= {rec["renderer"] for rec in table["results"]}
+    assert all(rec["size"] == "80x60" for rec in table["results"])
+    png = cv2.imread(lines["table"])
+    assert png is not None and png.shape[0] == 60
+    assert cv2.imread(lines["train-plot"]) is not None
+    assert not (root / "data" / "hostd.json").exists()
+
+
+class _FakeProc:
+    def terminate(self):
+        pass
+
+    def wait(self, timeout=None):
+        return 0
+
+
+class _FakeApi:
+    def request(self, action, **kw):
+        return {"job": "j1", "total": 3, "holdout": 1, "estimate_s": 0}
+
+    def close(self):
+        pass
+
+
+def test_demo_missing_scan_never_reaches_training(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(demo, "start_hostd", lambda *a, **k: (_FakeProc(), _FakeApi()))
+    monkeypatch.setattr(demo, "wait_for_job",
+                        lambda *a, **k: {"state": "done", "scan_dir": str(tmp_path / "gone")})
+    ran = []
+    monkeypatch.setattr(demo, "run_step", lambda *a, **k: ran.append(a))
+    assert demo.main(["--out", str(tmp_path / "demo")]) == 1
+    err = capsys.readouterr().err
+    assert "demo: error:" in err and "gone" in err
+    assert ran == []
+
+
+def test_demo_stops_at_the_first_failing_step(tmp_path, monkeypatch, capsys):
+    empty = tmp_path / "empty-scan"
+    empty.mkdir()
+    monkeypatch.setattr(demo, "scan", lambda *a, **k: (empty, tmp_path / "sheet.png"))
+    assert demo.main(["--out", str(tmp_path / "demo"), "--train-minutes", "0.1"]) == 1
+    captured = capsys.readouterr()
+    assert "demo: train: " in captured.out
+    assert "demo: error: train failed (exit " in captured.err
+    assert "demo: export" not in captured.out and not (tmp_path / "demo" / "run" / "onnx").exists()
+    assert (tmp_path / "demo" / "logs" / "train.log").is_file()
