@@ -7,6 +7,7 @@ the field's parameters, and never reads the held-out views (bench/previews.py sc
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import pickle
@@ -39,21 +40,38 @@ PREVIEWS_FILE = "previews/raymarcher.pt"
 @dataclass(frozen=True)
 class FitConfig:
     """iterations x batch rays from a pool of `pool` training rays whose teacher depth/opacity come
-    from the uniform volume renderer with `teacher_samples`. Loss = image MSE + depth_weight * |t -
+    from the field's own renderer (else the uniform one with `teacher_samples`). Loss = image MSE + depth_weight * |t -
     teacher depth| (normalised units, foreground rays) + opacity_weight * BCE(opacity) +
-    range_weight * (distance outside [near, far])^2. Gradients are clipped to clip_norm."""
+    range_weight * (distance outside [near, far])^2. Gradients are clipped to clip_norm.
 
-    iterations: int = 600
+    surface: "carved" (the feature volume's distance is to the surface the teacher rays carve) or
+    "density" (to where the density crosses a threshold). colour: "copy" gives the Raymarcher its own
+    copy of the field, fine-tuned at colour_lr on the image loss at the march's final points, while
+    the original stays frozen for the volume and AVR graphs; "shared" reads the frozen field. A copy
+    because one point of a volume-rendered field is not its rendered colour: with the field's own
+    colour at its expected depth a synth scan scores 5 dB under its volume rendering."""
+
+    iterations: int = 1000
     batch: int = 1024
-    pool: int = 32768
+    pool: int = 262144
     lr: float = 5e-3
     teacher_samples: int = 128
-    depth_weight: float = 1.0
+    depth_weight: float = 4.0
     opacity_weight: float = 0.5
     range_weight: float = 1.0
     clip_norm: float = 1.0
+    surface: str = "carved"
+    colour: str = "copy"
+    colour_lr: float = 2e-3
+    colour_tables: bool = False
     seed: int = 0
     log_every: int = 50
+
+    def __post_init__(self) -> None:
+        if self.surface not in ("carved", "density"):
+            raise RadianceError(f"fit surface must be carved or density, got {self.surface!r}")
+        if self.colour not in ("copy", "shared"):
+            raise RadianceError(f"fit colour must be copy or shared, got {self.colour!r}")
 
 
 class _FastFieldPoints(nn.Module):
@@ -76,6 +94,12 @@ class _FastFieldPoints(nn.Module):
     def query(self, points: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
         sigma, geo = self.model.density(points)
         return self._carve(points, sigma), self.model.color(geo, directions)
+
+    def render(self, origins: Tensor, directions: Tensor, scene: SceneBox, background: Tensor) -> dict[str, Tensor]:
+        """The field's own occupancy-grid renderer (what its reported PSNR comes from)."""
+        n = origins.shape[0]
+        near, far = torch.full((n,), scene.near), torch.full((n,), scene.far)
+        return self.model.render_rays(origins, directions, near, far, background, training=False)
 
 
 class _MLPFieldPoints(nn.Module):
@@ -114,16 +138,50 @@ def _chunked(fn, n: int, chunk: int):
 
 
 @torch.no_grad()
+def carved_free_space(
+    scene: SceneBox, resolution: int, origins: Tensor, directions: Tensor, depth: Tensor, opacity: Tensor,
+    chunk: int = 2048,
+) -> Tensor:
+    """(R^3,) bool, vertex order z * R^2 + y * R + x: vertices some teacher ray crossed before
+    reaching its surface. Background rays (opacity < 0.05) free their whole box span, opaque rays
+    (opacity >= 0.5) the span up to one voxel in front of their expected depth; rays in between
+    (silhouettes, semi-transparent parts) decide nothing. Space carving from the field's own
+    depth: it finds the surface the field renders, whatever low density it leaves elsewhere."""
+    from radiance.renderers.raymarcher import ray_box, scene_tensors
+
+    r = resolution
+    lo, hi, _ = scene_tensors(scene)
+    voxel = (hi - lo) / (r - 1)
+    step = 0.5 * float(voxel.min())
+    t0, t1, hit = ray_box(origins, directions, lo, hi, scene.near, scene.far)
+    end = torch.where(opacity < 0.05, t1, torch.where(opacity >= 0.5, depth - 2.0 * step, t0))
+    end = torch.where(hit, torch.minimum(end, t1), t0)
+    free = torch.zeros(r**3, dtype=torch.bool)
+    for s in range(0, origins.shape[0], chunk):
+        a, b = t0[s:s + chunk], end[s:s + chunk]
+        n_steps = int(torch.ceil((b - a).clamp(min=0.0).max() / step).item()) + 1
+        ts = a.unsqueeze(-1) + step * torch.arange(n_steps, dtype=a.dtype)
+        keep = ts <= b.unsqueeze(-1)
+        pts = origins[s:s + chunk].unsqueeze(1) + ts.unsqueeze(-1) * directions[s:s + chunk].unsqueeze(1)
+        ijk = torch.round((pts[keep] - lo) / voxel).long().clamp(0, r - 1)
+        free[ijk[:, 0] + ijk[:, 1] * r + ijk[:, 2] * (r * r)] = True
+    return free
+
+
+@torch.no_grad()
 def build_feature_volume(
     field: PointField, scene: SceneBox, config: RaymarcherConfig, jitter: int = 4, chunk: int = 65536, seed: int = 0,
-    surface_points: Tensor | None = None,
+    teacher: tuple[Tensor, Tensor, Tensor, Tensor] | None = None,
 ) -> FeatureVolume:
     """Distil the field into the cheap grid: per vertex the max density over `jitter` points of its
-    cell (so thin parts are not missed), its log, and the signed distance to occupied vertices.
+    cell (so thin parts are not missed), its log, and a signed distance to the surface.
 
-    With `surface_points` (world (M, 3), e.g. the teacher's expected-depth points), occupied means
-    "next to a visible surface" instead of "dense": a field that leaves low density all over the
-    box defeats any density threshold, but not the place its rendering weights peak."""
+    Without `teacher` the surface is where the density absorbs config.occupancy_alpha of the light
+    within a voxel. With `teacher` = (origins, directions, depth, opacity) of rays the field has
+    rendered, it is the boundary of the space those rays carved (carved_free_space), and the
+    distance is to the nearest of their surface points (origin + depth * direction), so it is
+    finer than a voxel; the sign is + in carved space, - elsewhere. A field that leaves low density
+    all over the box defeats any density threshold, but not its own depth maps."""
     from scipy.ndimage import distance_transform_edt
 
     r = config.grid
@@ -139,24 +197,31 @@ def build_feature_volume(
         pts = lo + (ijk + off) * voxel
         vals = torch.cat(list(_chunked(lambda s: field.density(pts[s]).reshape(-1), pts.shape[0], chunk)))
         sigma = torch.maximum(sigma, vals.float())
-    sigma_threshold = -math.log(1.0 - config.occupancy_alpha) / float(voxel.min())
-    occ = (sigma >= sigma_threshold).reshape(r, r, r).numpy()
-    if surface_points is not None and surface_points.shape[0] > 0:
-        from scipy.ndimage import binary_dilation
-
-        ijk_s = torch.round((surface_points - lo) / voxel).long().clamp(0, r - 1).numpy()
-        occ = np.zeros((r, r, r), dtype=bool)
-        occ[ijk_s[:, 2], ijk_s[:, 1], ijk_s[:, 0]] = True
-        occ = binary_dilation(occ)  # close the gaps between sampled surface points
     spacing = (float(voxel[2]), float(voxel[1]), float(voxel[0]))  # array axes are z, y, x
+    surface = None
+    if teacher is not None:
+        origins, directions, depth, opacity = teacher
+        occ = (~carved_free_space(scene, r, origins, directions, depth, opacity)).reshape(r, r, r).numpy()
+        opaque = opacity >= 0.5
+        surface = (origins[opaque] + depth[opaque].unsqueeze(-1) * directions[opaque]).numpy()
+        what = f"not carved by {int(origins.shape[0])} teacher rays"
+    else:
+        sigma_threshold = -math.log(1.0 - config.occupancy_alpha) / float(voxel.min())
+        occ = (sigma >= sigma_threshold).reshape(r, r, r).numpy()
+        what = f"sigma >= {sigma_threshold:.3g}"
     if not occ.any():
-        log.warning("feature volume: no occupied vertex (threshold sigma %.3g); the march will cross to the box exit", sigma_threshold)
+        log.warning("feature volume: no occupied vertex (%s); the march will cross to the box exit", what)
         sdf = np.full(occ.shape, float(size.max()), dtype=np.float32)
     elif occ.all():
         sdf = np.full(occ.shape, -float(voxel.min()), dtype=np.float32)
+    elif surface is not None and len(surface):
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(surface).query((lo + ijk * voxel).numpy(), workers=-1)
+        sdf = np.where(occ.reshape(-1), -dist, dist).reshape(r, r, r)
     else:
         sdf = distance_transform_edt(~occ, sampling=spacing) - distance_transform_edt(occ, sampling=spacing)
-    log.info("feature volume %d^3: %.1f%% occupied (sigma >= %.3g)", r, 100.0 * occ.mean(), sigma_threshold)
+    log.info("feature volume %d^3: %.1f%% occupied (%s)", r, 100.0 * occ.mean(), what)
     return FeatureVolume(
         scene, r, torch.log1p(sigma), torch.from_numpy(np.ascontiguousarray(sdf, dtype=np.float32)).reshape(-1),
         learned=config.learned,
@@ -168,10 +233,15 @@ def teacher_targets(
     field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int, background: Tensor,
     chunk: int = 4096,
 ) -> tuple[Tensor, Tensor]:
-    """The baseline renderer's depth and opacity for each ray: what the march is supervised with."""
+    """Depth and opacity for each ray: what the march is supervised with and the feature volume is
+    carved by. From the field's own renderer when it has one (`render`: the same weights as the
+    uniform baseline's at a fraction of the cost, so the fit can afford every training ray), else
+    from the uniform baseline with `samples`."""
+    own = getattr(field, "render", None)
     depth, opacity = [], []
     for s in range(0, origins.shape[0], chunk):
-        out = render_volume_uniform(field, scene, origins[s : s + chunk], directions[s : s + chunk], samples, background)
+        o, d = origins[s : s + chunk], directions[s : s + chunk]
+        out = own(o, d, scene, background) if callable(own) else render_volume_uniform(field, scene, o, d, samples, background)
         depth.append(out["depth"])
         opacity.append(out["opacity"])
     return torch.cat(depth), torch.cat(opacity)
@@ -222,27 +292,45 @@ def fit_raymarcher(
             m = fit.pool
         t_start = time.monotonic()
         depth_t, opacity_t = teacher_targets(field, scene, origins, directions, fit.teacher_samples, background)
-        log.info("teacher depth/opacity for %d rays (%d samples) in %.1fs", m, fit.teacher_samples, time.monotonic() - t_start)
-        # Occupancy from the density threshold: the surface-point variant (build_feature_volume's
-        # surface_points) gave the bench scan its numbers but moves the sphere's boundary a voxel out.
-        volume = build_feature_volume(field, scene, marcher_config, seed=fit.seed)
-        marcher = Raymarcher(scene, volume, marcher_config)
-        opt = torch.optim.Adam(
-            [
-                {"params": [volume.learned], "lr": fit.lr * 2.0},
-                {"params": [p for n, p in marcher.named_parameters() if not n.startswith("volume.")], "lr": fit.lr},
-            ]
-        )
+        source = "the field's own renderer" if callable(getattr(field, "render", None)) else f"{fit.teacher_samples} uniform samples"
+        log.info("teacher depth/opacity for %d rays (%s) in %.1fs", m, source, time.monotonic() - t_start)
+        teacher = (origins, directions, depth_t, opacity_t) if fit.surface == "carved" else None
+        volume = build_feature_volume(field, scene, marcher_config, seed=fit.seed, teacher=teacher)
+        colour = None
+        if fit.colour == "copy":
+            if not isinstance(field, nn.Module):
+                raise RadianceError(f"{type(field).__name__} cannot be copied for the Raymarcher's colour; fit with colour=shared")
+            colour = copy.deepcopy(field)
+            # Only the copy's dense layers adapt: its feature tables were fitted on every training
+            # ray and generalise to new views; refitting them on the fit's pool memorises it.
+            for mod in colour.modules():
+                if isinstance(mod, nn.Linear):
+                    for p in mod.parameters():
+                        p.requires_grad_(True)
+            if fit.colour_tables:
+                for p in colour.parameters():
+                    p.requires_grad_(True)
+        marcher = Raymarcher(scene, volume, marcher_config, colour=colour)
+        groups = [
+            {"params": [volume.learned], "lr": fit.lr * 2.0},
+            {"params": [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour."))],
+             "lr": fit.lr},
+        ]
+        if colour is not None:
+            groups.append({"params": [p for p in colour.parameters() if p.requires_grad], "lr": fit.colour_lr})
+        opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.iterations, eta_min=fit.lr * 0.05)
         parts: dict[str, float] = {}
         t_start = time.monotonic()
         for step in range(1, fit.iterations + 1):
             idx = torch.randint(0, m, (min(fit.batch, m),), generator=gen)
-            out = render_raymarcher(field, marcher, origins[idx], directions[idx], background)
+            out = render_raymarcher(field, marcher, origins[idx], directions[idx], background,
+                                    detach_point=colour is not None)
             loss, parts = preview_loss(out, rgb[idx], depth_t[idx], opacity_t[idx], scene, marcher.unit, fit)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(marcher.parameters(), fit.clip_norm)
+            torch.nn.utils.clip_grad_norm_(
+                [p for n, p in marcher.named_parameters() if not n.startswith("colour.")], fit.clip_norm)
             opt.step()
             sched.step()
             if step % fit.log_every == 0 or step == fit.iterations:
@@ -267,13 +355,16 @@ def save_raymarcher(path: Path, marcher: Raymarcher, stats: dict[str, Any]) -> N
             "config": marcher.config.to_dict(),
             "scene": marcher.scene.to_dict(),
             "state_dict": marcher.state_dict(),
+            "colour_copy": marcher.colour is not None,
             "stats": stats,
         },
     )
 
 
-def load_raymarcher(path: Path) -> tuple[Raymarcher, dict[str, Any]]:
-    """Read a fitted Raymarcher; a file from another version or a damaged one is a RadianceError."""
+def load_raymarcher(path: Path, field: PointField | None = None) -> tuple[Raymarcher, dict[str, Any]]:
+    """Read a fitted Raymarcher; a file from another version or a damaged one is a RadianceError.
+    A Raymarcher with its own colour copy of the field needs `field` (the run's, as a point field)
+    to give that copy its shape."""
     path = Path(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -281,7 +372,13 @@ def load_raymarcher(path: Path) -> tuple[Raymarcher, dict[str, Any]]:
         scene = SceneBox.from_dict(ckpt["scene"])
         r = config.grid
         volume = FeatureVolume(scene, r, torch.zeros(r**3), torch.zeros(r**3), learned=config.learned)
-        marcher = Raymarcher(scene, volume, config)
+        colour = None
+        if ckpt.get("colour_copy"):
+            if field is None:
+                raise RadianceError(f"{path}: this Raymarcher reads colour from its own copy of the field; "
+                                    "load it with the run's field")
+            colour = copy.deepcopy(field)
+        marcher = Raymarcher(scene, volume, config, colour=colour)
         marcher.load_state_dict(ckpt["state_dict"])
     except FileNotFoundError:
         raise RadianceError(f"{path}: no fitted Raymarcher; run `python -m radiance export RUN` to fit one") from None

@@ -139,6 +139,7 @@ def export_graph(graph: nn.Module, renderer: str, meta: dict[str, Any], path: Pa
     t = time.monotonic()
     # The exporter's passes log every folded initializer at INFO; keep the run's log readable.
     logging.getLogger("onnx_ir").setLevel(logging.WARNING)
+    logging.getLogger("onnxscript").setLevel(logging.WARNING)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(
@@ -285,7 +286,7 @@ def export_run(
     fit = fit or FitConfig()
     marcher_path = run_dir / PREVIEWS_FILE
     if marcher_path.is_file() and not refit:
-        marcher, stats = load_raymarcher(marcher_path)
+        marcher, stats = load_raymarcher(marcher_path, point_field)
         log.info("using the fitted Raymarcher in %s", marcher_path)
     else:
         batch = RayBatcher(dataset).sample(fit.pool, torch.Generator().manual_seed(fit.seed))
@@ -293,7 +294,7 @@ def export_run(
         marcher, parts = fit_raymarcher(point_field, dataset.scene, batch.origins, batch.directions, batch.rgb, bg,
                                         marcher_config or RaymarcherConfig(), fit)
         stats = {"fit_s": round(time.monotonic() - t, 1), "final_losses": parts, "fit": fit_config_dict(fit),
-                 "field": "frozen"}
+                 "field": "frozen", "colour": "fine-tuned copy" if marcher.colour is not None else "shared field"}
         save_raymarcher(marcher_path, marcher, stats)
     marcher.eval()
     baseline = {"samples": volume_samples, "rule": "given on the command line"} if volume_samples else \

@@ -103,11 +103,12 @@ def _fit(sphere_field):
 
     torch.manual_seed(0)
     bg = torch.ones(3)
-    o, d, _ = orbit_rays(6, 32, 24)
+    # 64x48 views: the feature volume is carved by these rays, and fewer leave gaps in it.
+    o, d, _ = orbit_rays(6, 64, 48)
     with torch.no_grad():
         target = render_volume_uniform(sphere_field, SCENE, o, d, 256, bg)["rgb"]
     marcher, parts = fit_raymarcher(sphere_field, SCENE, o, d, target, bg, small_marcher_config(),
-                                    FitConfig(iterations=150, batch=512, pool=4608, teacher_samples=128))
+                                    FitConfig(iterations=150, batch=512, pool=18432, teacher_samples=128))
     return marcher.eval(), parts
 
 

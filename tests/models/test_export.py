@@ -131,9 +131,10 @@ def test_export_command_fits_and_exports_a_trained_fast_field_run_that_matches_t
     meta = json.loads({p.key: p.value for p in onnx.load(str(path)).metadata_props}["arcscan"])
     assert meta["model"] == "fast" and meta["camera"]["width"] == 24
     assert meta["raymarcher_fit"]["field"] == "frozen"
+    assert meta["raymarcher_fit"]["colour"] == "fine-tuned copy"
 
     model, dataset, _ = load_run(run)
-    marcher, _ = load_raymarcher(run / "previews" / "raymarcher.pt")
+    marcher, _ = load_raymarcher(run / "previews" / "raymarcher.pt", as_point_field(model.eval()))
     graph = AVRGraph(as_point_field(model.eval()), marcher.eval(), torch.tensor(dataset.background), AVRConfig())
     lo, hi = torch.tensor(dataset.scene.aabb_min), torch.tensor(dataset.scene.aabb_max)
     g = torch.Generator().manual_seed(0)

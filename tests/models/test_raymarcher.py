@@ -100,20 +100,78 @@ def test_fit_leaves_the_field_parameters_unchanged():
         assert torch.equal(v, before[k]), k
 
 
-def test_saved_raymarcher_round_trips_and_a_damaged_file_is_a_clear_error(fitted, tmp_path):
+def test_saved_raymarcher_round_trips_and_a_damaged_file_is_a_clear_error(sphere_field, fitted, tmp_path):
     marcher, _ = fitted
+    assert marcher.colour is not None  # the default fit gives the Raymarcher its own colour copy
     path = tmp_path / "previews" / "raymarcher.pt"
     save_raymarcher(path, marcher, {"fit_s": 1.0})
-    loaded, stats = load_raymarcher(path)
+    loaded, stats = load_raymarcher(path, sphere_field)
     o, d, _ = orbit_rays(1, 8, 6)
+    bg = torch.ones(3)
     with torch.no_grad():
         assert torch.equal(loaded.march(o, d)["t"], marcher.march(o, d)["t"])
+        assert torch.equal(render_raymarcher(sphere_field, loaded, o, d, bg)["rgb"],
+                           render_raymarcher(sphere_field, marcher, o, d, bg)["rgb"])
     assert stats == {"fit_s": 1.0}
+    with pytest.raises(RadianceError, match="load it with the run's field"):
+        load_raymarcher(path)
     path.write_bytes(b"not a checkpoint")
     with pytest.raises(RadianceError, match="not a usable Raymarcher checkpoint"):
-        load_raymarcher(path)
+        load_raymarcher(path, sphere_field)
     with pytest.raises(RadianceError, match="no fitted Raymarcher"):
         load_raymarcher(tmp_path / "missing.pt")
+
+
+def test_colour_copy_tunes_only_its_dense_layers(sphere_field, fitted):
+    marcher, _ = fitted
+    copy = dict(marcher.colour.named_parameters())
+    original = dict(sphere_field.named_parameters())
+    assert torch.equal(copy["encoding.table"], original["encoding.table"])  # feature tables stay
+    assert not torch.equal(copy["head.weight"], original["head.weight"])  # the decoder adapted
+
+
+def test_carved_free_space_clears_what_rays_cross_and_keeps_the_sphere(sphere_field):
+    from radiance.distill import carved_free_space, teacher_targets
+
+    r = 24
+    o, d, _ = orbit_rays(8, 24, 18)
+    bg = torch.ones(3)
+    depth, opacity = teacher_targets(sphere_field, SCENE, o, d, 128, bg)
+    free = carved_free_space(SCENE, r, o, d, depth, opacity)
+    grid = torch.linspace(-1.0, 1.0, r)
+    zz, yy, xx = torch.meshgrid(grid, grid, grid, indexing="ij")
+    radius = torch.sqrt(xx**2 + yy**2 + zz**2).reshape(-1)
+    assert not bool(free[radius < RADIUS - 0.05].any())  # nothing inside the sphere is carved
+    shell = (radius > RADIUS + 0.15) & (radius < RADIUS + 0.35)
+    assert float(free[shell].float().mean()) > 0.6, float(free[shell].float().mean())
+
+
+def test_carved_distance_is_finer_than_a_voxel(sphere_field):
+    """The feature volume's distance channel, built from the teacher's surface points, is the
+    distance to the sphere to well under a voxel near the surface."""
+    from radiance.distill import teacher_targets
+
+    cfg = small_marcher_config()
+    o, d, _ = orbit_rays(12, 64, 48)  # dense enough that the surface points are closer than a voxel
+    depth, opacity = teacher_targets(sphere_field, SCENE, o, d, 128, torch.ones(3))
+    vol = build_feature_volume(sphere_field, SCENE, cfg, teacher=(o, d, depth, opacity))
+    r = cfg.grid
+    grid = torch.linspace(-1.0, 1.0, r)
+    zz, yy, xx = torch.meshgrid(grid, grid, grid, indexing="ij")
+    radius = torch.sqrt(xx**2 + yy**2 + zz**2).reshape(-1)
+    sdf = vol.fixed[:, 1]
+    # The surface the teacher renders: its expected depth lies where the soft edge turns opaque,
+    # a little outside RADIUS.
+    opaque = opacity > 0.5
+    surface_r = float(torch.linalg.norm(o[opaque] + depth[opaque, None] * d[opaque], dim=-1).median())
+    assert RADIUS < surface_r < RADIUS + 0.05
+    near_surface = (radius - surface_r).abs() < 0.15
+    voxel = 2.0 / (r - 1)
+    # Outside, distance to the surface the teacher saw (its upper half is what the ring of cameras sees).
+    seen = near_surface & (sdf > 0) & (zz.reshape(-1) > 0.1)
+    assert seen.sum() > 20
+    err = (sdf[seen] - (radius[seen] - surface_r)).abs()
+    assert float(err.median()) < 0.25 * voxel, float(err.median())
 
 
 def test_point_field_adapter_rejects_a_model_without_point_queries():

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 
 from radiance.distill import FitConfig
+from radiance.errors import RadianceError
 from radiance.export import RENDERERS, export_run
 from radiance.renderers.avr import AVRConfig
 from radiance.renderers.raymarcher import RaymarcherConfig
@@ -20,6 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", type=Path, help="run directory written by `radiance train`")
     p.add_argument("--refit", action="store_true", help="fit the Raymarcher again even if the run has one")
     p.add_argument("--fit-iterations", type=int, help=f"Raymarcher fit iterations (default {FitConfig.iterations})")
+    p.add_argument("--fit-pool", type=int,
+                   help=f"training rays the fit draws from and carves the feature volume with (default {FitConfig.pool})")
+    p.add_argument("--colour", choices=("copy", "shared"),
+                   help="where the Raymarcher reads colour: its own fine-tuned copy of the field (default) or the field")
     p.add_argument("--hidden", type=int, help=f"LSTM hidden size (default {RaymarcherConfig.hidden})")
     p.add_argument("--steps", type=int, help=f"marching steps (default {RaymarcherConfig.steps})")
     p.add_argument("--volume-samples", type=int,
@@ -36,6 +41,12 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     fit = FitConfig() if args.fit_iterations is None else replace(FitConfig(), iterations=args.fit_iterations)
+    if args.fit_pool is not None:
+        if args.fit_pool < 1:
+            raise RadianceError(f"--fit-pool must be at least 1, got {args.fit_pool}")
+        fit = replace(fit, pool=args.fit_pool)
+    if args.colour is not None:
+        fit = replace(fit, colour=args.colour)
     marcher = RaymarcherConfig()
     if args.hidden is not None:
         marcher = replace(marcher, hidden=args.hidden)

@@ -61,13 +61,15 @@ def trilinear(table: Tensor, resolution: int, x01: Tensor) -> Tensor:
     corner = torch.tensor([dx + dy * r + dz * r * r for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)],
                           dtype=torch.int64, device=x01.device)
     idx = (base.unsqueeze(-1) + corner).reshape(-1)
-    vals = table.index_select(0, idx).reshape(x01.shape[0], 8, table.shape[1])
-    fx, fy, fz = frac[:, 0:1], frac[:, 1:2], frac[:, 2:3]
-    wx = torch.cat([1.0 - fx, fx], dim=-1)  # (N, 2)
-    wy = torch.cat([1.0 - fy, fy], dim=-1)
-    wz = torch.cat([1.0 - fz, fz], dim=-1)
-    w = (wz.unsqueeze(-1).unsqueeze(-1) * wy.unsqueeze(1).unsqueeze(-1) * wx.unsqueeze(1).unsqueeze(1))
-    return (vals * w.reshape(-1, 8, 1)).sum(dim=1)
+    vals = table.index_select(0, idx).reshape(x01.shape[0], 2, 2, 2, table.shape[1])  # (N, dz, dy, dx, C)
+    # Three lerps, x then y then z: a few small elementwise nodes. Weighting all eight corners and
+    # summing them (a ReduceSum over a middle axis) cost onnxruntime five times as much.
+    fx = frac[:, 0].reshape(-1, 1, 1, 1)
+    v = vals[:, :, :, 0] + (vals[:, :, :, 1] - vals[:, :, :, 0]) * fx  # (N, dz, dy, C)
+    fy = frac[:, 1].reshape(-1, 1, 1)
+    v = v[:, :, 0] + (v[:, :, 1] - v[:, :, 0]) * fy  # (N, dz, C)
+    fz = frac[:, 2].reshape(-1, 1)
+    return v[:, 0] + (v[:, 1] - v[:, 0]) * fz
 
 
 class FeatureVolume(nn.Module):
@@ -140,9 +142,15 @@ class Raymarcher(nn.Module):
     plus a bounded correction the LSTM predicts, so an untrained marcher already lands on the
     occupancy boundary and training only has to move it to the field's expected depth."""
 
-    def __init__(self, scene: SceneBox, volume: FeatureVolume, config: RaymarcherConfig = RaymarcherConfig()) -> None:
+    def __init__(
+        self, scene: SceneBox, volume: FeatureVolume, config: RaymarcherConfig = RaymarcherConfig(),
+        colour: nn.Module | None = None,
+    ) -> None:
         super().__init__()
         self.config = config
+        # The field the final point's colour is read from, when the Raymarcher has its own copy
+        # (fine-tuned for single-point reads; see distill.FitConfig.colour); else the shared field.
+        self.colour = colour
         self.scene = scene
         lo, hi, unit = scene_tensors(scene)
         self.register_buffer("aabb_min", lo)
@@ -200,12 +208,17 @@ class Raymarcher(nn.Module):
 
 
 def render_raymarcher(
-    field: PointField, marcher: Raymarcher, origins: Tensor, directions: Tensor, background: Tensor
+    field: PointField, marcher: Raymarcher, origins: Tensor, directions: Tensor, background: Tensor,
+    detach_point: bool = False,
 ) -> dict[str, Tensor]:
-    """March, then one full-field evaluation at the final point: rgb (N, 3), depth (N,) (far for
-    rays that miss the box), opacity (N,), plus the march's t and t_raw for the fit's losses."""
+    """March, then one full-field evaluation at the final point (in the marcher's own colour copy
+    of the field if it has one): rgb (N, 3), depth (N,) (far for rays that miss the box), opacity
+    (N,), plus the march's t and t_raw for the fit's losses. `detach_point` keeps the image loss
+    from moving the final point (the fit supervises depth on its own)."""
     m = marcher.march(origins, directions)
-    _, rgb_point = field.query(origins + m["t"].unsqueeze(-1) * directions, directions)
+    t_point = m["t"].detach() if detach_point else m["t"]
+    colour_field = marcher.colour if marcher.colour is not None else field
+    _, rgb_point = colour_field.query(origins + t_point.unsqueeze(-1) * directions, directions)
     op = m["opacity"].unsqueeze(-1)
     rgb = op * rgb_point + (1.0 - op) * background
     depth = torch.where(m["hit"], m["t"], torch.full_like(m["t"], marcher.scene.far))
