@@ -219,6 +219,8 @@ def train_and_preview(args: argparse.Namespace, out: Path, scan_dir: Path, width
     cmd = [py, "-m", "radiance", "export", str(run)]
     if args.fit_iterations is not None:
         cmd += ["--fit-iterations", str(args.fit_iterations)]
+    if args.fit_pool is not None:
+        cmd += ["--fit-pool", str(args.fit_pool)]
     run_step("export", "fit the Raymarcher on the frozen field (its teacher pass is quiet for a minute or more "
                        "on 2 cores), write onnx/{volume,raymarcher,avr}.onnx", cmd, logs)
     paths += [(f"onnx-{r}", run / "onnx" / f"{r}.onnx") for r in ONNX_RENDERERS]
@@ -246,8 +248,11 @@ def train_and_preview(args: argparse.Namespace, out: Path, scan_dir: Path, width
         print("demo: table: skipped, bench/previews.py is not next to this hostd "
               "(it ships with the repository, not the installed package)", flush=True)
     else:
+        # Without the torch occupancy-grid reference row: it alone takes two minutes on 2 cores;
+        # `bench/previews.py RUN` prints it.
         run_step("table", f"PSNR/SSIM/fps of each renderer on 2 held-out views at {pw}x{ph}",
-                 [py, str(script), str(run), "--sizes", f"{pw}x{ph}", "--views", "2", "--repeats", "1"], logs)
+                 [py, str(script), str(run), "--sizes", f"{pw}x{ph}", "--views", "2", "--repeats", "1",
+                  "--no-reference"], logs)
         paths += [("table", run / "bench" / f"previews_{pw}x{ph}.png"),
                   ("table-json", run / "bench" / "previews.json")]
     return paths
@@ -271,6 +276,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="held-out views `radiance eval` scores (default 2; -1: all; 0: skip)")
     parser.add_argument("--fit-iterations", type=int, default=None,
                         help="Raymarcher fit iterations for `radiance export` (default: its own)")
+    parser.add_argument("--fit-pool", type=int, default=None,
+                        help="training rays the Raymarcher fit draws from (default: `radiance export`'s own)")
     args = parser.parse_args(argv)
     try:
         width, height = _size(args.size)
