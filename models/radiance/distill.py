@@ -62,7 +62,7 @@ class FitConfig:
     clip_norm: float = 1.0
     surface: str = "carved"
     colour: str = "copy"
-    colour_lr: float = 2e-3
+    colour_lr: float = 1e-2
     colour_tables: bool = False
     seed: int = 0
     log_every: int = 50
