@@ -59,9 +59,9 @@ def trilinear(table: Tensor, resolution: int, x01: Tensor) -> Tensor:
     # All eight corners in one gather (corner order dz, dy, dx with dx fastest): one large node
     # runs faster in onnxruntime than eight small ones.
     corner = torch.tensor([dx + dy * r + dz * r * r for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)],
-                          dtype=torch.int64, device=x01.device)
+                          dtype=torch.int64, device=pos.device)
     idx = (base.unsqueeze(-1) + corner).reshape(-1)
-    vals = table.index_select(0, idx).reshape(x01.shape[0], 2, 2, 2, table.shape[1])  # (N, dz, dy, dx, C)
+    vals = table.index_select(0, idx).reshape(pos.shape[0], 2, 2, 2, table.shape[1])  # (N, dz, dy, dx, C)
     # Three lerps, x then y then z: a few small elementwise nodes. Weighting all eight corners and
     # summing them (a ReduceSum over a middle axis) cost onnxruntime five times as much.
     fx = frac[:, 0].reshape(-1, 1, 1, 1)
@@ -110,7 +110,12 @@ class LSTMCell(nn.Module):
             self.x2g.bias[hidden : 2 * hidden].fill_(1.0)
 
     def forward(self, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-        g = self.x2g(x) + self.h2g(h)
+        return self.update(self.x2g(x), h, c)
+
+    def update(self, x_gates: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+        """One step from the input's gate pre-activations x2g(x), computed by the caller (which can
+        hoist the parts of x that do not change between steps out of the loop)."""
+        g = x_gates + self.h2g(h)
         i, f, gg, o = torch.split(g, self.hidden, dim=-1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
         h = torch.sigmoid(o) * torch.tanh(c)
@@ -119,13 +124,14 @@ class LSTMCell(nn.Module):
 
 @dataclass(frozen=True)
 class RaymarcherConfig:
-    """hidden: LSTM width (SRN used 16, the research 512; 16 is as good here and a third cheaper).
+    """hidden: LSTM width (SRN used 16, the research 512; on the synth scan 8 fits as well as 16 and
+    the march costs less).
     steps: fixed number of marching steps. grid: feature-volume resolution per axis.
     learned: trainable feature channels. step_scale: largest learned correction per step, in
     normalised units (the box's longest side = 1). occupancy_alpha: a vertex is occupied when one
     voxel length of its density would absorb this fraction of the light."""
 
-    hidden: int = 16
+    hidden: int = 8
     steps: int = 10
     grid: int = 64
     learned: int = 2
@@ -190,17 +196,25 @@ class Raymarcher(nn.Module):
         t = t0
         t_raw = t0
         closest = None
+        # The cell's input is (features, direction, progress); the direction's share of the gates
+        # is the same at every step, so it is computed once (the graph's steps are the hot loop).
+        n_feat = self.volume.channels
+        w = self.cell.x2g.weight
+        w_step = torch.cat([w[:, :n_feat], w[:, n_feat + 3 :]], dim=1)
+        dir_gates = directions @ w[:, n_feat : n_feat + 3].t() + self.cell.x2g.bias
+        inv_span = 1.0 / span
         for k in range(self.config.steps):
             feats = self.volume(origins + t.unsqueeze(-1) * directions)
-            scaled = feats * self.feat_scale
-            closest = scaled[:, 1:2] if closest is None else torch.minimum(closest, scaled[:, 1:2])
-            progress = ((t - t0) / span).unsqueeze(-1)
-            h, c = self.cell(torch.cat([feats, directions, progress], dim=-1), h, c)
-            step = self.gain[k] * feats[:, 1] + self.config.step_scale * self.unit * torch.tanh(self.step_head(h)[:, 0])
+            distance = feats[:, 1:2]
+            closest = distance if closest is None else torch.minimum(closest, distance)
+            progress = ((t - t0) * inv_span).unsqueeze(-1)
+            x_gates = torch.cat([feats, progress], dim=-1) @ w_step.t() + dir_gates
+            h, c = self.cell.update(x_gates, h, c)
+            step = self.gain[k] * distance[:, 0] + self.config.step_scale * self.unit * torch.tanh(self.step_head(h)[:, 0])
             t_raw = t + step
             t = torch.minimum(torch.maximum(t_raw, t0), t1)
         scaled = self.volume(origins + t.unsqueeze(-1) * directions) * self.feat_scale
-        closest = torch.minimum(closest, scaled[:, 1:2])
+        closest = torch.minimum(closest * self.feat_scale[1], scaled[:, 1:2])  # in box sides
         left = ((t1 - t) / span).unsqueeze(-1)
         logit = self.opacity_head(torch.cat([h, scaled, closest, left], dim=-1))[:, 0]
         opacity = torch.sigmoid(logit) * hit.to(origins.dtype)
