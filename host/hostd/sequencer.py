@@ -333,4 +333,4 @@ class ScanSink:
         from hostd.dataset import write_scan_index
 
         return write_scan_index(self.scan_dir, self.camera.intrinsics, self.geometry, rows,
-                                meta={"camera": self.camera.kind, "source": "hostd"})
+                                meta={"camera": self.camera.kind, "source": "hostd", **self.camera.scene_info()})

@@ -18,6 +18,7 @@ from hostd.jobs import JobStore
 from hostd.planner import plan_scan
 from hostd.rig.errors import RigEstop, RigOffline, RigRebooted
 from hostd.sequencer import JobControl, ScanSink, Sequencer
+from hostd.simworld import GearParams, SimWorld
 
 
 @dataclass
@@ -149,6 +150,11 @@ def test_scan_visits_every_pose_once_and_writes_a_verified_dataset(tmp_path, cam
     caps = [p for p in progress if p["phase"] == "capture"]
     assert [p["done"] for p in caps] == list(range(1, 11))
     assert caps[-1]["eta_s"] == 0 and all(p["eta_s"] >= 0 for p in caps)
+    # The simulated camera's backdrop and object box reach the dataset, as `arcscan synth` writes
+    # them: without the backdrop a trainer composites on white and cannot carve the grey room.
+    meta = json.loads((job.scan_dir / "transforms.json").read_text())["arcscan"]
+    assert meta["background"] == list(SimWorld.background)
+    assert meta["scene_aabb"] == [list(b) for b in GearParams.from_seed(0).bounds_m()]
 
 
 def test_pause_then_resume_skips_written_frames_and_captures_none_twice(tmp_path, camera):

@@ -40,6 +40,12 @@ class Camera:
     def close(self) -> None:
         pass
 
+    def scene_info(self) -> dict[str, Any]:
+        """What this camera knows of the scene, for the dataset's `arcscan` block: a simulated
+        world knows its backdrop colour (`background`, which trainers composite on and carve
+        empty space by) and the object's box (`scene_aabb`); a real camera knows neither."""
+        return {}
+
     @property
     def intrinsics(self) -> Any:
         """A hostd.geometry.Intrinsics at the size this camera delivers."""

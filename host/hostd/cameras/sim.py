@@ -7,6 +7,7 @@ images exactly as a real camera would show it. It never moves the rig and never 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from hostd.cameras.base import Camera, Capture
 from hostd.geometry import Intrinsics, RigGeometry, camera_to_world
@@ -42,6 +43,12 @@ class SimCamera(Camera):
         t = time.time()
         frame = self._world.render(c2w, self.intrinsics, options, seed=self.seed * 100003 + self._frames)
         return Capture(frame.rgb, frame.alpha, {"camera": "sim", "time": t, "seed": self.seed})
+
+    def scene_info(self) -> dict[str, Any]:
+        from hostd.simworld import GearParams, SimWorld
+
+        lo, hi = GearParams.from_seed(self.seed).bounds_m()
+        return {"background": list(SimWorld.background), "scene_aabb": [list(lo), list(hi)]}
 
     @property
     def intrinsics(self) -> Intrinsics:
