@@ -221,8 +221,8 @@ def train_and_preview(args: argparse.Namespace, out: Path, scan_dir: Path, width
         cmd += ["--fit-iterations", str(args.fit_iterations)]
     if args.fit_pool is not None:
         cmd += ["--fit-pool", str(args.fit_pool)]
-    run_step("export", "fit the Raymarcher on the frozen field (its teacher pass is quiet for a minute or more "
-                       "on 2 cores), write onnx/{volume,raymarcher,avr}.onnx", cmd, logs)
+    run_step("export", "fit the Raymarcher on the frozen field (about 2 minutes on 2 cores), "
+                       "write onnx/{volume,raymarcher,avr}.onnx", cmd, logs)
     paths += [(f"onnx-{r}", run / "onnx" / f"{r}.onnx") for r in ONNX_RENDERERS]
 
     for r in ORBIT_RENDERERS:

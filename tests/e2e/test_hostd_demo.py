@@ -40,8 +40,7 @@ def test_demo_scans_the_simulated_gear_and_prints_the_dataset(tmp_path):
 
 
 def test_demo_trains_exports_and_renders_the_previews(tmp_path):
-    # Small everywhere but the export, whose Raymarcher fit draws its teacher over a fixed pool of
-    # rays: that pass alone is one to three minutes on 2 busy cores, hence the generous timeout.
+    # Small everywhere, the Raymarcher's fit pool included; the timeout is generous for busy cores.
     root = tmp_path / "demo"
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(root), "--views", "24",
                           "--holdout", "2", "--size", "160x120", "--downscale", "2", "--preview-size", "80x60",

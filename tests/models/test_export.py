@@ -147,6 +147,18 @@ def test_export_command_fits_and_exports_a_trained_fast_field_run_that_matches_t
         want = graph(o, d)
     np.testing.assert_allclose(got[0], want[0].numpy(), rtol=0, atol=TOL)
 
+    # The bounds script reads the same run: every row scored, and the march's depth error.
+    script = Path(__file__).resolve().parents[2] / "bench" / "preview_bounds.py"
+    res = subprocess.run([py, str(script), str(run), "--views", "1", "--samples", "16", "--threads", "1"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.splitlines()
+    assert any(line.startswith("AVR (fitted)") for line in lines), res.stdout
+    assert any(line.startswith("one point at its depth, Raymarcher's colour") for line in lines), res.stdout
+    assert "march depth error" in res.stdout
+    assert subprocess.run([py, str(script), str(tmp_path)], capture_output=True, text=True,
+                          timeout=120).returncode == 2
+
 
 def test_export_of_a_folder_that_is_not_a_run_is_a_one_line_error(tmp_path, capsys):
     from radiance.cli import main
