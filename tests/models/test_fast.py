@@ -374,3 +374,20 @@ def test_grid_encoding_exports_to_onnx_and_matches_torch(tmp_path) -> None:
     got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"x": x.numpy()})[0]
     with torch.no_grad():
         assert np.abs(got - enc(x).numpy()).max() < 1e-5
+
+
+def test_distortion_loss_is_added_only_when_asked_for_and_only_in_training() -> None:
+    origins, dirs = _rays(64)
+    n = origins.shape[0]
+    near, far, bg = torch.full((n,), BOX.near), torch.full((n,), BOX.far), torch.ones(3)
+    plain = build_model("fast", BOX, _small_config())
+    out = plain.render_rays(origins, dirs, near, far, bg, training=True)
+    assert "distortion" not in out
+    model = build_model("fast", BOX, _small_config(distortion_weight=0.5))
+    out = model.render_rays(origins, dirs, near, far, bg, training=True)
+    target = torch.rand(n, 3)
+    mse = torch.mean((out["rgb"] - target) ** 2)
+    assert float(out["distortion"].detach()) > 0
+    assert torch.allclose(model.loss(out, target), mse + 0.5 * out["distortion"])
+    with torch.no_grad():
+        assert "distortion" not in model.render_rays(origins, dirs, near, far, bg, training=False)

@@ -65,3 +65,31 @@ def test_visibility_drops_samples_behind_an_opaque_one() -> None:
     assert mask.tolist() == [True, False, False, True, True]
     _, trans, _ = weights_packed(torch.tensor([1.0, 1.0]), torch.zeros(2), torch.ones(2), torch.tensor([0, 1]), 2)
     assert torch.allclose(trans, torch.ones(2))  # each ray starts with full transmittance
+
+
+def test_distortion_matches_the_pairwise_sum_and_rewards_a_concentrated_ray():
+    from radiance.renderers.volume import distortion_packed
+
+    g = torch.Generator().manual_seed(0)
+    counts = [5, 1, 7]
+    ray_indices = torch.repeat_interleave(torch.arange(3), torch.tensor(counts))
+    edges = [torch.sort(torch.rand(c + 1, generator=g, dtype=torch.float64)).values for c in counts]
+    t_starts = torch.cat([e[:-1] for e in edges])
+    t_ends = torch.cat([e[1:] for e in edges])
+    w = torch.rand(t_starts.shape[0], generator=g, dtype=torch.float64) * 0.3
+    got = distortion_packed(w, t_starts, t_ends, ray_indices, 3)
+    mid = 0.5 * (t_starts + t_ends)
+    for r in range(3):
+        m = ray_indices == r
+        wr, mr = w[m], mid[m]
+        want = (wr[:, None] * wr[None, :] * (mr[:, None] - mr[None, :]).abs()).sum() \
+            + (wr**2 * (t_ends[m] - t_starts[m])).sum() / 3.0
+        assert torch.allclose(got[r], want, atol=1e-12), (r, got[r], want)
+    # The same total weight in one interval scores lower than spread over the ray.
+    starts = torch.linspace(0.0, 0.9, 10, dtype=torch.float64)
+    spread = distortion_packed(torch.full((10,), 0.1, dtype=torch.float64), starts, starts + 0.1,
+                               torch.zeros(10, dtype=torch.int64), 1)
+    one = torch.zeros(10, dtype=torch.float64)
+    one[4] = 1.0
+    peaked = distortion_packed(one, starts, starts + 0.1, torch.zeros(10, dtype=torch.int64), 1)
+    assert float(peaked[0]) < 0.2 * float(spread[0])

@@ -20,7 +20,7 @@ from radiance.field_components.ray_marching import PackedSamples, march_rays, ra
 from radiance.field_components.spherical_harmonics import sh_encode
 from radiance.errors import RadianceError
 from radiance.model import RadianceModel
-from radiance.renderers.volume import composite_packed
+from radiance.renderers.volume import composite_packed, distortion_packed
 from radiance.scene import SceneBox
 
 log = logging.getLogger(__name__)
@@ -63,6 +63,11 @@ class FastConfig:
     # start at alpha ~ 0.03 per step gets there in time, and background carving clears the
     # space a too-opaque start would otherwise fill with background-coloured fog.
     density_bias: float = 2.0
+    # Weight of mip-NeRF 360's distortion loss (per ray, in box sides): pulls each ray's rendering
+    # weight into one short stretch, a sharper surface for the previews' single point and narrow
+    # window. Off by default: at 0.01 on the synth scan (1694 steps) it cost the field 0.44 dB
+    # held out and left the previews' own PSNR where it was (README, Previews).
+    distortion_weight: float = 0.0
     mlp_bf16: bool = False
     lr_scale: float = 1.0
     seed: int = 0
@@ -202,6 +207,10 @@ class FastModel(RadianceModel):
         rgbs = self.color(geo, directions[samples.ray_indices])
         out = composite_packed(rgbs, sigma, samples.t_starts, samples.t_ends, samples.ray_indices, n_rays, background)
         out["n_samples"] = torch.tensor(len(samples))
+        if training and self.config.distortion_weight > 0:
+            unit = float(self.aabb_size.max())
+            out["distortion"] = distortion_packed(out["weights"], samples.t_starts / unit, samples.t_ends / unit,
+                                                  samples.ray_indices, n_rays).mean()
         return out
 
     # -- training hooks --------------------------------------------------------------------------
@@ -211,7 +220,10 @@ class FastModel(RadianceModel):
         rays, self._last_rays = self._last_rays, None
         if self.config.carve_background and rays is not None and rays[0].shape[0] == target_rgb.shape[0]:
             self._carve(rays, target_rgb.detach())
-        return super().loss(outputs, target_rgb)
+        loss = super().loss(outputs, target_rgb)
+        if "distortion" in outputs:
+            loss = loss + self.config.distortion_weight * outputs["distortion"]
+        return loss
 
     def _carve(self, rays: tuple[Tensor, Tensor, Tensor, Tensor, Tensor], target_rgb: Tensor) -> None:
         origins, directions, near, far, background = rays

@@ -65,6 +65,22 @@ def weights_packed(
     return transmittance * alphas, transmittance, alphas
 
 
+def distortion_packed(
+    weights: Tensor, t_starts: Tensor, t_ends: Tensor, ray_indices: Tensor, n_rays: int
+) -> Tensor:
+    """Mip-NeRF 360's distortion loss per ray (n_rays,), for packed samples sorted by ray:
+    sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 (t_end_i - t_start_i), m the interval midpoints.
+    It is small when each ray's weight sits in one short stretch, i.e. when the field is a surface.
+    O(N) with per-ray prefix sums: the pair term is 2 sum_i w_i (m_i W_<i - (wm)_<i)."""
+    if weights.numel() == 0:
+        return weights.new_zeros(n_rays)
+    mid = 0.5 * (t_starts + t_ends)
+    w_before = _exclusive_sum_per_ray(weights, ray_indices, n_rays).to(weights.dtype)
+    wm_before = _exclusive_sum_per_ray(weights * mid, ray_indices, n_rays).to(weights.dtype)
+    per_sample = 2.0 * weights * (mid * w_before - wm_before) + weights**2 * (t_ends - t_starts) / 3.0
+    return weights.new_zeros(n_rays).index_add(0, ray_indices, per_sample)
+
+
 @torch.no_grad()
 def visibility_packed(
     alphas: Tensor, ray_indices: Tensor, n_rays: int, early_stop_eps: float = 1e-4, alpha_thre: float = 0.0
