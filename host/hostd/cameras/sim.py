@@ -47,8 +47,7 @@ class SimCamera(Camera):
     def scene_info(self) -> dict[str, Any]:
         from hostd.simworld import GearParams, SimWorld
 
-        lo, hi = GearParams.from_seed(self.seed).bounds_m()
-        return {"background": list(SimWorld.background), "scene_aabb": [list(lo), list(hi)]}
+        return SimWorld.dataset_info(GearParams.from_seed(self.seed))
 
     @property
     def intrinsics(self) -> Intrinsics:

@@ -78,9 +78,8 @@ def run_synth(args: argparse.Namespace) -> int:
     params = GearParams.from_seed(args.seed)
     source = {"kind": "synth", "seed": args.seed, "views": args.views, "holdout": args.holdout,
               "noise": args.noise, "gear": params.to_dict()}
-    lo, hi = params.bounds_m()
     writer = DatasetWriter.open(args.out, intrinsics, {
-        "source": source, "geometry": geometry.to_dict(), "scene_aabb": [lo, hi], "background": list(SimWorld.background)})
+        "source": source, "geometry": geometry.to_dict(), **SimWorld.dataset_info(params)})
     done = {(f["arcscan"]["arc_cmd"], f["arcscan"]["table_cmd"], f["arcscan"]["holdout"]) for f in writer.frames}
     todo = [(i, *p) for i, p in enumerate(plan) if p not in done]
     if done:

@@ -96,6 +96,13 @@ class SimWorld:
     # The room's colour in [0, 1] at exposure 1, for a dataset's `arcscan.background`.
     background: tuple[float, float, float] = (BACKGROUND, BACKGROUND, BACKGROUND)
 
+    @classmethod
+    def dataset_info(cls, params: GearParams) -> dict[str, object]:
+        """What a dataset of this world records in its `arcscan` block: the gear's box
+        (`scene_aabb`, metres) and the room's colour (`background`)."""
+        lo, hi = params.bounds_m()
+        return {"scene_aabb": [list(lo), list(hi)], "background": list(cls.background)}
+
     def __init__(self, params: GearParams | None = None) -> None:
         import open3d as o3d
 
