@@ -28,7 +28,9 @@ from radiance.renderers.raymarcher import (
     PointField,
     Raymarcher,
     RaymarcherConfig,
+    ray_box,
     render_raymarcher,
+    scene_tensors,
 )
 from radiance.scene import SceneBox
 
@@ -63,7 +65,6 @@ class FitConfig:
     surface: str = "carved"
     colour: str = "copy"
     colour_lr: float = 1e-2
-    colour_tables: bool = False
     seed: int = 0
     log_every: int = 50
 
@@ -147,8 +148,6 @@ def carved_free_space(
     (opacity >= 0.5) the span up to one voxel in front of their expected depth; rays in between
     (silhouettes, semi-transparent parts) decide nothing. Space carving from the field's own
     depth: it finds the surface the field renders, whatever low density it leaves elsewhere."""
-    from radiance.renderers.raymarcher import ray_box, scene_tensors
-
     r = resolution
     lo, hi, _ = scene_tensors(scene)
     voxel = (hi - lo) / (r - 1)
@@ -238,12 +237,16 @@ def teacher_targets(
     uniform baseline's at a fraction of the cost, so the fit can afford every training ray), else
     from the uniform baseline with `samples`."""
     own = getattr(field, "render", None)
+    own = own if callable(own) else None
+    t_start = time.monotonic()
     depth, opacity = [], []
     for s in range(0, origins.shape[0], chunk):
         o, d = origins[s : s + chunk], directions[s : s + chunk]
-        out = own(o, d, scene, background) if callable(own) else render_volume_uniform(field, scene, o, d, samples, background)
+        out = own(o, d, scene, background) if own else render_volume_uniform(field, scene, o, d, samples, background)
         depth.append(out["depth"])
         opacity.append(out["opacity"])
+    source = "the field's own renderer" if own else f"{samples} uniform samples"
+    log.info("teacher depth/opacity for %d rays (%s) in %.1fs", origins.shape[0], source, time.monotonic() - t_start)
     return torch.cat(depth), torch.cat(opacity)
 
 
@@ -290,10 +293,7 @@ def fit_raymarcher(
             keep = torch.randperm(m, generator=gen)[: fit.pool]
             origins, directions, rgb = origins[keep], directions[keep], rgb[keep]
             m = fit.pool
-        t_start = time.monotonic()
         depth_t, opacity_t = teacher_targets(field, scene, origins, directions, fit.teacher_samples, background)
-        source = "the field's own renderer" if callable(getattr(field, "render", None)) else f"{fit.teacher_samples} uniform samples"
-        log.info("teacher depth/opacity for %d rays (%s) in %.1fs", m, source, time.monotonic() - t_start)
         teacher = (origins, directions, depth_t, opacity_t) if fit.surface == "carved" else None
         volume = build_feature_volume(field, scene, marcher_config, seed=fit.seed, teacher=teacher)
         colour = None
@@ -307,15 +307,9 @@ def fit_raymarcher(
                 if isinstance(mod, nn.Linear):
                     for p in mod.parameters():
                         p.requires_grad_(True)
-            if fit.colour_tables:
-                for p in colour.parameters():
-                    p.requires_grad_(True)
         marcher = Raymarcher(scene, volume, marcher_config, colour=colour)
-        groups = [
-            {"params": [volume.learned], "lr": fit.lr * 2.0},
-            {"params": [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour."))],
-             "lr": fit.lr},
-        ]
+        march_params = [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour."))]
+        groups = [{"params": [volume.learned], "lr": fit.lr * 2.0}, {"params": march_params, "lr": fit.lr}]
         if colour is not None:
             groups.append({"params": [p for p in colour.parameters() if p.requires_grad], "lr": fit.colour_lr})
         opt = torch.optim.Adam(groups)
@@ -329,8 +323,8 @@ def fit_raymarcher(
             loss, parts = preview_loss(out, rgb[idx], depth_t[idx], opacity_t[idx], scene, marcher.unit, fit)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(
-                [p for n, p in marcher.named_parameters() if not n.startswith("colour.")], fit.clip_norm)
+            # The march's own parameters; the colour copy's dense layers are not clipped.
+            torch.nn.utils.clip_grad_norm_([volume.learned, *march_params], fit.clip_norm)
             opt.step()
             sched.step()
             if step % fit.log_every == 0 or step == fit.iterations:
