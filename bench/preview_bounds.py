@@ -74,8 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         "one point at its depth, field's colour": run(lambda s: point_at_depth(s, field)),
         "one point at its depth, Raymarcher's colour": run(lambda s: point_at_depth(s, colour)),
         "AVR window at its depth": run(avr_at_depth),
-        "Raymarcher (fitted)": run(lambda s: render_raymarcher(field, marcher, o[s], d[s], bg)),
-        "AVR (fitted)": run(lambda s: render_avr(field, marcher, o[s], d[s], bg)),
+        "Raymarcher (fitted)": run(lambda s: render_raymarcher(field, marcher, o[s], d[s], bg, skip_empty=True)),
+        "AVR (fitted)": run(lambda s: render_avr(field, marcher, o[s], d[s], bg, skip_empty=True)),
     }
     ref = float(psnr(base["rgb"].clamp(0, 1), gt))
     print(f"run {args.run}  held-out views {views}  ('its depth' = the baseline's expected depth)")

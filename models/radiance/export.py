@@ -47,24 +47,29 @@ class VolumeGraph(nn.Module):
 
 
 class RaymarcherGraph(nn.Module):
+    """March, colour at the final point; rays the march finds empty skip the field (skip_below)."""
+
     def __init__(self, field: PointField, marcher: Raymarcher, background: Tensor) -> None:
         super().__init__()
         self.field, self.marcher = field, marcher
         self.register_buffer("background", background.float().clone())
 
     def forward(self, origins: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
-        out = render_raymarcher(self.field, self.marcher, origins, directions, self.background)
+        out = render_raymarcher(self.field, self.marcher, origins, directions, self.background, skip_empty=True)
         return out["rgb"], out["depth"]
 
 
 class AVRGraph(nn.Module):
+    """March, then the window around its depth; rays the march finds empty skip the field."""
+
     def __init__(self, field: PointField, marcher: Raymarcher, background: Tensor, config: AVRConfig) -> None:
         super().__init__()
         self.field, self.marcher, self.config = field, marcher, config
         self.register_buffer("background", background.float().clone())
 
     def forward(self, origins: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
-        out = render_avr(self.field, self.marcher, origins, directions, self.background, self.config)
+        out = render_avr(self.field, self.marcher, origins, directions, self.background, self.config,
+                         skip_empty=True)
         return out["rgb"], out["depth"]
 
 

@@ -57,3 +57,22 @@ def test_a_zero_width_window_renders_the_background(sphere_field):
     t = torch.tensor([2.5])
     out = render_window(sphere_field, o, d, t, t, 10, torch.tensor([0.5, 0.5, 0.5]))
     assert torch.allclose(out["rgb"], torch.full((1, 3), 0.5)) and float(out["opacity"]) == 0.0
+
+
+def test_avr_skipping_empty_rays_renders_them_as_background_and_the_rest_unchanged(sphere_field, fitted):
+    from radiance.renderers.raymarcher import rays_to_render
+
+    marcher, _ = fitted
+    o, d, _ = orbit_rays(2, 32, 24, seed=13)
+    bg = torch.tensor([0.2, 0.4, 0.6])
+    with torch.no_grad():
+        full = render_avr(sphere_field, marcher, o, d, bg)
+        skipped = render_avr(sphere_field, marcher, o, d, bg, skip_empty=True)
+        keep, _ = rays_to_render(marcher.march(o, d), marcher.config.skip_below)
+    assert 0 < int(keep.sum()) < o.shape[0]
+    for k in ("rgb", "depth", "opacity"):
+        assert torch.allclose(skipped[k][keep], full[k][keep], atol=1e-5), k
+    assert torch.allclose(skipped["rgb"][~keep], bg.expand(int((~keep).sum()), 3))
+    assert torch.all(skipped["opacity"][~keep] == 0) and torch.all(skipped["depth"][~keep] == SCENE.far)
+    # The march's opacity on the skipped rays was right: the window finds (almost) nothing there.
+    assert float(full["opacity"][~keep].max()) < 0.05

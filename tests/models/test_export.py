@@ -42,7 +42,8 @@ def _opacity(graph: torch.nn.Module, o: torch.Tensor, d: torch.Tensor) -> np.nda
     if isinstance(graph, VolumeGraph):
         return graph(o, d)[2].numpy()
     if isinstance(graph, AVRGraph):
-        return render_avr(graph.field, graph.marcher, o, d, graph.background, graph.config)["opacity"].numpy()
+        return render_avr(graph.field, graph.marcher, o, d, graph.background, graph.config,
+                          skip_empty=True)["opacity"].numpy()
     return np.ones(o.shape[0])  # the Raymarcher's depth is its final march distance, always defined
 
 
@@ -70,6 +71,26 @@ def test_onnx_graph_matches_torch_on_random_rays(exported, renderer):
         assert got[0].std() > 0.01, "a constant image would pass the shape checks; this one must not be"
 
 
+@pytest.mark.parametrize("renderer", ("raymarcher", "avr"))
+def test_graphs_that_skip_empty_rays_run_when_every_ray_or_none_is_empty(exported, renderer):
+    """The skip's index list is data-dependent: a batch where no ray hits anything gives an empty
+    one, a batch where every ray does gives all of them."""
+    _, paths, graphs, spec = exported
+    sess = ort.InferenceSession(str(paths[renderer]), providers=["CPUExecutionProvider"])
+    away_o = torch.tensor([[3.0, 3.0, 0.0], [0.0, 0.0, 4.0], [-3.0, 0.5, 0.5]])
+    away_d = torch.nn.functional.normalize(away_o, dim=-1)  # pointing away from the box
+    rgb, depth = sess.run(None, {"origins": away_o.numpy(), "directions": away_d.numpy()})
+    np.testing.assert_allclose(rgb, np.broadcast_to(np.asarray(spec.background, np.float32), (3, 3)), atol=1e-6)
+    assert np.all(depth == SCENE.far)
+    at_o = torch.tensor([[3.0, 0.0, 0.0], [0.0, -3.0, 0.0], [0.0, 0.0, 3.0]])
+    at_d = -torch.nn.functional.normalize(at_o, dim=-1)  # straight at the sphere
+    rgb, depth = sess.run(None, {"origins": at_o.numpy(), "directions": at_d.numpy()})
+    with torch.no_grad():
+        want = graphs[renderer](at_o, at_d)
+    np.testing.assert_allclose(rgb, want[0].numpy(), atol=TOL)
+    assert np.all(depth < SCENE.far - 0.5)
+
+
 def test_origins_and_directions_stay_separate_inputs(exported):
     """torch.export merges example inputs that are the same tensor; the graph would then read one
     array for both. Feeding rays whose origins differ from their directions proves it did not."""
@@ -94,8 +115,8 @@ def test_metadata_names_the_scene_and_quality(exported):
         assert (meta["near"], meta["far"]) == (SCENE.near, SCENE.far)
         assert meta["training_psnr"] == 31.5 and float(props["training_psnr"]) == 31.5
         assert json.loads(props["scene_box"])["aabb_max"] == [1.0, 1.0, 1.0]
-    assert json.loads({p.key: p.value for p in onnx.load(str(paths["avr"])).metadata_props}["arcscan"])["avr"] == \
-        {"samples": 10, "delta": 0.05}
+    avr = json.loads({p.key: p.value for p in onnx.load(str(paths["avr"])).metadata_props}["arcscan"])["avr"]
+    assert avr == {"samples": spec.avr.samples, "delta": spec.avr.delta}
 
 
 def test_graphs_use_no_grid_sample_and_no_loops(exported):

@@ -177,3 +177,45 @@ def test_carved_distance_is_finer_than_a_voxel(sphere_field):
 def test_point_field_adapter_rejects_a_model_without_point_queries():
     with pytest.raises(RadianceError, match="offers no point queries"):
         as_point_field(torch.nn.Linear(3, 3))
+
+
+class _CountingField(torch.nn.Module):
+    """The sphere field, counting the points its colour is asked for."""
+
+    def __init__(self, field: torch.nn.Module) -> None:
+        super().__init__()
+        self.field, self.points = field, 0
+
+    def density(self, points):
+        return self.field.density(points)
+
+    def query(self, points, directions):
+        self.points += points.shape[0]
+        return self.field.query(points, directions)
+
+
+def test_skipping_empty_rays_asks_the_field_only_about_the_rest_and_changes_almost_nothing(sphere_field, fitted):
+    from radiance.renderers.raymarcher import rays_to_render
+
+    marcher, _ = fitted
+    o, d, _ = orbit_rays(2, 32, 24, seed=5)
+    bg = torch.tensor([0.2, 0.4, 0.6])
+    colour = marcher.colour  # the fit gave the Raymarcher its own copy of the field to read colour from
+    assert colour is not None
+    counting = _CountingField(colour)
+    with torch.no_grad():
+        full = render_raymarcher(sphere_field, marcher, o, d, bg)
+        marcher.colour = counting
+        try:
+            skipped = render_raymarcher(sphere_field, marcher, o, d, bg, skip_empty=True)
+        finally:
+            marcher.colour = colour
+        keep, index = rays_to_render(marcher.march(o, d), marcher.config.skip_below)
+    assert 0 < int(keep.sum()) < o.shape[0]  # the sphere fills part of each view
+    assert counting.points == int(keep.sum()) and torch.equal(index, torch.nonzero(keep)[:, 0])
+    # Kept rays render as before; a skipped one is the background, which its opacity under
+    # skip_below kept within skip_below of the full render.
+    assert torch.allclose(skipped["rgb"][keep], full["rgb"][keep], atol=1e-6)
+    assert torch.allclose(skipped["rgb"][~keep], bg.expand(int((~keep).sum()), 3))
+    assert float((skipped["rgb"] - full["rgb"]).abs().max()) <= marcher.config.skip_below + 1e-6
+    assert torch.all(skipped["depth"][~keep] == SCENE.far) and torch.all(skipped["opacity"][~keep] == 0)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
-from radiance.renderers.raymarcher import PointField, Raymarcher, ray_box, scene_tensors
+from radiance.renderers.raymarcher import PointField, Raymarcher, ray_box, rays_to_render, scatter_rays, scene_tensors
 from radiance.renderers.volume import composite_dense
 from radiance.scene import SceneBox
 
@@ -48,7 +48,9 @@ def render_window(
     t_mid = 0.5 * (t_starts + t_ends)
     points = origins.unsqueeze(1) + t_mid.unsqueeze(-1) * directions.unsqueeze(1)
     dirs = directions.unsqueeze(1).expand(n, samples, 3)
-    sigma, rgb = field.query(points.reshape(-1, 3), dirs.reshape(-1, 3))
+    # Explicit sizes, not -1: with skip_empty, n is data-dependent and may be 0, which torch.export
+    # cannot infer a -1 from.
+    sigma, rgb = field.query(points.reshape(n * samples, 3), dirs.reshape(n * samples, 3))
     return composite_dense(rgb.reshape(n, samples, 3), sigma.reshape(n, samples), t_starts, t_ends, background)
 
 
@@ -71,15 +73,27 @@ def render_avr(
     directions: Tensor,
     background: Tensor,
     config: AVRConfig = AVRConfig(),
+    skip_empty: bool = False,
 ) -> dict[str, Tensor]:
     """AVR: march to a depth, then volume-render config.samples points in depth +/- delta (clipped to
-    the box span). Returns rgb, depth (the window's expected depth; far where nothing is hit)."""
+    the box span). Returns rgb, depth (the window's expected depth; far where nothing is hit),
+    opacity. `skip_empty` renders only the rays the march finds something on (rays_to_render,
+    the Raymarcher's skip_below); the rest are background."""
     m = marcher.march(origins, directions)
     half = config.delta * marcher.unit
     t_lo = torch.maximum(m["t"] - half, m["t0"])
     t_hi = torch.minimum(m["t"] + half, m["t1"])
     t_hi = torch.where(m["hit"], t_hi, t_lo)
-    out = render_window(field, origins, directions, t_lo, t_hi, config.samples, background)
-    far = torch.full_like(out["depth"], marcher.scene.far)
+    far = torch.full_like(m["t"], marcher.scene.far)
+    if skip_empty:
+        _, index = rays_to_render(m, marcher.config.skip_below)
+        kept = render_window(field, origins.index_select(0, index), directions.index_select(0, index),
+                             t_lo.index_select(0, index), t_hi.index_select(0, index), config.samples, background)
+        bg = torch.as_tensor(background, dtype=origins.dtype).expand_as(origins)
+        out = {"rgb": scatter_rays(kept["rgb"], index, bg.clone()),
+               "depth": scatter_rays(kept["depth"], index, far.clone()),
+               "opacity": scatter_rays(kept["opacity"], index, torch.zeros_like(far))}
+    else:
+        out = render_window(field, origins, directions, t_lo, t_hi, config.samples, background)
     depth = torch.where(m["hit"] & (out["opacity"] > 1e-4), out["depth"], far)
     return {"rgb": out["rgb"], "depth": depth, "opacity": out["opacity"]}

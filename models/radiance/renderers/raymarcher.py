@@ -129,7 +129,10 @@ class RaymarcherConfig:
     steps: fixed number of marching steps. grid: feature-volume resolution per axis.
     learned: trainable feature channels. step_scale: largest learned correction per step, in
     normalised units (the box's longest side = 1). occupancy_alpha: a vertex is occupied when one
-    voxel length of its density would absorb this fraction of the light."""
+    voxel length of its density would absorb this fraction of the light. skip_below: when rendering
+    with skip_empty, rays whose march opacity is below this skip the full field and render as the
+    background (the Raymarcher's colour moves by at most this fraction of |colour - background|);
+    on a scan of an object against a backdrop that is most rays."""
 
     hidden: int = 8
     steps: int = 10
@@ -137,6 +140,7 @@ class RaymarcherConfig:
     learned: int = 2
     step_scale: float = 0.05
     occupancy_alpha: float = 0.1
+    skip_below: float = 1.0 / 255.0
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -221,19 +225,44 @@ class Raymarcher(nn.Module):
         return {"t": t, "t_raw": t_raw, "opacity": opacity, "hit": hit, "t0": t0, "t1": t1}
 
 
+def rays_to_render(march: dict[str, Tensor], skip_below: float) -> tuple[Tensor, Tensor]:
+    """(keep (N,) bool, its indices (K,) int64): the rays that hit the box and that the march gives
+    at least `skip_below` opacity. The others are background, so the full field is not asked.
+    The index list has a data-dependent length: it exports to NonZero, and Gather / ScatterND."""
+    keep = march["hit"] & (march["opacity"] >= skip_below)
+    return keep, torch.nonzero(keep).reshape(-1)
+
+
+def scatter_rays(values: Tensor, index: Tensor, fill: Tensor) -> Tensor:
+    """fill (N, ...) with rows `index` replaced by values (K, ...): the inverse of index_select."""
+    return fill.index_copy(0, index, values)
+
+
 def render_raymarcher(
     field: PointField, marcher: Raymarcher, origins: Tensor, directions: Tensor, background: Tensor,
-    detach_point: bool = False,
+    detach_point: bool = False, skip_empty: bool = False,
 ) -> dict[str, Tensor]:
     """March, then one full-field evaluation at the final point (in the marcher's own colour copy
-    of the field if it has one): rgb (N, 3), depth (N,) (far for rays that miss the box), opacity
-    (N,), plus the march's t and t_raw for the fit's losses. `detach_point` keeps the image loss
-    from moving the final point (the fit supervises depth on its own)."""
+    of the field if it has one): rgb (N, 3), depth (N,) (far for rays that miss the box or are
+    skipped), opacity (N,), plus the march's t and t_raw for the fit's losses. `detach_point` keeps
+    the image loss from moving the final point (the fit supervises depth on its own). `skip_empty`
+    evaluates the field only on rays_to_render (the exported graph does; the fit does not, so
+    every ray's opacity gets its gradient)."""
     m = marcher.march(origins, directions)
     t_point = m["t"].detach() if detach_point else m["t"]
     colour_field = marcher.colour if marcher.colour is not None else field
-    _, rgb_point = colour_field.query(origins + t_point.unsqueeze(-1) * directions, directions)
-    op = m["opacity"].unsqueeze(-1)
+    points = origins + t_point.unsqueeze(-1) * directions
+    far = torch.full_like(m["t"], marcher.scene.far)
+    if skip_empty:
+        keep, index = rays_to_render(m, marcher.config.skip_below)
+        _, rgb_kept = colour_field.query(points.index_select(0, index), directions.index_select(0, index))
+        rgb_point = scatter_rays(rgb_kept, index, torch.zeros_like(points))
+        opacity = torch.where(keep, m["opacity"], torch.zeros_like(m["opacity"]))
+        depth = torch.where(keep, m["t"], far)
+    else:
+        _, rgb_point = colour_field.query(points, directions)
+        opacity = m["opacity"]
+        depth = torch.where(m["hit"], m["t"], far)
+    op = opacity.unsqueeze(-1)
     rgb = op * rgb_point + (1.0 - op) * background
-    depth = torch.where(m["hit"], m["t"], torch.full_like(m["t"], marcher.scene.far))
-    return {"rgb": rgb, "depth": depth, "opacity": m["opacity"], "t": m["t"], "t_raw": m["t_raw"], "hit": m["hit"]}
+    return {"rgb": rgb, "depth": depth, "opacity": opacity, "t": m["t"], "t_raw": m["t_raw"], "hit": m["hit"]}

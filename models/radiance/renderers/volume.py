@@ -111,7 +111,7 @@ def composite_dense(
 
     Returns rgb (R, 3) composited over `background` ((3,), (R, 3), a float or None = black),
     opacity (R,), depth (R,) = expected distance of the visible surface (normalised by opacity and
-    clamped to the sampled range), and weights (R, S).
+    clamped to the ray's sampled range), and weights (R, S).
     """
     weights, _, _ = weights_dense(sigmas, t_starts, t_ends)
     opacity = weights.sum(-1)
@@ -119,7 +119,8 @@ def composite_dense(
     rgb = rgb + (1.0 - opacity).unsqueeze(-1) * _as_background(background, rgb.shape[0], rgb)
     t_mid = 0.5 * (t_starts + t_ends)
     depth = (weights * t_mid).sum(-1) / (opacity + 1e-10)
-    depth = torch.clamp(depth, t_starts.min(), t_ends.max()) if t_mid.numel() else depth
+    if t_mid.shape[-1]:  # each ray's own sampled range; no branch on the ray count, which may be 0
+        depth = torch.minimum(torch.maximum(depth, t_starts[..., 0]), t_ends[..., -1])
     return {"rgb": rgb, "opacity": opacity, "depth": depth, "weights": weights}
 
 
