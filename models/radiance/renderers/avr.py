@@ -20,10 +20,16 @@ from radiance.scene import SceneBox
 @dataclass(frozen=True)
 class AVRConfig:
     """samples: field evaluations per ray. delta: half-width of the window around the Raymarcher's
-    depth, in normalised units (the scene box's longest side = 1)."""
+    depth, in normalised units (the scene box's longest side = 1).
 
-    samples: int = 10
-    delta: float = 0.05
+    The research used 10 samples within +/-0.05. The fast field spreads its rendering weight wider
+    than that around its expected depth, so 10 samples at +/-0.05 lose 0.45 dB (synth scan) to
+    1.25 dB (demo scan) against the baseline. 16 samples at +/-0.08 keep the baseline's spacing
+    (~0.01 box sides) over a window that holds the weight: +0.02 and -0.17 dB on the same two runs
+    (README, Previews)."""
+
+    samples: int = 16
+    delta: float = 0.08
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
