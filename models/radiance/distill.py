@@ -41,21 +41,23 @@ PREVIEWS_FILE = "previews/raymarcher.pt"
 
 @dataclass(frozen=True)
 class FitConfig:
-    """iterations x batch rays from a pool of `pool` training rays whose teacher depth/opacity come
-    from the field's own renderer (else the uniform one with `teacher_samples`). Loss = image MSE + depth_weight * |t -
+    """iterations x batch rays from a pool of `pool` distinct training rays (all of them on most
+    scans) whose teacher depth/opacity come from the field's own renderer (else the uniform one
+    with `teacher_samples`). Loss = image MSE + depth_weight * |t -
     teacher depth| (normalised units, foreground rays) + opacity_weight * BCE(opacity) +
     range_weight * (distance outside [near, far])^2. Gradients are clipped to clip_norm.
 
     surface: "carved" (the feature volume's distance is to the surface the teacher rays carve) or
     "density" (to where the density crosses a threshold). colour: "copy" gives the Raymarcher its own
-    copy of the field, fine-tuned at colour_lr on the image loss at the march's final points, while
-    the original stays frozen for the volume and AVR graphs; "shared" reads the frozen field. A copy
-    because one point of a volume-rendered field is not its rendered colour: with the field's own
-    colour at its expected depth a synth scan scores 5 dB under its volume rendering."""
+    copy of the field, fine-tuned (tables and layers) at colour_lr on the image loss at the march's
+    final points, while the original stays frozen for the volume and AVR graphs; "shared" reads the
+    frozen field. A copy because one point of a volume-rendered field is not its rendered colour:
+    with the field's own colour at its expected depth a synth scan scores 5.6 dB under its volume
+    rendering, with the fine-tuned copy's 1.9 dB."""
 
     iterations: int = 1000
     batch: int = 1024
-    pool: int = 262144
+    pool: int = 2_000_000
     lr: float = 5e-3
     teacher_samples: int = 128
     depth_weight: float = 4.0
@@ -301,12 +303,11 @@ def fit_raymarcher(
             if not isinstance(field, nn.Module):
                 raise RadianceError(f"{type(field).__name__} cannot be copied for the Raymarcher's colour; fit with colour=shared")
             colour = copy.deepcopy(field)
-            # Only the copy's dense layers adapt: its feature tables were fitted on every training
-            # ray and generalise to new views; refitting them on the fit's pool memorises it.
-            for mod in colour.modules():
-                if isinstance(mod, nn.Linear):
-                    for p in mod.parameters():
-                        p.requires_grad_(True)
+            # The copy's feature tables adapt as well as its layers: a colour read at one point
+            # needs sharper features than a volume rendering does. That takes (nearly) every
+            # training ray in the pool; on a seventh of them the tables memorised it.
+            for p in colour.parameters():
+                p.requires_grad_(True)
         marcher = Raymarcher(scene, volume, marcher_config, colour=colour)
         march_params = [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour."))]
         groups = [{"params": [volume.learned], "lr": fit.lr * 2.0}, {"params": march_params, "lr": fit.lr}]
@@ -323,7 +324,7 @@ def fit_raymarcher(
             loss, parts = preview_loss(out, rgb[idx], depth_t[idx], opacity_t[idx], scene, marcher.unit, fit)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            # The march's own parameters; the colour copy's dense layers are not clipped.
+            # The march's own parameters; the colour copy is not clipped.
             torch.nn.utils.clip_grad_norm_([volume.learned, *march_params], fit.clip_norm)
             opt.step()
             sched.step()

@@ -294,7 +294,7 @@ def export_run(
         marcher, stats = load_raymarcher(marcher_path, point_field)
         log.info("using the fitted Raymarcher in %s", marcher_path)
     else:
-        batch = RayBatcher(dataset).sample(fit.pool, torch.Generator().manual_seed(fit.seed))
+        batch = RayBatcher(dataset).distinct(fit.pool, torch.Generator().manual_seed(fit.seed))
         t = time.monotonic()
         marcher, parts = fit_raymarcher(point_field, dataset.scene, batch.origins, batch.directions, batch.rgb, bg,
                                         marcher_config or RaymarcherConfig(), fit)

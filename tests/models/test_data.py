@@ -90,6 +90,19 @@ def test_ray_batcher_is_reproducible_and_matches_pixels(tmp_path) -> None:
     assert a.rgb.min() >= 0 and a.rgb.max() <= 1
 
 
+def test_ray_batcher_distinct_rays_are_all_different_and_at_most_every_ray(tmp_path) -> None:
+    write_transforms(tmp_path, n=3, size=(8, 6), holdout_every=0)
+    batcher = RayBatcher(load_dataset(tmp_path))
+    total = batcher.n * 8 * 6  # the training views' pixels
+    assert batcher.n >= 2
+    some = batcher.distinct(50, torch.Generator().manual_seed(1))
+    rays = torch.cat([some.origins, some.directions], dim=-1)
+    assert rays.shape == (50, 6) and torch.unique(rays, dim=0).shape[0] == 50
+    every = batcher.distinct(10 * total, torch.Generator().manual_seed(1))
+    assert every.rgb.shape == (total, 3)
+    assert torch.unique(torch.cat([every.origins, every.directions], dim=-1), dim=0).shape[0] == total
+
+
 # --- bad data -------------------------------------------------------------------------------
 
 def _edit(tmp_path, fn) -> None:

@@ -122,12 +122,13 @@ def test_saved_raymarcher_round_trips_and_a_damaged_file_is_a_clear_error(sphere
         load_raymarcher(tmp_path / "missing.pt")
 
 
-def test_colour_copy_tunes_only_its_dense_layers(sphere_field, fitted):
+def test_colour_copy_tunes_its_tables_and_layers_and_leaves_the_field_alone(sphere_field, fitted):
     marcher, _ = fitted
     copy = dict(marcher.colour.named_parameters())
     original = dict(sphere_field.named_parameters())
-    assert torch.equal(copy["encoding.table"], original["encoding.table"])  # feature tables stay
-    assert not torch.equal(copy["head.weight"], original["head.weight"])  # the decoder adapted
+    assert not torch.equal(copy["encoding.table"], original["encoding.table"])  # the features adapted
+    assert not torch.equal(copy["head.weight"], original["head.weight"])  # and the decoder
+    assert copy["encoding.table"].data_ptr() != original["encoding.table"].data_ptr()
 
 
 def test_carved_free_space_clears_what_rays_cross_and_keeps_the_sphere(sphere_field):

@@ -59,7 +59,15 @@ class RayBatcher:
         self.n, self.h, self.w = self.images.shape[:3]
 
     def sample(self, batch_size: int, generator: torch.Generator) -> RayBatch:
-        flat = torch.randint(0, self.n * self.h * self.w, (batch_size,), generator=generator)
+        """`batch_size` rays drawn with replacement."""
+        return self._rays(torch.randint(0, self.n * self.h * self.w, (batch_size,), generator=generator))
+
+    def distinct(self, count: int, generator: torch.Generator) -> RayBatch:
+        """`count` different rays in random order; every training ray when there are no more."""
+        order = torch.randperm(self.n * self.h * self.w, generator=generator)
+        return self._rays(order[:count])
+
+    def _rays(self, flat: Tensor) -> RayBatch:
         img = flat // (self.h * self.w)
         pix = flat % (self.h * self.w)
         py, px = pix // self.w, pix % self.w
