@@ -221,6 +221,8 @@ def train_and_preview(args: argparse.Namespace, out: Path, scan_dir: Path, width
         cmd += ["--fit-iterations", str(args.fit_iterations)]
     if args.fit_pool is not None:
         cmd += ["--fit-pool", str(args.fit_pool)]
+    if args.colour_iterations is not None:
+        cmd += ["--colour-iterations", str(args.colour_iterations)]
     run_step("export", "fit the Raymarcher on the frozen field (about 2 minutes on 2 cores), "
                        "write onnx/{volume,raymarcher,avr}.onnx", cmd, logs)
     paths += [(f"onnx-{r}", run / "onnx" / f"{r}.onnx") for r in ONNX_RENDERERS]
@@ -276,6 +278,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="held-out views `radiance eval` scores (default 2; -1: all; 0: skip)")
     parser.add_argument("--fit-iterations", type=int, default=None,
                         help="Raymarcher fit iterations for `radiance export` (default: its own)")
+    parser.add_argument("--colour-iterations", type=int, default=None,
+                        help="steps of the Raymarcher colour copy's polish (default: `radiance export`'s own)")
     parser.add_argument("--fit-pool", type=int, default=None,
                         help="training rays the Raymarcher fit draws from (default: `radiance export`'s own)")
     args = parser.parse_args(argv)

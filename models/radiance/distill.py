@@ -53,7 +53,13 @@ class FitConfig:
     final points, while the original stays frozen for the volume and AVR graphs; "shared" reads the
     frozen field. A copy because one point of a volume-rendered field is not its rendered colour:
     with the field's own colour at its expected depth a synth scan scores 5.6 dB under its volume
-    rendering, with the fine-tuned copy's 1.9 dB."""
+    rendering, with the fine-tuned copy's 1.9 dB. After the march is fitted, polish_colour trains
+    the copy alone for colour_iterations x colour_batch rays at the march's final points, which no
+    longer move: a step there costs one field evaluation instead of a whole march. Each point is
+    jittered along its ray by colour_jitter box sides (Gaussian sigma), as the march's depth varies
+    on new views; without it the copy learns the training views' exact points (synth scan, 3
+    held-out views: Raymarcher -1.49 dB at 1200 steps unjittered, -0.54 at 0.005, +0.08 dB at 2000
+    steps and 0.005)."""
 
     iterations: int = 1000
     batch: int = 1024
@@ -67,6 +73,9 @@ class FitConfig:
     surface: str = "carved"
     colour: str = "copy"
     colour_lr: float = 1e-2
+    colour_iterations: int = 2000
+    colour_batch: int = 8192
+    colour_jitter: float = 0.005
     seed: int = 0
     log_every: int = 50
 
@@ -337,10 +346,70 @@ def fit_raymarcher(
                 )
                 if progress is not None:
                     progress(step, fit.iterations, parts)
+        polished = polish_colour(marcher, origins, directions, rgb, background, fit)
+        if polished:
+            parts = {**parts, "polish_mse": polished["mse"]}
         return marcher, parts
     finally:
         for p, w in zip(params, was):
             p.requires_grad_(w)
+
+
+def polish_colour(
+    marcher: Raymarcher, origins: Tensor, directions: Tensor, rgb: Tensor, background: Tensor, fit: FitConfig,
+    chunk: int = 65536,
+) -> dict[str, float]:
+    """Train the Raymarcher's colour copy alone on the image loss at the fitted march's final
+    points and opacities (both fixed, computed once for the pool). Rays the exported graph skips
+    (rays_to_render) are left out: their colour is never read. Returns {"mse": last batch's}."""
+    if marcher.colour is None or fit.colour_iterations < 1:
+        return {}
+    from radiance.renderers.raymarcher import rays_to_render
+
+    t_start = time.monotonic()
+    with torch.no_grad():
+        points, opacity, dirs, target = [], [], [], []
+        for s in range(0, origins.shape[0], chunk):
+            o, d = origins[s : s + chunk], directions[s : s + chunk]
+            m = marcher.march(o, d)
+            _, index = rays_to_render(m, marcher.config.skip_below)
+            points.append((o + m["t"].unsqueeze(-1) * d)[index])
+            opacity.append(m["opacity"][index])
+            dirs.append(d[index])
+            target.append(rgb[s : s + chunk][index])
+        points, opacity, dirs, target = (torch.cat(x) for x in (points, opacity, dirs, target))
+    m = points.shape[0]
+    if m == 0:
+        log.warning("colour polish: the march finds nothing on any fit ray; skipped")
+        return {}
+    log.info("colour polish: %d of %d fit rays reach the field (%.1fs)", m, origins.shape[0],
+             time.monotonic() - t_start)
+    colour = marcher.colour
+    params = [p for p in colour.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=fit.colour_lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.colour_iterations, eta_min=fit.colour_lr * 0.05)
+    gen = torch.Generator().manual_seed(fit.seed + 1)
+    bg = torch.as_tensor(background, dtype=points.dtype)
+    mse = float("nan")
+    for step in range(1, fit.colour_iterations + 1):
+        idx = torch.randint(0, m, (min(fit.colour_batch, m),), generator=gen)
+        at = points[idx]
+        if fit.colour_jitter > 0:  # along the ray, as the march's depth varies between views
+            shift = fit.colour_jitter * marcher.unit * torch.randn(at.shape[0], 1, generator=gen)
+            at = at + shift * dirs[idx]
+        _, c = colour.query(at, dirs[idx])
+        op = opacity[idx].unsqueeze(-1)
+        loss = torch.mean((op * c + (1.0 - op) * bg - target[idx]) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % (fit.log_every * 4) == 0 or step == fit.colour_iterations:
+            mse = loss.item()
+            elapsed = time.monotonic() - t_start
+            log.info("colour polish %d/%d  mse %.5f  eta %.0fs", step, fit.colour_iterations, mse,
+                     elapsed / step * (fit.colour_iterations - step))
+    return {"mse": mse}
 
 
 def save_raymarcher(path: Path, marcher: Raymarcher, stats: dict[str, Any]) -> None:

@@ -45,7 +45,7 @@ def test_demo_trains_exports_and_renders_the_previews(tmp_path):
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(root), "--views", "24",
                           "--holdout", "2", "--size", "160x120", "--downscale", "2", "--preview-size", "80x60",
                           "--train-minutes", "0.3", "--fit-iterations", "50",
-                          "--fit-pool", "8192"],
+                          "--fit-pool", "8192", "--colour-iterations", "20"],
                          capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
     steps = [line.split(":")[1].strip() for line in out.stdout.splitlines()

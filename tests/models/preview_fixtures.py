@@ -108,7 +108,8 @@ def _fit(sphere_field):
     with torch.no_grad():
         target = render_volume_uniform(sphere_field, SCENE, o, d, 256, bg)["rgb"]
     marcher, parts = fit_raymarcher(sphere_field, SCENE, o, d, target, bg, small_marcher_config(),
-                                    FitConfig(iterations=150, batch=512, pool=18432, teacher_samples=128))
+                                    FitConfig(iterations=150, batch=512, pool=18432, teacher_samples=128,
+                                              colour_iterations=100, colour_batch=2048))
     return marcher.eval(), parts
 
 

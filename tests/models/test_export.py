@@ -143,7 +143,7 @@ def test_export_command_fits_and_exports_a_trained_fast_field_run_that_matches_t
              "--set", "occupancy_resolution=16", "--set", "steps_per_diagonal=64"]
     subprocess.run([py, "-m", "radiance", "train", "--data", str(data), "--out", str(run), "--steps", "3",
                     "--threads", "1", "--progress", "none", *small], check=True, capture_output=True, timeout=300)
-    res = subprocess.run([py, "-m", "radiance", "export", str(run), "--fit-iterations", "4", "--hidden", "8",
+    res = subprocess.run([py, "-m", "radiance", "export", str(run), "--fit-iterations", "4", "--colour-iterations", "3", "--hidden", "8",
                           "--steps", "2", "--grid", "16", "--volume-samples", "16", "--only", "avr",
                           "--threads", "1"], capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-2000:]

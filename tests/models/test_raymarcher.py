@@ -95,7 +95,7 @@ def test_fit_leaves_the_field_parameters_unchanged():
     before = {k: v.clone() for k, v in field.state_dict().items()}
     o, d, _ = orbit_rays(2, 16, 12)
     fit_raymarcher(field, SCENE, o, d, torch.rand(o.shape[0], 3), torch.ones(3), small_marcher_config(),
-                   FitConfig(iterations=5, batch=64, pool=384, teacher_samples=16))
+                   FitConfig(iterations=5, batch=64, pool=384, teacher_samples=16, colour_iterations=5, colour_batch=64))
     for k, v in field.state_dict().items():
         assert torch.equal(v, before[k]), k
 
@@ -220,3 +220,35 @@ def test_skipping_empty_rays_asks_the_field_only_about_the_rest_and_changes_almo
     assert torch.allclose(skipped["rgb"][~keep], bg.expand(int((~keep).sum()), 3))
     assert float((skipped["rgb"] - full["rgb"]).abs().max()) <= marcher.config.skip_below + 1e-6
     assert torch.all(skipped["depth"][~keep] == SCENE.far) and torch.all(skipped["opacity"][~keep] == 0)
+
+
+def test_colour_polish_lowers_the_image_loss_and_moves_only_the_colour_copy(sphere_field, fitted):
+    import copy
+
+    from radiance.distill import FitConfig, polish_colour
+
+    marcher = copy.deepcopy(fitted[0])  # the session's fitted marcher stays as it is
+    march_before = {k: v.clone() for k, v in marcher.state_dict().items() if not k.startswith("colour.")}
+    field_before = {k: v.clone() for k, v in sphere_field.state_dict().items()}
+    o, d, _ = orbit_rays(3, 32, 24, seed=9)
+    bg = torch.ones(3)
+    with torch.no_grad():
+        target = render_volume_uniform(sphere_field, SCENE, o, d, 256, bg)["rgb"]
+
+    def image_mse() -> float:
+        with torch.no_grad():
+            out = render_raymarcher(sphere_field, marcher, o, d, bg, skip_empty=True)
+        return float(torch.mean((out["rgb"] - target) ** 2))
+
+    before = image_mse()
+    parts = polish_colour(marcher, o, d, target, bg, FitConfig(colour_iterations=150, colour_batch=1024, log_every=10))
+    after = image_mse()
+    assert after < 0.7 * before, (before, after)
+    assert parts["mse"] < before
+    for k, v in marcher.state_dict().items():
+        if not k.startswith("colour."):
+            assert torch.equal(v, march_before[k]), k  # the march (depth, opacity) is left alone
+    for k, v in sphere_field.state_dict().items():
+        assert torch.equal(v, field_before[k]), k
+    # Nothing to polish without a copy, or with no steps.
+    assert polish_colour(marcher, o, d, target, bg, FitConfig(colour_iterations=0)) == {}

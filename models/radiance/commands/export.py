@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", type=Path, help="run directory written by `radiance train`")
     p.add_argument("--refit", action="store_true", help="fit the Raymarcher again even if the run has one")
     p.add_argument("--fit-iterations", type=int, help=f"Raymarcher fit iterations (default {FitConfig.iterations})")
+    p.add_argument("--colour-iterations", type=int,
+                   help=f"steps of the colour copy's polish after the fit (default {FitConfig.colour_iterations}; 0: none)")
     p.add_argument("--fit-pool", type=int,
                    help=f"training rays the fit draws from and carves the feature volume with (default {FitConfig.pool})")
     p.add_argument("--colour", choices=("copy", "shared"),
@@ -47,6 +49,10 @@ def run(args: argparse.Namespace) -> int:
         fit = replace(fit, pool=args.fit_pool)
     if args.colour is not None:
         fit = replace(fit, colour=args.colour)
+    if args.colour_iterations is not None:
+        if args.colour_iterations < 0:
+            raise RadianceError(f"--colour-iterations must be 0 or more, got {args.colour_iterations}")
+        fit = replace(fit, colour_iterations=args.colour_iterations)
     marcher = RaymarcherConfig()
     if args.hidden is not None:
         marcher = replace(marcher, hidden=args.hidden)
