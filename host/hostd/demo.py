@@ -223,7 +223,7 @@ def train_and_preview(args: argparse.Namespace, out: Path, scan_dir: Path, width
         cmd += ["--fit-pool", str(args.fit_pool)]
     if args.colour_iterations is not None:
         cmd += ["--colour-iterations", str(args.colour_iterations)]
-    run_step("export", "fit the Raymarcher on the frozen field (about 2 minutes on 2 cores), "
+    run_step("export", "fit the Raymarcher and its colour on the frozen field (about 6 minutes on 2 cores), "
                        "write onnx/{volume,raymarcher,avr}.onnx", cmd, logs)
     paths += [(f"onnx-{r}", run / "onnx" / f"{r}.onnx") for r in ONNX_RENDERERS]
 

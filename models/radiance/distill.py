@@ -53,7 +53,7 @@ class FitConfig:
     final points, while the original stays frozen for the volume and AVR graphs; "shared" reads the
     frozen field. A copy because one point of a volume-rendered field is not its rendered colour:
     with the field's own colour at its expected depth a synth scan scores 5.6 dB under its volume
-    rendering, with the fine-tuned copy's 1.9 dB. After the march is fitted, polish_colour trains
+    rendering, with the fine-tuned and polished copy's 0.45 dB over it. After the march is fitted, polish_colour trains
     the copy alone for colour_iterations x colour_batch rays at the march's final points, which no
     longer move: a step there costs one field evaluation instead of a whole march. Each point is
     jittered along its ray by colour_jitter box sides (Gaussian sigma), as the march's depth varies
