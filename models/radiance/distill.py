@@ -29,6 +29,7 @@ from radiance.renderers.raymarcher import (
     Raymarcher,
     RaymarcherConfig,
     ray_box,
+    rays_to_render,
     render_raymarcher,
     scene_tensors,
 )
@@ -53,9 +54,10 @@ class FitConfig:
     final points, while the original stays frozen for the volume and AVR graphs; "shared" reads the
     frozen field. A copy because one point of a volume-rendered field is not its rendered colour:
     with the field's own colour at its expected depth a synth scan scores 5.6 dB under its volume
-    rendering, with the fine-tuned and polished copy's 0.45 dB over it. After the march is fitted, polish_colour trains
-    the copy alone for colour_iterations x colour_batch rays at the march's final points, which no
-    longer move: a step there costs one field evaluation instead of a whole march. Each point is
+    rendering, with the fine-tuned and polished copy's 0.45 dB over it. After the march is fitted,
+    polish_colour trains the copy alone for colour_iterations x colour_batch rays at the march's
+    final points, which no longer move: a step there costs one field evaluation instead of a whole
+    march. Each point is
     jittered along its ray by colour_jitter box sides (Gaussian sigma), as the march's depth varies
     on new views; without it the copy learns the training views' exact points (synth scan, 3
     held-out views: Raymarcher -1.49 dB at 1200 steps unjittered, -0.54 at 0.005, +0.08 dB at 2000
@@ -321,7 +323,7 @@ def fit_raymarcher(
         march_params = [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour."))]
         groups = [{"params": [volume.learned], "lr": fit.lr * 2.0}, {"params": march_params, "lr": fit.lr}]
         if colour is not None:
-            groups.append({"params": [p for p in colour.parameters() if p.requires_grad], "lr": fit.colour_lr})
+            groups.append({"params": list(colour.parameters()), "lr": fit.colour_lr})
         opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.iterations, eta_min=fit.lr * 0.05)
         parts: dict[str, float] = {}
@@ -364,20 +366,17 @@ def polish_colour(
     (rays_to_render) are left out: their colour is never read. Returns {"mse": last batch's}."""
     if marcher.colour is None or fit.colour_iterations < 1:
         return {}
-    from radiance.renderers.raymarcher import rays_to_render
+
+    def reached(s: slice) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        o, d = origins[s], directions[s]
+        march = marcher.march(o, d)
+        _, index = rays_to_render(march, marcher.config.skip_below)
+        return (o + march["t"].unsqueeze(-1) * d)[index], march["opacity"][index], d[index], rgb[s][index]
 
     t_start = time.monotonic()
     with torch.no_grad():
-        points, opacity, dirs, target = [], [], [], []
-        for s in range(0, origins.shape[0], chunk):
-            o, d = origins[s : s + chunk], directions[s : s + chunk]
-            m = marcher.march(o, d)
-            _, index = rays_to_render(m, marcher.config.skip_below)
-            points.append((o + m["t"].unsqueeze(-1) * d)[index])
-            opacity.append(m["opacity"][index])
-            dirs.append(d[index])
-            target.append(rgb[s : s + chunk][index])
-        points, opacity, dirs, target = (torch.cat(x) for x in (points, opacity, dirs, target))
+        parts = list(_chunked(reached, origins.shape[0], chunk))
+    points, opacity, dirs, target = (torch.cat(x) for x in zip(*parts))
     m = points.shape[0]
     if m == 0:
         log.warning("colour polish: the march finds nothing on any fit ray; skipped")
@@ -385,8 +384,9 @@ def polish_colour(
     log.info("colour polish: %d of %d fit rays reach the field (%.1fs)", m, origins.shape[0],
              time.monotonic() - t_start)
     colour = marcher.colour
-    params = [p for p in colour.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=fit.colour_lr)
+    for p in colour.parameters():  # the copy is the Raymarcher's own: all of it trains
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(colour.parameters(), lr=fit.colour_lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.colour_iterations, eta_min=fit.colour_lr * 0.05)
     gen = torch.Generator().manual_seed(fit.seed + 1)
     bg = torch.as_tensor(background, dtype=points.dtype)
