@@ -15,54 +15,26 @@ import numpy as np
 import torch
 
 from radiance.atomic import atomic_write_bytes, atomic_write_json
-from radiance.data import image_rays, load_dataset
+from radiance.data import load_dataset
 from radiance.data.dataset import Dataset
 from radiance.errors import RadianceError
 from radiance.metrics import SSIM_MIN_SIDE, SSIM_SKIMAGE_KWARGS, psnr, ssim
 from radiance.model import RadianceModel
 from radiance.plots import png_bytes, side_by_side
-from radiance.training import CHECKPOINT_FILE, build_for_run, load_checkpoint, load_options, read_config, ray_bounds
+from radiance.rundir import EVAL_FILE, RunDir
+from radiance.training import build_for_run, load_checkpoint, load_options, read_config
+from radiance.views import render_view
 
 log = logging.getLogger(__name__)
 
-EVAL_FILE = "eval.json"
-RENDER_DIR = "renders"
-_OUTPUT_KEYS = ("rgb", "depth", "opacity")
-
-
-@torch.no_grad()
-def render_view(model: RadianceModel, dataset: Dataset, index: int, chunk: int = 8192,
-                bf16: bool = False) -> dict[str, torch.Tensor]:
-    """Render view `index` in chunks of rays: rgb (H, W, 3), depth (H, W), opacity (H, W).
-
-    `bf16` renders under bfloat16 autocast, as a run trained with --bf16 was trained.
-    """
-    was_training = model.training
-    model.eval()
-    origins, dirs = image_rays(dataset, index)
-    background = torch.tensor(dataset.background, dtype=torch.float32)
-    parts: dict[str, list[torch.Tensor]] = {k: [] for k in _OUTPUT_KEYS}
-    for start in range(0, origins.shape[0], chunk):
-        o, d = origins[start:start + chunk], dirs[start:start + chunk]
-        near, far = ray_bounds(o.shape[0], dataset)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = model.render_rays(o, d, near, far, background, training=False)
-        for k in _OUTPUT_KEYS:
-            parts[k].append(out[k].float())
-    model.train(was_training)
-    h, w = dataset.height, dataset.width
-    return {
-        "rgb": torch.cat(parts["rgb"]).reshape(h, w, 3).clamp(0, 1),
-        "depth": torch.cat(parts["depth"]).reshape(h, w),
-        "opacity": torch.cat(parts["opacity"]).reshape(h, w),
-    }
+__all__ = ["EVAL_FILE", "evaluate", "load_run", "render_view"]
 
 
 def load_run(run_dir: Path, checkpoint: Path | None = None) -> tuple[RadianceModel, Dataset, dict[str, Any]]:
     """The run's model (weights from `checkpoint`, default the run's latest) and its dataset."""
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
-    ckpt_path = Path(checkpoint) if checkpoint else run_dir / CHECKPOINT_FILE
+    ckpt_path = Path(checkpoint) if checkpoint else RunDir(run_dir).checkpoint
     if not ckpt_path.is_file():
         raise RadianceError(f"{ckpt_path}: no checkpoint; train the run first (radiance train ... --out {run_dir})")
     dataset = load_dataset(cfg.data, load_options(cfg))
@@ -99,7 +71,7 @@ def evaluate(run_dir: Path, checkpoint: Path | None = None, write_renders: bool 
         if write_renders:
             strip = side_by_side(pred, truth, out["depth"].numpy(), out["opacity"].numpy())
             stem = Path(dataset.names[i]).stem.replace("[", "_").replace("]", "")
-            atomic_write_bytes(run_dir / RENDER_DIR / f"{n:03d}_{stem}.png", png_bytes(strip))
+            atomic_write_bytes(RunDir(run_dir).renders / f"{n:03d}_{stem}.png", png_bytes(strip))
         log.info("view %d/%d %s: psnr %.2f ssim %.4f", n + 1, len(views), dataset.names[i], rec["psnr"], rec["ssim"])
     result = {
         "psnr": float(np.mean([r["psnr"] for r in per_view])),
@@ -109,11 +81,11 @@ def evaluate(run_dir: Path, checkpoint: Path | None = None, write_renders: bool 
         "train_s": float(ckpt["train_s"]),
         "model": ckpt["config"]["model"],
         "bf16": bf16,
-        "checkpoint": str(checkpoint or run_dir / CHECKPOINT_FILE),
+        "checkpoint": str(checkpoint or RunDir(run_dir).checkpoint),
         "ssim_settings": {"data_range": 1.0, "channel_axis": -1, **SSIM_SKIMAGE_KWARGS},
         "lpips": None,  # no LPIPS network weights are available offline from a package
         "render_s": round(time.perf_counter() - t0, 2),
         "views": per_view,
     }
-    atomic_write_json(run_dir / out_name, result)
+    atomic_write_json(RunDir(run_dir).eval(out_name), result)
     return result

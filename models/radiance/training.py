@@ -24,15 +24,14 @@ from radiance.data.dataset import Dataset
 from radiance.errors import RadianceError
 from radiance.metrics import mse_to_psnr
 from radiance.model import RadianceModel, build_model, make_config
+from radiance.rundir import CHECKPOINT_FILE, CHECKPOINT_INFO, CONFIG_FILE, METRICS_FILE, PLOT_FILE, RunDir
+from radiance.views import ray_bounds, render_view
 
 log = logging.getLogger(__name__)
 
-CONFIG_FILE = "config.json"
-CHECKPOINT_FILE = "checkpoint.pt"
-CHECKPOINT_INFO = "checkpoint.json"  # small sidecar: step and time of checkpoint.pt, cheap to poll
-METRICS_FILE = "metrics.jsonl"
-PLOT_FILE = "train_psnr.png"
-SNAPSHOT_DIR = "snapshots"
+# The run folder's names live in radiance.rundir; these stay importable from here.
+__all__ = ["CHECKPOINT_FILE", "CHECKPOINT_INFO", "CONFIG_FILE", "METRICS_FILE", "PLOT_FILE",
+           "PROGRESS_MODES", "TrainConfig", "TrainResult", "ray_bounds", "read_config", "train"]
 
 
 @dataclass
@@ -104,10 +103,7 @@ def load_options(cfg: TrainConfig) -> LoadOptions:
 
 
 def read_config(run_dir: Path) -> TrainConfig:
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        raise RadianceError(f"{run_dir}: not a run directory (no {CONFIG_FILE})")
-    return TrainConfig.from_json(json.loads(path.read_text()))
+    return TrainConfig.from_json(RunDir(run_dir).config_json())
 
 
 def build_for_run(cfg: TrainConfig, dataset: Dataset) -> RadianceModel:
@@ -119,11 +115,6 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         return torch.load(path, map_location="cpu", weights_only=False)
     except (OSError, RuntimeError, EOFError) as exc:
         raise RadianceError(f"{path}: unreadable checkpoint ({exc})") from None
-
-
-def ray_bounds(n: int, dataset: Dataset) -> tuple[torch.Tensor, torch.Tensor]:
-    """near/far (n,) for every ray: the scene's range (fields clip to the box themselves if they want)."""
-    return torch.full((n,), dataset.scene.near), torch.full((n,), dataset.scene.far)
 
 
 PROGRESS_MODES = ("auto", "bar", "log", "json", "none")
@@ -141,6 +132,10 @@ class _Progress:
         self.total = float(cfg.steps) if self.by_steps else 60.0 * float(cfg.minutes or 0)
         self.bar = None
         self.last_json = 0.0
+        if mode == "json":
+            # Where the run starts: 0, or the checkpoint's step when resumed (hostd records it).
+            print(json.dumps({"event": "start", "step": start_step, "train_s": round(start_s, 2),
+                              "steps": cfg.steps, "minutes": cfg.minutes}), flush=True)
         if mode == "bar":
             from tqdm import tqdm
 
@@ -210,8 +205,6 @@ def _set_lr(optimizer: torch.optim.Optimizer, factor: float) -> float:
 
 
 def _probe(model: RadianceModel, dataset: Dataset, index: int, bf16: bool) -> float:
-    from radiance.evaluation import render_view
-
     out = render_view(model, dataset, index, bf16=bf16)
     target = torch.from_numpy(dataset.images[index]).to(torch.float32) / 255.0
     return mse_to_psnr(float(torch.mean((out["rgb"] - target) ** 2)))
@@ -224,9 +217,10 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: str =
     `stop` is polled each step (tests, services); returning True ends the run after a checkpoint.
     """
     run_dir = Path(run_dir)
-    ckpt_path = run_dir / CHECKPOINT_FILE
+    rd = RunDir(run_dir)
+    ckpt_path = rd.checkpoint
     if resume:
-        if (run_dir / CONFIG_FILE).is_file():
+        if rd.is_run():
             cfg = read_config(run_dir)
         if not ckpt_path.is_file():
             log.info("no checkpoint in %s yet; starting from step 0", run_dir)
@@ -243,8 +237,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: str =
     if len(dataset.test_indices) == 0:
         log.warning("dataset has no held-out views; eval will have nothing to score")
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / CONFIG_FILE, cfg.to_json())
-    atomic_write_json(run_dir / "dataset.json", {**dataset.summary(), "names": dataset.names,
+    atomic_write_json(rd.config, cfg.to_json())
+    atomic_write_json(rd.dataset, {**dataset.summary(), "names": dataset.names,
                                                  "train_indices": dataset.train_indices.tolist(),
                                                  "test_indices": dataset.test_indices.tolist()})
 
@@ -269,7 +263,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: str =
         _restore_rng(ckpt["rng"], generator)
         step, train_s = int(ckpt["step"]), float(ckpt["train_s"])
         snapshots_done = set(ckpt.get("snapshots_done", []))
-        _truncate_metrics(run_dir / METRICS_FILE, step)
+        _truncate_metrics(rd.metrics, step)
         log.info("resumed %s at step %d (%.1f s trained)", run_dir, step, train_s)
 
     def save(path: Path) -> None:
@@ -280,11 +274,11 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: str =
 
     def checkpoint() -> None:
         save(ckpt_path)
-        atomic_write_json(run_dir / CHECKPOINT_INFO, {"step": step, "train_s": train_s})
+        atomic_write_json(rd.checkpoint_info, {"step": step, "train_s": train_s})
 
     if step == 0:
         # A run killed before its first checkpoint restarts from scratch: drop its stale metrics.
-        (run_dir / METRICS_FILE).unlink(missing_ok=True)
+        rd.metrics.unlink(missing_ok=True)
     bar = _Progress(progress, cfg, step, train_s)
     model.train()
     last_ckpt_wall = time.monotonic()
@@ -292,7 +286,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: str =
     probe_index = int(dataset.test_indices[0]) if len(dataset.test_indices) else None
     ema_mse, loss_value = None, float("nan")
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)
-    metrics_file = (run_dir / METRICS_FILE).open("a")
+    metrics_file = rd.metrics.open("a")
     try:
         while cfg.budget_fraction(step, train_s) < 1.0:
             t0 = time.perf_counter()
@@ -333,7 +327,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: str =
             for t_snap in cfg.snapshot_at_s:
                 if train_s >= t_snap and t_snap not in snapshots_done:
                     snapshots_done.add(t_snap)
-                    save(run_dir / SNAPSHOT_DIR / f"t{int(round(t_snap)):05d}s.pt")
+                    save(rd.snapshots / f"t{int(round(t_snap)):05d}s.pt")
             due = (cfg.checkpoint_every_steps > 0 and step % cfg.checkpoint_every_steps == 0) or (
                 time.monotonic() - last_ckpt_wall >= cfg.checkpoint_every_s)
             stopping = stop is not None and stop()
@@ -351,7 +345,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: str =
     try:
         from radiance.plots import plot_training
 
-        plot_training(run_dir / METRICS_FILE, run_dir / PLOT_FILE, title=f"{cfg.model} on {Path(cfg.data).name}")
+        plot_training(rd.metrics, rd.plot, title=f"{cfg.model} on {Path(cfg.data).name}")
     except Exception as exc:  # a plot must never cost a finished run
         log.warning("could not draw %s: %s", PLOT_FILE, exc)
     log.info("trained %s for %d steps (%.1f s)", cfg.model, step, train_s)

@@ -5,6 +5,7 @@ RUN/onnx/{volume,raymarcher,avr}.onnx. Parses options only; the work is in radia
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", type=int, help=f"feature-volume resolution (default {RaymarcherConfig.grid})")
     p.add_argument("--only", default=",".join(RENDERERS), help="comma-separated renderers to export (default all)")
     p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    p.add_argument("--json", action="store_true", help="print {renderer: path} as one JSON line (for services)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
     paths = export_run(args.run, refit=args.refit, fit=fit, marcher_config=marcher,
                        avr=AVRConfig(args.avr_samples, args.avr_delta), volume_samples=args.volume_samples,
                        renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()))
+    if args.json:
+        print(json.dumps({"onnx": {name: str(path) for name, path in paths.items()}}))
+        return 0
     for name, path in paths.items():
         print(f"{name}: {path}")
     return 0

@@ -7,12 +7,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
+import threading
 from pathlib import Path
 from typing import Any
 
 from radiance.errors import RadianceError
 from radiance.model import model_names
 from radiance.training import PROGRESS_MODES, TrainConfig, train
+
+# Exit status of a run stopped by SIGTERM after its checkpoint (EX_TEMPFAIL): `--resume` goes on.
+EXIT_STOPPED = 75
 
 
 def parse_value(text: str) -> Any:
@@ -96,7 +101,21 @@ def run(args: argparse.Namespace) -> int:
         from radiance.model import make_config
 
         make_config(cfg.model, cfg.model_options)  # unknown model/options fail before data loads
-    result = train(cfg, args.out, resume=args.resume, progress=args.progress)
+    # SIGTERM (a service pausing or shutting down) ends the run at the next step, after a
+    # checkpoint, so `--resume` loses nothing; SIGKILL loses what came after the last checkpoint.
+    stopped = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stopped.set())
+    try:
+        result = train(cfg, args.out, resume=args.resume, progress=args.progress, stop=stopped.is_set)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stopped.is_set():
+        if args.progress == "json":
+            print(json.dumps({"event": "stopped", "step": result.step, "train_s": round(result.train_s, 2)}),
+                  flush=True)
+        else:
+            print(f"stopped at step {result.step} after a checkpoint; continue with --resume -> {result.run_dir}")
+        return EXIT_STOPPED
     print(json.dumps({"run": str(result.run_dir), "step": result.step, "train_s": round(result.train_s, 2),
                       "train_psnr": round(result.psnr, 3)}) if args.progress == "json" else
           f"trained {result.step} steps in {result.train_s:.1f} s, train PSNR {result.psnr:.2f} dB -> {result.run_dir}")
