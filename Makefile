@@ -9,7 +9,7 @@ FW_BUILD := $(BUILD)/firmware
 JOBS   ?= $(shell nproc)
 
 .PHONY: help setup apt python lock build firmware firmware-test firmware-size fuzz fuzz-smoke \
-        test test-python demo clean
+        test test-python demo clean hil flash
 
 help:
 	@echo "make demo    set up what is missing, scan the simulated rig, train the fast field, export and preview it"
@@ -17,6 +17,8 @@ help:
 	@echo "make setup   install missing Debian packages and sync .venv with requirements.lock"
 	@echo "make lock    re-pin Python dependencies (requirements.lock, hashed)"
 	@echo "make firmware | firmware-size | fuzz   native build, ESP8266 size check, long fuzz run"
+	@echo "make hil BROKER=HOST:PORT RIG=ID [USERNAME=.. PASSWORD_FILE=..]   conformance of a real rig"
+	@echo "make flash [ENV=d1_mini]   flash the firmware and its filesystem over USB (PlatformIO)"
 
 setup: apt python
 
@@ -58,6 +60,22 @@ test: setup
 
 test-python: python firmware
 	$(PY) -m pytest
+
+# --- hardware in the loop (hil/README.md) --------------------------------------------------
+# USERNAME only from the command line: many login shells export one of their own.
+hil:
+	@if [ -z "$(BROKER)" ] || [ -z "$(RIG)" ]; then \
+	  echo "make hil: give the rig's broker and id: make hil BROKER=HOST:PORT RIG=ID" \
+	       "[USERNAME=.. PASSWORD_FILE=..] [HIL_ARGS='--skip-power-off']" >&2; exit 2; fi
+	@[ -x $(PY) ] || { echo "make hil: $(PY) is missing; run make setup first" >&2; exit 2; }
+	$(PY) hil/conformance.py --broker '$(BROKER)' --rig '$(RIG)' \
+	  $(if $(filter command line,$(origin USERNAME)),--username '$(USERNAME)') \
+	  $(if $(PASSWORD_FILE),--password-file '$(PASSWORD_FILE)') $(HIL_ARGS)
+
+flash:
+	@command -v pio >/dev/null || { echo "make flash: PlatformIO's pio is not on PATH;" \
+	  "install it (pipx install platformio) and run make flash again" >&2; exit 2; }
+	cd firmware && pio run $(if $(ENV),-e $(ENV)) -t upload && pio run $(if $(ENV),-e $(ENV)) -t uploadfs
 
 # --- demo -----------------------------------------------------------------------------------
 # Part one: hostd with everything embedded scans the simulated gear (96 views + 8 held out).
