@@ -95,6 +95,7 @@ class CameraConfig:
     drain_frames: int = 4
     exposure: float | None = None  # None: leave auto exposure; a number locks it
     seed: int = 0
+    object: str = "gear"  # the simulated object (hostd.simworld.catalogue names them)
     noise: bool = True
 
 
@@ -186,6 +187,13 @@ def check(config: Config) -> Config:
         raise ConfigError(f"rig.kind {config.rig.kind!r} must be 'sim' or 'mqtt'")
     if config.camera.kind not in ("sim", "usb"):
         raise ConfigError(f"camera.kind {config.camera.kind!r} must be 'sim' or 'usb'")
+    from hostd.simworld.catalogue import OBJECT_NAMES
+
+    if config.camera.object not in OBJECT_NAMES:
+        raise ConfigError(f"camera.object {config.camera.object!r} is not a simulated object; "
+                          f"choose one of: {', '.join(OBJECT_NAMES)}")
+    if config.camera.seed < 0:
+        raise ConfigError(f"camera.seed {config.camera.seed} must be >= 0")
     if config.rig.time_scale <= 0:
         raise ConfigError(f"rig.time_scale {config.rig.time_scale} must be > 0")
     if config.camera.width < 16 or config.camera.height < 16:

@@ -15,7 +15,7 @@ def make_camera(config: CameraConfig, geometry=None) -> Camera:
         from hostd.cameras.sim import SimCamera
 
         return SimCamera(config.width, config.height, seed=config.seed, noise=config.noise,
-                         geometry=geometry)
+                         geometry=geometry, object_name=config.object)
     if config.kind == "usb":
         from hostd.cameras.usb import UsbCamera
 

@@ -1,4 +1,4 @@
-"""The simulated camera: renders the simulated gear from the pose the rig *reports*.
+"""The simulated camera: renders a simulated object (the gear by default) from the pose the rig *reports*.
 
 Using the reported angles (not the commanded ones) means a rig that stops short shows up in the
 images exactly as a real camera would show it. It never moves the rig and never writes files.
@@ -14,13 +14,17 @@ from hostd.geometry import Intrinsics, RigGeometry, camera_to_world
 
 
 class SimCamera(Camera):
-    """``seed`` picks the gear of the family; ``noise`` adds read noise like a real sensor."""
+    """``object_name`` picks the simulated object and ``seed`` its member of the family;
+    ``noise`` adds read noise like a real sensor."""
 
     kind = "sim"
 
     def __init__(self, width: int = 640, height: int = 480, seed: int = 0, noise: bool = True,
-                 geometry: RigGeometry | None = None) -> None:
+                 geometry: RigGeometry | None = None, object_name: str = "gear") -> None:
+        from hostd.simworld.objects import make_object
+
         self.width, self.height, self.seed, self.noise = width, height, seed, noise
+        self.object = make_object(object_name, seed)  # an unknown name fails here, before any capture
         self.geometry = geometry or RigGeometry()
         self._world = None
         self._frames = 0
@@ -29,7 +33,7 @@ class SimCamera(Camera):
         if self._world is None:
             from hostd.simworld.scene import SimWorld
 
-            self._world = SimWorld.from_seed(self.seed)
+            self._world = SimWorld(self.object)
         return self
 
     def capture(self, arc: float, table: float) -> Capture:
@@ -45,9 +49,9 @@ class SimCamera(Camera):
         return Capture(frame.rgb, frame.alpha, {"camera": "sim", "time": t, "seed": self.seed})
 
     def scene_info(self) -> dict[str, Any]:
-        from hostd.simworld import GearParams, SimWorld
+        from hostd.simworld.scene import SimWorld
 
-        return SimWorld.dataset_info(GearParams.from_seed(self.seed))
+        return SimWorld.dataset_info(self.object)
 
     @property
     def intrinsics(self) -> Intrinsics:

@@ -1,4 +1,4 @@
-"""`arcscan synth` (a dataset of the simulated gear, no rig needed) and `arcscan dataset verify`.
+"""`arcscan synth` (a dataset of a simulated object, no rig needed) and `arcscan dataset verify`.
 
 Thin glue over hostd.simworld and hostd.dataset: it parses arguments and shows progress; it
 never writes outside --out and never overwrites a folder that is not a partial synth dataset.
@@ -37,14 +37,20 @@ def _positive(text: str) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from hostd.simworld.catalogue import OBJECT_INFO, OBJECT_NAMES
+
     synth = subparsers.add_parser(
-        "synth", help="write a scan dataset of the simulated gear (no rig needed)",
-        description="Render the simulated gear from the poses a scan would use and write a "
-                    "nerfstudio/instant-ngp dataset. A partial dataset made with the same options is resumed.")
+        "synth", help="write a scan dataset of a simulated object (no rig needed)",
+        description="Render a simulated object from the poses a scan would use and write a "
+                    "nerfstudio/instant-ngp dataset. A partial dataset made with the same options is resumed. "
+                    "Objects: " + "; ".join(f"{k}: {v}" for k, v in OBJECT_INFO.items()) + ".")
     synth.add_argument("--views", type=_positive, required=True, help="number of training views (>= 3)")
     synth.add_argument("--out", required=True, help="dataset folder (new, empty, or a partial synth dataset)")
     synth.add_argument("--size", type=_size, default=(640, 480), help="image size WxH (default 640x480)")
-    synth.add_argument("--seed", type=_positive, default=0, help="gear of the family (0: the reference gear)")
+    synth.add_argument("--object", default="gear", choices=OBJECT_NAMES, metavar="NAME",
+                       help=f"simulated object, one of {', '.join(OBJECT_NAMES)} (default gear)")
+    synth.add_argument("--seed", type=_positive, default=0,
+                       help="member of the object's family (0: its reference member)")
     synth.add_argument("--holdout", type=_positive, default=0, help="extra held-out views for evaluation")
     synth.add_argument("--noise", type=float, default=1.0, help="sensor read noise, 8-bit levels (default 1)")
     synth.add_argument("--geometry", default=None, help="TOML file with a [geometry] section (default: the research rig)")
@@ -66,7 +72,8 @@ def run_synth(args: argparse.Namespace) -> int:
 
     from hostd.dataset import DatasetWriter
     from hostd.geometry import camera_to_world, load_geometry
-    from hostd.simworld import GearParams, RenderOptions, SimWorld
+    from hostd.simworld import RenderOptions, SimWorld
+    from hostd.simworld.objects import make_object
     from hostd.simworld.poses import grid_poses, holdout_poses
 
     geometry = load_geometry(args.geometry)
@@ -75,16 +82,18 @@ def run_synth(args: argparse.Namespace) -> int:
     grid = grid_poses(args.views, geometry)
     held = holdout_poses(args.holdout, geometry, n_grid=args.views)
     plan = [(a, t, False) for a, t in grid] + [(a, t, True) for a, t in held]
-    params = GearParams.from_seed(args.seed)
+    obj = make_object(args.object, args.seed)
     source = {"kind": "synth", "seed": args.seed, "views": args.views, "holdout": args.holdout,
-              "noise": args.noise, "gear": params.to_dict()}
+              "noise": args.noise}
+    # The gear's datasets keep their `gear` block; every object records its name and dimensions.
+    source.update({"gear": obj.params} if obj.name == "gear" else {"object": obj.name, "params": obj.params})
     writer = DatasetWriter.open(args.out, intrinsics, {
-        "source": source, "geometry": geometry.to_dict(), **SimWorld.dataset_info(params)})
+        "source": source, "geometry": geometry.to_dict(), **SimWorld.dataset_info(obj)})
     done = {(f["arcscan"]["arc_cmd"], f["arcscan"]["table_cmd"], f["arcscan"]["holdout"]) for f in writer.frames}
     todo = [(i, *p) for i, p in enumerate(plan) if p not in done]
     if done:
         log.info("resuming %s: %d of %d frames already there", args.out, len(plan) - len(todo), len(plan))
-    world = SimWorld(params)  # after the folder check: a refusal should not wait for Open3D
+    world = SimWorld(obj)  # after the folder check: a refusal should not wait for Open3D
     options = RenderOptions(noise_sigma=args.noise)
     t0 = time.monotonic()
     with tqdm(total=len(plan), initial=len(plan) - len(todo), desc="synth", unit="view", file=sys.stderr,
@@ -101,7 +110,7 @@ def run_synth(args: argparse.Namespace) -> int:
 
     sheet = atomic_write_bytes(writer.folder / SHEET, encode_png(contact_sheet(load_dataset(writer.folder))))
     print(f"wrote {len(plan)} views ({len(held)} held out) at {width}x{height} to {args.out} "
-          f"in {time.monotonic() - t0:.1f} s; contact sheet {sheet}")
+          f"in {time.monotonic() - t0:.1f} s; object {obj.name} seed {obj.seed}; contact sheet {sheet}")
     return 0
 
 

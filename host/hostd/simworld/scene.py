@@ -1,5 +1,6 @@
-"""The simulated world as a camera sees it: the gear on its turntable in a bright white room,
-ray cast with Open3D and shaded (ambient + Lambert + a little specular), with an alpha mask.
+"""The simulated world as a camera sees it: an object of the family (the gear by default) on its
+turntable in a bright white room, ray cast with Open3D and shaded (ambient + Lambert + each
+material's Blinn-Phong highlight), with an alpha mask.
 
 Build a SimWorld once and call `render` per frame; it never writes files and never changes
 after construction, so one world can serve a simulated camera and a dataset writer alike.
@@ -14,22 +15,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hostd.geometry import Intrinsics
-from hostd.simworld.gear import GearParams, WorldError, gear_mesh, table_mesh
-from hostd.simworld.texture import SolidNoise
+from hostd.simworld.gear import GearParams, WorldError, table_mesh
+from hostd.simworld.meshes import vertex_normals
+from hostd.simworld.objects import SimObject, make_object
+from hostd.simworld.surface import Albedo
 
 log = logging.getLogger(__name__)
 
 BACKGROUND = 0.96  # the white room, linear in [0, 1]
 TABLE_ALBEDO = 0.90
-GEAR_ID, TABLE_ID = 0, 1
 # (direction toward the light, intensity): a key light above the front, a fill from the back.
 LIGHTS = (
     (np.array([0.35, -0.55, 0.76]), 0.65),
     (np.array([-0.55, 0.60, 0.58]), 0.30),
 )
 AMBIENT = 0.32
-SPECULAR = 0.22
-SHININESS = 40.0
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class RenderOptions:
 
 @dataclass
 class SimFrame:
-    """One rendered view: `rgb` uint8 HxWx3, `alpha` uint8 HxW (255 = gear, 0 = table/room),
+    """One rendered view: `rgb` uint8 HxWx3, `alpha` uint8 HxW (255 = object, 0 = table/room),
     `depth` float32 HxW in metres along each ray (inf where it hits the room), and the exposure
     actually used."""
 
@@ -90,43 +90,65 @@ def camera_rays(intrinsics: Intrinsics, supersample: int = 1) -> np.ndarray:
     return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
+def _as_object(target: "SimObject | GearParams | None") -> SimObject:
+    if target is None:
+        return make_object("gear", 0)
+    if isinstance(target, SimObject):
+        return target
+    if isinstance(target, GearParams):  # a gear given by its parameters: the gear object around them
+        from hostd.simworld.objects import gear_object
+
+        return gear_object(target)
+    raise WorldError(f"a simulated world needs a SimObject or GearParams, got {type(target).__name__}")
+
+
 class SimWorld:
-    """A gear of the family on the turntable, ready to render from any camera pose."""
+    """An object of the family on the turntable, ready to render from any camera pose."""
 
     # The room's colour in [0, 1] at exposure 1, for a dataset's `arcscan.background`.
     background: tuple[float, float, float] = (BACKGROUND, BACKGROUND, BACKGROUND)
 
     @classmethod
-    def dataset_info(cls, params: GearParams) -> dict[str, object]:
-        """What a dataset of this world records in its `arcscan` block: the gear's box
-        (`scene_aabb`, metres) and the room's colour (`background`)."""
-        lo, hi = params.bounds_m()
-        return {"scene_aabb": [list(lo), list(hi)], "background": list(cls.background)}
+    def dataset_info(cls, target: "SimObject | GearParams | None" = None) -> dict[str, object]:
+        """What a dataset of this world records in its `arcscan` block: the object's box
+        (`scene_aabb`, metres), the room's colour (`background`) and which object it is
+        (`object`: name and seed)."""
+        obj = _as_object(target)
+        lo, hi = obj.bounds_m()
+        return {"scene_aabb": [list(lo), list(hi)], "background": list(cls.background),
+                "object": {"name": obj.name, "seed": obj.seed}}
 
-    def __init__(self, params: GearParams | None = None) -> None:
+    def __init__(self, target: "SimObject | GearParams | None" = None) -> None:
         import open3d as o3d
 
-        self.params = params or GearParams()
+        self.object = _as_object(target)
+        # The gear's parameters where the object is a gear (bench/render.py rebuilds its mesh).
+        self.params = GearParams(**self.object.params) if self.object.name == "gear" else None
         self._o3d = o3d
         self.scene = o3d.t.geometry.RaycastingScene()
-        for make, expected in ((gear_mesh, GEAR_ID), (table_mesh, TABLE_ID)):
-            verts, faces = make(self.params)
+        parts = self.object.parts
+        meshes = [(p.vertices, p.faces) for p in parts] + [table_mesh(self.object)]
+        for expected, (verts, faces) in enumerate(meshes):
             gid = self.scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)),
                                            o3d.core.Tensor(faces.astype(np.uint32)))
-            if gid != expected:  # the renderer tells gear from table by these ids
+            if gid != expected:  # the renderer tells the parts and the table apart by these ids
                 raise WorldError(f"Open3D gave geometry id {gid} where {expected} was expected")
-        p = self.params
-        self.texture = SolidNoise(p.texture_seed)
-        self.patches = SolidNoise(p.texture_seed + 7919, cells_mm=(30.0, 12.0))
-        self._colour_a = np.asarray(p.colour_a, dtype=np.float32)
-        self._colour_b = np.asarray(p.colour_b, dtype=np.float32)
+        self.table_id = len(parts)
+        self._albedos = [Albedo(p.material) for p in parts]
+        # Smooth parts: per-vertex normals and faces, interpolated at each hit's barycentrics.
+        self._smooth = [(vertex_normals((p.vertices, p.faces)).astype(np.float32), p.faces) if p.smooth else None
+                        for p in parts]
         self._lights = [(d / np.linalg.norm(d)).astype(np.float32) for d, _ in LIGHTS]
         self._cache = _RayCache()
-        log.debug("simworld ready", extra={"gear": p.to_dict()})
+        log.debug("simworld ready", extra={"object": self.object.to_dict()})
 
     @classmethod
-    def from_seed(cls, seed: int) -> "SimWorld":
-        return cls(GearParams.from_seed(seed))
+    def from_seed(cls, seed: int, name: str = "gear") -> "SimWorld":
+        return cls(make_object(name, seed))
+
+    @classmethod
+    def from_name(cls, name: str, seed: int = 0) -> "SimWorld":
+        return cls(make_object(name, seed))
 
     def _dirs(self, intrinsics: Intrinsics, supersample: int) -> np.ndarray:
         key = (intrinsics, supersample)
@@ -134,14 +156,10 @@ class SimWorld:
             self._cache = _RayCache(key, camera_rays(intrinsics, supersample))
         return self._cache.dirs
 
-    def albedo(self, points_m: np.ndarray) -> np.ndarray:
-        """Gear surface colour (N, 3) at world points: two colours mixed by low-frequency patches,
-        modulated by a fine multi-octave noise (machining marks, oxide, wear)."""
-        mm = points_m * 1000.0
-        mix = np.clip((self.patches(mm) - 0.5) * 3.0 + 0.5, 0.0, 1.0)[:, None]
-        fine = np.clip((self.texture(mm) - 0.5) * 2.6 + 0.5, 0.0, 1.0)[:, None]
-        base = self._colour_a * (1.0 - mix) + self._colour_b * mix
-        return base * (0.45 + 1.1 * fine)
+    def albedo(self, points_m: np.ndarray, part: int = 0) -> np.ndarray:
+        """Surface colour (N, 3) of part `part` at world points (the gear's: two colours mixed by
+        low-frequency patches, modulated by a fine multi-octave noise)."""
+        return self._albedos[part](points_m)
 
     def render(self, pose_c2w: np.ndarray, intrinsics: Intrinsics, options: RenderOptions | None = None,
                seed: int = 0) -> SimFrame:
@@ -171,23 +189,26 @@ class SimWorld:
         normals = hit["primitive_normals"].numpy()
 
         colour = np.full((len(dirs), 3), BACKGROUND, dtype=np.float32)
-        for which in (GEAR_ID, TABLE_ID):
+        for which in range(self.table_id + 1):
             sel = np.nonzero(gid == which)[0]
             if len(sel) == 0:
                 continue
             d = dirs[sel]
             n = normals[sel]
+            if which < self.table_id and self._smooth[which] is not None:
+                n = self._interpolated_normals(which, hit, sel, n)
             n = np.where((np.einsum("ij,ij->i", n, d) > 0)[:, None], -n, n)  # face the viewer
             pts = origin + d * t[sel, None]
-            if which == GEAR_ID:
-                albedo, spec = self.albedo(pts), SPECULAR
+            if which < self.table_id:
+                material = self.object.parts[which].material
+                albedo, spec, shininess = self._albedos[which](pts), material.specular, material.shininess
             else:  # plain white: the table turns with the object, its shading alone is enough
-                albedo, spec = np.float32(TABLE_ALBEDO), 0.0
-            colour[sel] = self._shade(albedo, n, -d, spec)
+                albedo, spec, shininess = np.float32(TABLE_ALBEDO), 0.0, 1.0
+            colour[sel] = self._shade(albedo, n, -d, spec, shininess)
 
         s = opts.supersample
         h, w = intrinsics.height, intrinsics.width
-        mask = (gid == GEAR_ID).astype(np.float32)
+        mask = (gid < self.table_id).astype(np.float32)  # a miss has the invalid id, 2**32 - 1
         depth = t  # Open3D reports inf for rays that miss every mesh
         if s > 1:
             colour = colour.reshape(h, s, w, s, 3).mean(axis=(1, 3))
@@ -200,7 +221,19 @@ class SimWorld:
         alpha = np.clip(np.rint(mask.reshape(h, w) * 255.0), 0, 255).astype(np.uint8)
         return SimFrame(rgb, alpha, depth.reshape(h, w), exposure)
 
-    def _shade(self, albedo: np.ndarray, n: np.ndarray, to_eye: np.ndarray, spec: float) -> np.ndarray:
+    def _interpolated_normals(self, part: int, hit: dict, sel: np.ndarray, flat: np.ndarray) -> np.ndarray:
+        """Vertex normals blended at the hit's barycentrics (Open3D: p = (1-u-v) v0 + u v1 + v v2)."""
+        vn, faces = self._smooth[part]
+        tri = faces[hit["primitive_ids"].numpy()[sel]]
+        uv = hit["primitive_uvs"].numpy()[sel]
+        w0 = 1.0 - uv[:, :1] - uv[:, 1:]
+        n = w0 * vn[tri[:, 0]] + uv[:, :1] * vn[tri[:, 1]] + uv[:, 1:] * vn[tri[:, 2]]
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        # Opposite vertex normals (a paper-thin edge) can cancel: keep the face's own normal there.
+        return np.where(length > 1e-3, n / np.maximum(length, 1e-12), flat).astype(np.float32)
+
+    def _shade(self, albedo: np.ndarray, n: np.ndarray, to_eye: np.ndarray, spec: float,
+               shininess: float) -> np.ndarray:
         diffuse = np.full(len(n), AMBIENT, dtype=np.float32)
         highlight = np.zeros(len(n), dtype=np.float32)
         for light, (_, intensity) in zip(self._lights, LIGHTS):
@@ -209,5 +242,5 @@ class SimWorld:
                 continue
             half = to_eye + light
             half /= np.linalg.norm(half, axis=1, keepdims=True) + 1e-12
-            highlight += intensity * np.clip(np.einsum("ij,ij->i", n, half), 0.0, None) ** SHININESS
+            highlight += intensity * np.clip(np.einsum("ij,ij->i", n, half), 0.0, None) ** shininess
         return albedo * diffuse[:, None] + spec * highlight[:, None]
