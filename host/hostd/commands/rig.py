@@ -129,6 +129,51 @@ def _config(args: argparse.Namespace) -> int:
         client.close()
 
 
+def _provision(args: argparse.Namespace) -> int:
+    from hostd import provision as pv
+
+    def secret(path: str | None, what: str) -> str | None:
+        return None if path is None else pv.read_secret(path, what)
+
+    settings = pv.settings_from(
+        args.wifi_ssid, secret(args.wifi_pass_file, "--wifi-pass-file"), args.broker,
+        args.rig_id, args.mqtt_user, secret(args.mqtt_pass_file, "--mqtt-pass-file"),
+        secret(args.ota_pass_file, "--ota-pass-file"))
+    report = (lambda step: None) if args.json else (lambda step: print(step, flush=True))
+    with pv.Console(args.port, args.baud, args.timeout) as console:
+        pv.provision(console, settings, reboot=not args.no_reboot, report=report)
+    if args.wait_online:
+        pv.wait_online(settings, args.wait_online, report)
+    summary = pv.summary(settings, args.port)
+    _out(args, summary, f"rig {settings.rig_id} provisioned on {args.port}: Wi-Fi "
+         f"{settings.wifi_ssid!r}, broker {summary['broker']}"
+         + (f" as {settings.mqtt_user}" if settings.mqtt_user else ""))
+    return 0
+
+
+def _add_provision(rig_sub: argparse._SubParsersAction) -> None:
+    p = rig_sub.add_parser(
+        "provision", help="write Wi-Fi, broker and rig id to a rig over its serial console",
+        description="Sets the values with the console's `set`, reads them back with `show`, "
+                    "then `save` and `reboot`. Passwords come from files and are never shown.")
+    p.add_argument("--port", required=True, help="serial port of the rig, e.g. /dev/ttyUSB0")
+    p.add_argument("--wifi-ssid", required=True)
+    p.add_argument("--wifi-pass-file", required=True,
+                   help="file holding the Wi-Fi passphrase (empty file: an open network)")
+    p.add_argument("--broker", required=True, help="HOST:PORT of the MQTT broker the rig uses")
+    p.add_argument("--rig-id", required=True, help="1-32 chars of [a-z0-9-]")
+    p.add_argument("--mqtt-user", help="MQTT user name of the rig (\"\": none)")
+    p.add_argument("--mqtt-pass-file", help="file holding the rig's MQTT password")
+    p.add_argument("--ota-pass-file", help="file holding the OTA password (empty file: OTA off)")
+    p.add_argument("--baud", type=int, default=115200)
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds per console reply")
+    p.add_argument("--no-reboot", action="store_true", help="save, but do not reboot")
+    p.add_argument("--wait-online", type=float, metavar="SECONDS",
+                   help="after the reboot, wait until the rig is online on its broker")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_provision)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     rig = subparsers.add_parser("rig", help="drive the rig directly (status, home, move, ...)")
     rig_sub = rig.add_subparsers(dest="rig_command", metavar="RIGCMD", required=True)
@@ -155,5 +200,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub("reset", "clear a fault or e-stop (the rig must be homed again)", _simple("reset"))
     cfg = sub("config", "print the rig's config, or change it with --set KEY=VALUE", _config)
     cfg.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_provision(rig_sub)
 
 
