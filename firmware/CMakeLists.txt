@@ -20,7 +20,8 @@ add_library(rigcore STATIC
   lib/rigcore/codec.cpp
   lib/rigcore/dispatch.cpp
   lib/rigcore/rig.cpp
-  lib/rigcore/motion.cpp)
+  lib/rigcore/motion.cpp
+  lib/rigcore/stepgen.cpp)
 target_include_directories(rigcore PUBLIC lib/rigcore)
 target_compile_options(rigcore PRIVATE ${RIGCORE_WARNINGS} -fno-exceptions -fno-rtti)
 

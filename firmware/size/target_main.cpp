@@ -3,6 +3,7 @@
 #include "dispatch.h"
 #include "motion.h"
 #include "rig.h"
+#include "stepgen.h"
 
 namespace {
 
@@ -50,6 +51,8 @@ NullInputs g_inputs;
 NullSink g_sink;
 rigcore::Rig g_rig(g_arc, g_table, g_inputs, g_sink);
 rigcore::Dispatcher g_dispatch(g_rig, g_sink);
+rigcore::StepGen g_steps;  // the device's timer interrupt ticks it; here the loop does
+volatile uint8_t g_pins = 0;
 
 }  // namespace
 
@@ -65,6 +68,8 @@ int main() {
   g_rig.on_connect(0);
   for (uint32_t t = 1;; ++t) {
     if (t % 1000 == 0) g_dispatch.handle(kCmd, sizeof(kCmd) - 1, t);
+    if (t % 1000 == 500) g_steps.move_to(static_cast<int32_t>(t), 3413.0f, 6827.0f);
     g_rig.loop(t);
+    g_pins = g_steps.tick();
   }
 }

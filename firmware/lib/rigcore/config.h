@@ -4,6 +4,7 @@
 
 #include <stdint.h>
 
+#include "stepgen.h"  // kMaxStepRate: what the step generator sustains
 #include "text.h"
 
 namespace rigcore {
@@ -44,8 +45,6 @@ struct ConfigKeyInfo {
 
 extern const ConfigKeyInfo kConfigKeys[kConfigKeyCount];
 
-// Steps per second the stepper driver loop can produce on the ESP8266 (AccelStepper::run()).
-constexpr float kMaxStepRate = 20000.0f;
 constexpr float kMinStepsPerDeg = 1.0f;
 constexpr float kMaxStepsPerDeg = 2000.0f;
 
