@@ -18,7 +18,7 @@ help:
 	@echo "make lock    re-pin Python dependencies (requirements.lock, hashed)"
 	@echo "make firmware | firmware-size | fuzz   native build, ESP8266 size check, long fuzz run"
 	@echo "make hil BROKER=HOST:PORT RIG=ID [USERNAME=.. PASSWORD_FILE=..]   conformance of a real rig"
-	@echo "make flash [ENV=d1_mini]   flash the firmware and its filesystem over USB (PlatformIO)"
+	@echo "make flash [PIO_ENV=d1_mini|nodemcuv2] [UPLOAD_PORT=/dev/ttyUSB0]   flash firmware and filesystem (PlatformIO)"
 
 setup: apt python
 
@@ -72,10 +72,13 @@ hil:
 	  $(if $(filter command line,$(origin USERNAME)),--username '$(USERNAME)') \
 	  $(if $(PASSWORD_FILE),--password-file '$(PASSWORD_FILE)') $(HIL_ARGS)
 
+# One board env (pio run without -e would upload every env, the OTA one too).
+PIO_ENV ?= d1_mini
 flash:
 	@command -v pio >/dev/null || { echo "make flash: PlatformIO's pio is not on PATH;" \
 	  "install it (pipx install platformio) and run make flash again" >&2; exit 2; }
-	cd firmware && pio run $(if $(ENV),-e $(ENV)) -t upload && pio run $(if $(ENV),-e $(ENV)) -t uploadfs
+	cd firmware && pio run -e $(PIO_ENV) -t upload $(if $(UPLOAD_PORT),--upload-port $(UPLOAD_PORT)) && \
+	  pio run -e $(PIO_ENV) -t uploadfs $(if $(UPLOAD_PORT),--upload-port $(UPLOAD_PORT))
 
 # --- demo -----------------------------------------------------------------------------------
 # Part one: hostd with everything embedded scans the simulated gear (96 views + 8 held out).
