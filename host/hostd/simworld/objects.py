@@ -128,7 +128,7 @@ def _spokes(seed: int) -> SimObject:
     spokes = d.integer(8, 5, 12)
     spoke_r = d(1.5, 1.0, 2.0)
     rim_w, rim_t = 8.0, 5.0
-    a, b = d.palette(0)
+    a, b = d.palette(1)  # brass by default: the wheel stands apart from its steel stand
     centre = np.array([0.0, 0.0, 6.0 + radius - 0.5])  # the rim rests on the plate
     upright = m.rotation_x(90.0)  # lathe axis z -> wheel axis along y
     rim = m.transform(m.lathe([(radius - rim_t, -rim_w / 2), (radius, -rim_w / 2), (radius, rim_w / 2),

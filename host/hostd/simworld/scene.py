@@ -118,14 +118,15 @@ class SimWorld:
         return {"scene_aabb": [list(lo), list(hi)], "background": list(cls.background),
                 "object": {"name": obj.name, "seed": obj.seed}}
 
-    def __init__(self, target: "SimObject | GearParams | None" = None) -> None:
+    def __init__(self, target: "SimObject | GearParams | None" = None, threads: int = 0) -> None:
+        """`threads`: Open3D's ray-casting threads (0: all cores)."""
         import open3d as o3d
 
         self.object = _as_object(target)
         # The gear's parameters where the object is a gear (bench/render.py rebuilds its mesh).
         self.params = GearParams(**self.object.params) if self.object.name == "gear" else None
         self._o3d = o3d
-        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene = o3d.t.geometry.RaycastingScene(nthreads=threads)
         parts = self.object.parts
         meshes = [(p.vertices, p.faces) for p in parts] + [table_mesh(self.object)]
         for expected, (verts, faces) in enumerate(meshes):
