@@ -133,14 +133,14 @@ def test_thin_parts_are_2_to_5_mm_and_show_at_160x120(name, seed):
         assert max(len(g) for g in gaps) >= 5  # many mask edges along some row: separate thin parts
 
 
-def test_the_cup_and_bowl_show_their_inside_from_above_and_hide_it_from_the_side(worlds):
+def test_the_cup_and_bowl_show_their_inside_bottom_from_above(worlds):
     for name in ("cup", "bowl"):
         world = worlds[name]
         top = world.render(camera_to_world(0, 0, G), SMALL)
-        # Straight down the axis the first hit is the inside bottom, below the rim by most of the depth.
+        # Straight down the axis the first hit is the inside bottom, far below the rim.
         centre = top.depth[58:62, 78:82]
-        rim_depth = (0.615 - world.object.bounds_m()[1][2])
-        assert centre.min() > rim_depth + 0.02, name
+        rim_depth = 0.615 - world.object.bounds_m()[1][2]  # the camera is 615 mm above the table
+        assert (top.alpha[58:62, 78:82] == 255).all() and centre.min() > rim_depth + 0.03, name
 
 
 def test_the_assembly_has_parts_in_front_of_parts():
@@ -159,7 +159,7 @@ def test_the_print_texture_changes_every_millimetre():
     albedo = Albedo(obj.parts[0].material)
     for z in (0.003, 0.015, 0.027):  # one line in each band (checker, stripes, dots) on the front
         x = np.arange(-0.04, 0.01, 0.0002)
-        pts = np.stack([x, np.full_like(x, -0.025), np.full_like(x, z + albedo.phase * 0)], 1)
+        pts = np.stack([x, np.full_like(x, -0.025), np.full_like(x, z)], 1)
         lum = albedo(pts).mean(axis=1)
         flips = np.count_nonzero(np.abs(np.diff(lum)) > 0.1)
         assert flips / 50.0 > 0.3, z  # more than one ink edge per 3 mm along 50 mm
