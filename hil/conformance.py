@@ -469,6 +469,23 @@ def check_moves(rig: Rig) -> str:
             f" settle >= {rig.settle_ms():g} ms")
 
 
+def check_retarget(rig: Rig) -> str:
+    """A move while moving re-targets at once: the first gets stopped (superseded) after the
+    second's ack, the second arrives."""
+    rig.homed()
+    first, start = rig.moving_away(rig.far_end())
+    second = round(start + (rig.link.latest("state")["arc"] - start) / 2, 1)
+    cid = rig.ok("move", arc=second)
+    stopped = rig.link.expect("event", {"id": first}, rig.options.move_timeout,
+                              f"stopped event for {first}").body
+    if (stopped["ev"], stopped.get("reason")) != ("stopped", "superseded"):
+        raise Failed(f"the first move ended with {_short(stopped)}, expected stopped, superseded")
+    arrived = rig.completion(cid, "arrived")
+    if not _near(arrived["arc"], second, ARC_TOL):
+        raise Failed(f"the second move arrived at arc {arrived['arc']}, target {second:g}")
+    return f"superseded on the way, arrived at arc {arrived['arc']:g}"
+
+
 def check_repeated_id(rig: Rig) -> str:
     """A repeated id (a QoS 1 redelivery) gets the same ack again and is not run again."""
     rig.homed()
@@ -655,6 +672,7 @@ CHECKS: tuple[Check, ...] = (
     Check("move refused unhomed", check_move_refused_unhomed),
     Check("home", check_home),
     Check("moves arrive", check_moves),
+    Check("move retargets", check_retarget),
     Check("repeated id", check_repeated_id),
     Check("range errors", check_range_errors),
     Check("garbage payloads", check_garbage),

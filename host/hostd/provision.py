@@ -84,7 +84,8 @@ def check_value(key: str, text: str) -> None:
     if limit is not None and len(text.encode("utf-8")) > limit:
         raise ProvisionError(f"{key} is {len(text.encode('utf-8'))} bytes; the rig holds at "
                              f"most {limit}")
-    if key == "wifi_pass" and text and not (8 <= len(text) <= 63 or re.fullmatch(r"[0-9a-fA-F]{64}", text)):
+    wpa = 8 <= len(text) <= 63 or re.fullmatch(r"[0-9a-fA-F]{64}", text)
+    if key == "wifi_pass" and text and not wpa:
         raise ProvisionError("wifi_pass must be 8-63 characters (a WPA2 passphrase) or 64 hex "
                              "digits; leave the file empty for an open network")
     if key == "rig_id":

@@ -14,9 +14,9 @@ pytestmark = pytest.mark.timeout(90)
 
 REPO = Path(__file__).resolve().parents[2]
 SUITE = REPO / "hil" / "conformance.py"
-CHECKS = ("online", "ping latency", "move refused unhomed", "home", "moves arrive", "repeated id",
-          "range errors", "garbage payloads", "stop", "estop and reset", "power off (LWT)",
-          "schemas")
+CHECKS = ("online", "ping latency", "move refused unhomed", "home", "moves arrive",
+          "move retargets", "repeated id", "range errors", "garbage payloads", "stop",
+          "estop and reset", "power off (LWT)", "schemas")
 
 
 def rows(output: str) -> dict[str, tuple[str, str]]:
@@ -45,7 +45,7 @@ def test_make_hil_passes_every_check_against_rig_sim_and_reports_ack_latency(
     assert done.returncode == 0, done.stdout + done.stderr
     assert {name: table.get(name, ("missing",))[0] for name in CHECKS} == dict.fromkeys(CHECKS, "PASS")
     assert re.search(r"ack latency over 20 pings: median [\d.]+ ms, p99 [\d.]+ ms", done.stdout)
-    assert "12 checks: 12 passed, 0 failed, 0 skipped" in done.stdout
+    assert "13 checks: 13 passed, 0 failed, 0 skipped" in done.stdout
     assert not sim.running  # the power-off check killed it
 
 
@@ -70,7 +70,8 @@ def test_a_rig_that_cannot_home_fails_home_with_the_fault_and_does_not_home_agai
     assert done.returncode == 1, done.stdout + done.stderr
     assert table["home"][0] == "FAIL" and "F_HOME_TIMEOUT" in table["home"][1]
     # Checks that need a homed rig are skipped rather than driving into the frame again.
-    for name in ("moves arrive", "repeated id", "range errors", "stop", "estop and reset"):
+    for name in ("moves arrive", "move retargets", "repeated id", "range errors", "stop",
+                 "estop and reset"):
         assert table[name] == ("SKIP", "needs a homed rig, and homing failed (F_HOME_TIMEOUT)")
     for name in ("online", "move refused unhomed", "garbage payloads", "power off (LWT)", "schemas"):
         assert table[name][0] == "PASS", table[name]
