@@ -1,4 +1,5 @@
-# ArcScan rig protocol v1 as AsyncAPI 3. Prose, state machine and error table: spec.md.
+# ArcScan rig protocol v1 and hostd's job API as AsyncAPI 3. Rig prose, state machine and error
+# table: spec.md; the job API's ops and fields: the hostd section of README.md.
 # Payload schemas live in schemas/ (JSON Schema 2020-12); this file only wires them to channels.
 # Each `examples:` is one line of JSON (JSON is YAML), so tests check them without a YAML reader.
 asyncapi: 3.0.0
@@ -83,8 +84,80 @@ channels:
         $ref: '#/components/parameters/rig_id'
     messages:
       state: {$ref: '#/components/messages/state'}
+  hostdCmd:
+    address: arcscan/v1/hostd/cmd
+    description: >-
+      Scripts and the CLI -> hostd job requests, QoS 1. A job is stages: capture -> train ->
+      evaluate -> export (radiance child processes); every field is checked at the request and a
+      refused request queues nothing. Two queues: the rig captures one job while the CPU trains
+      another ([pipeline] max_trainings at once).
+    messages:
+      start: {$ref: '#/components/messages/hostd_cmd_start'}
+      train: {$ref: '#/components/messages/hostd_cmd_train'}
+      pause: {$ref: '#/components/messages/hostd_cmd_pause'}
+      resume: {$ref: '#/components/messages/hostd_cmd_resume'}
+      cancel: {$ref: '#/components/messages/hostd_cmd_cancel'}
+      status: {$ref: '#/components/messages/hostd_cmd_status'}
+      list: {$ref: '#/components/messages/hostd_cmd_list'}
+  hostdAck:
+    address: arcscan/v1/hostd/ack
+    description: hostd -> clients, exactly one per request, QoS 1 (id null when it could not be read).
+    messages:
+      ack: {$ref: '#/components/messages/hostd_ack'}
+  hostdProgress:
+    address: arcscan/v1/hostd/progress
+    description: hostd -> clients while a stage runs, QoS 1, not retained.
+    messages:
+      progress: {$ref: '#/components/messages/hostd_progress'}
+  hostdJob:
+    address: arcscan/v1/hostd/job/{job_id}
+    description: hostd -> clients, the job's whole record (stages, run folder, PSNR/SSIM, ONNX paths), retained, on every state change.
+    parameters:
+      job_id:
+        $ref: '#/components/parameters/job_id'
+    messages:
+      job: {$ref: '#/components/messages/hostd_job'}
+  hostdStatus:
+    address: arcscan/v1/hostd/status
+    description: Presence of hostd, retained; `offline` is its last will.
+    messages:
+      status: {$ref: '#/components/messages/status'}
 
 operations:
+  hostdRequest:
+    action: receive
+    channel: {$ref: '#/channels/hostdCmd'}
+    summary: hostd receives one job request.
+    bindings:
+      mqtt: {qos: 1, retain: false}
+    reply:
+      channel: {$ref: '#/channels/hostdAck'}
+      messages:
+        - $ref: '#/channels/hostdAck/messages/ack'
+  hostdSendAck:
+    action: send
+    channel: {$ref: '#/channels/hostdAck'}
+    summary: hostd answers every request, refused ones with an error code and a message.
+    bindings:
+      mqtt: {qos: 1, retain: false}
+  hostdSendProgress:
+    action: send
+    channel: {$ref: '#/channels/hostdProgress'}
+    summary: hostd reports a running stage (views, training steps or seconds, ETA, PSNR).
+    bindings:
+      mqtt: {qos: 1, retain: false}
+  hostdSendJob:
+    action: send
+    channel: {$ref: '#/channels/hostdJob'}
+    summary: hostd publishes a job's record whenever the job or one of its stages changes state.
+    bindings:
+      mqtt: {qos: 1, retain: true}
+  hostdSendStatus:
+    action: send
+    channel: {$ref: '#/channels/hostdStatus'}
+    summary: hostd announces itself online; its will is offline.
+    bindings:
+      mqtt: {qos: 1, retain: true}
   publishStatus:
     action: send
     channel: {$ref: '#/channels/status'}
@@ -124,6 +197,8 @@ components:
   parameters:
     rig_id:
       description: The rig's id, 1-32 chars of [a-z0-9-].
+    job_id:
+      description: A hostd job id (UTC time and 4 hex digits, e.g. 20261213-154205-be9f).
   messages:
     status:
       name: status
@@ -193,3 +268,43 @@ components:
       name: state
       payload: {$ref: 'schemas/state.json'}
       examples: [{"payload": {"seq": 7, "mode": "idle", "arc": 0.0, "table": 90.0, "arc_target": 0.0, "table_target": 90.0, "homed": true, "fw": "1.0.0", "uptime_ms": 5000, "rssi": -52}}]
+    hostd_cmd_start:
+      name: start
+      payload: {$ref: 'schemas/hostd-cmd-start.json'}
+      examples: [{"payload": {"id": "s1", "op": "start", "views": 96, "holdout": 8}}, {"payload": {"id": "s2", "op": "start", "views": 24, "train": {"model": "tinynerf", "minutes": 8, "set": {"n_samples": 32}}}}, {"payload": {"id": "s3", "op": "start", "plan": "grid", "train": false}}]
+    hostd_cmd_train:
+      name: train
+      payload: {$ref: 'schemas/hostd-cmd-train.json'}
+      examples: [{"payload": {"id": "t1", "op": "train", "scan": "20261213-154205-be9f", "model": "fast", "minutes": 5, "export": false}}]
+    hostd_cmd_pause:
+      name: pause
+      payload: {$ref: 'schemas/hostd-cmd-pause.json'}
+      examples: [{"payload": {"id": "p1", "op": "pause", "job": "20261213-154205-be9f"}}]
+    hostd_cmd_resume:
+      name: resume
+      payload: {$ref: 'schemas/hostd-cmd-resume.json'}
+      examples: [{"payload": {"id": "r1", "op": "resume", "job": "20261213-154205-be9f"}}]
+    hostd_cmd_cancel:
+      name: cancel
+      payload: {$ref: 'schemas/hostd-cmd-cancel.json'}
+      examples: [{"payload": {"id": "c1", "op": "cancel", "job": "20261213-154205-be9f"}}]
+    hostd_cmd_status:
+      name: status
+      payload: {$ref: 'schemas/hostd-cmd-status.json'}
+      examples: [{"payload": {"id": "q1", "op": "status", "job": "20261213-154205-be9f"}}, {"payload": {"id": "q2", "op": "status"}}]
+    hostd_cmd_list:
+      name: list
+      payload: {$ref: 'schemas/hostd-cmd-list.json'}
+      examples: [{"payload": {"id": "l1", "op": "list", "limit": 20}}]
+    hostd_ack:
+      name: ack
+      payload: {$ref: 'schemas/hostd-ack.json'}
+      examples: [{"payload": {"id": "s1", "ok": true, "job": "20261213-154205-be9f", "total": 104, "holdout": 8, "estimate_s": 7.4, "scan_dir": "/data/scans/20261213-154205-be9f", "run_dir": "/data/runs/20261213-154205-be9f", "stages": ["capture", "train", "evaluate", "export"], "train": {"model": "fast", "minutes": 3, "downscale": 4, "set": {}, "evaluate": true, "export": true}}}, {"payload": {"id": "s2", "ok": false, "err": "E_FIELD", "msg": "train.model 'warp' is not a model; one of fast, tinynerf, nerf"}}]
+    hostd_progress:
+      name: progress
+      payload: {$ref: 'schemas/hostd-progress.json'}
+      examples: [{"payload": {"job": "20261213-154205-be9f", "stage": "capture", "phase": "capture", "state": "running", "done": 12, "total": 104, "index": 11, "eta_s": 6.1, "capture_s": 0.02}}, {"payload": {"job": "20261213-154205-be9f", "stage": "train", "phase": "train", "state": "running", "done": 42.5, "total": 180, "unit": "s", "step": 410, "eta_s": 137.5, "psnr": 27.4}}]
+    hostd_job:
+      name: job
+      payload: {$ref: 'schemas/hostd-job.json'}
+      examples: [{"payload": {"job": "20261213-154205-be9f", "kind": "scan", "state": "running", "request": {"views": 96, "holdout": 8, "train": {"model": "fast", "minutes": 3, "downscale": 4, "set": {}, "evaluate": true, "export": true}}, "scan_dir": "/data/scans/20261213-154205-be9f", "created": 1765640525.1, "updated": 1765640600.2, "error": null, "total": 104, "done": 104, "run_dir": "/data/runs/20261213-154205-be9f", "stages": [{"name": "capture", "state": "done", "started": 1765640525.2, "ended": 1765640533.0, "result": {"frames": 104, "scan_dir": "/data/scans/20261213-154205-be9f"}, "error": null}, {"name": "train", "state": "running", "started": 1765640533.1, "ended": null, "result": {"log": "/data/logs/20261213-154205-be9f/train.log", "resumed_from": 0, "step": 410}, "error": null}, {"name": "evaluate", "state": "pending", "started": null, "ended": null, "result": {}, "error": null}, {"name": "export", "state": "pending", "started": null, "ended": null, "result": {}, "error": null}], "train_psnr": null, "psnr": null, "ssim": null, "onnx": null}}]

@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "hostd.commands.dataset",
     "hostd.commands.rig",
     "hostd.commands.scan",
+    "hostd.commands.job",
     "hostd.commands.preview",
 ]
 

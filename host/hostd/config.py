@@ -107,12 +107,34 @@ class ScanConfig:
 
 
 @dataclass
+class PipelineConfig:
+    """What a job does after its capture: train, evaluate and export (each a `python -m radiance`
+    child process). A request's ``train`` object overrides model, minutes/steps, downscale, set."""
+
+    train: bool = True  # a start request without "train" trains too
+    model: str = "fast"
+    minutes: float = 3.0
+    downscale: int = 4
+    evaluate: bool = True
+    eval_views: int = 2  # held-out views `radiance eval` scores (0: all of them)
+    export: bool = True
+    max_trainings: int = 1  # CPU stages (train, evaluate, export) running at once
+    threads: int = 0  # torch threads of each child (0: all cores)
+    nice: int = 10  # the children's niceness: a capture alongside keeps the CPU it needs
+    checkpoint_every: float = 60.0  # seconds between training checkpoints (what a kill -9 loses)
+    python: str = ""  # interpreter for the children (empty: the one running hostd)
+    # Extra `radiance export` options, e.g. ["--fit-iterations", "300"] (small fits for tests).
+    export_args: list[str] = field(default_factory=list)
+
+
+@dataclass
 class Config:
     data_dir: Path = field(default_factory=default_data_dir)
     broker: BrokerConfig = field(default_factory=BrokerConfig)
     rig: RigConfig = field(default_factory=RigConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     scan: ScanConfig = field(default_factory=ScanConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     # Rig geometry and camera calibration, as hostd.geometry.RigGeometry.from_dict reads it.
     geometry: dict[str, Any] = field(default_factory=dict)
     log_format: str = "text"  # "text" or "json"
@@ -129,6 +151,10 @@ class Config:
     @property
     def scans_dir(self) -> Path:
         return self.data_dir / "scans"
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.data_dir / "runs"
 
     @property
     def jobs_db(self) -> Path:
@@ -163,6 +189,11 @@ def _apply(target: Any, table: dict[str, Any], where: str) -> None:
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}{key}: must be a table [{key}]")
             setattr(target, key, value)
+            continue
+        if isinstance(current, list):
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise ConfigError(f"{where}{key}: must be a list of strings, got {value!r}")
+            setattr(target, key, list(value))
             continue
         if isinstance(current, bool) and not isinstance(value, bool):
             raise ConfigError(f"{where}{key}: must be true or false, got {value!r}")
@@ -202,6 +233,19 @@ def check(config: Config) -> Config:
         raise ConfigError(f"log_format {config.log_format!r} must be 'text' or 'json'")
     if not config.broker.embedded:
         config.broker.host_port()
+    pipe = config.pipeline
+    if not pipe.minutes > 0:
+        raise ConfigError(f"pipeline.minutes {pipe.minutes} must be > 0")
+    if pipe.downscale < 1:
+        raise ConfigError(f"pipeline.downscale {pipe.downscale} must be at least 1")
+    for key in ("max_trainings", "eval_views", "threads"):
+        minimum = 1 if key == "max_trainings" else 0
+        if getattr(pipe, key) < minimum:
+            raise ConfigError(f"pipeline.{key} {getattr(pipe, key)} must be at least {minimum}")
+    if not pipe.checkpoint_every > 0:
+        raise ConfigError(f"pipeline.checkpoint_every {pipe.checkpoint_every} must be > 0")
+    if not 0 <= pipe.nice <= 19:
+        raise ConfigError(f"pipeline.nice {pipe.nice} must be 0-19")
     if config.geometry:
         from hostd.geometry import RigGeometry
 

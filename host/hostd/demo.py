@@ -1,10 +1,10 @@
-"""`make demo`: start hostd with everything embedded, scan the simulated gear, then train the fast
-field on the scan, export its ONNX previews, render an orbit with each renderer and print the
-preview table, and say where everything is.
+"""`make demo`: one hostd job from the simulated turntable to a previewable model (capture, train
+the fast field, evaluate it, export its ONNX previews), then an orbit with each renderer and the
+preview table from the job's run folder, and where everything is.
 
-It uses only what a user would: the `hostd run` process and its MQTT job API for the scan, then
-`python -m radiance train / eval / export`, `arcscan preview` and bench/previews.py, each as its own
-process (hostd never imports the radiance package itself). It never writes into the user's own data
+It uses only what a user would: the `hostd run` process and its MQTT job API (one start request,
+watched with the CLI's bars; hostd runs radiance as its own child processes), then `arcscan
+preview` and bench/previews.py, each as its own process. It never writes into the user's own data
 dir (everything lives under the demo folder) and leaves no process behind. `--no-train` stops after
 the scan.
 """
@@ -15,7 +15,6 @@ import argparse
 import logging
 import os
 import re
-import shutil
 import subprocess
 import sys
 import threading
@@ -26,7 +25,7 @@ from typing import BinaryIO, Sequence
 import hostd
 from hostd.atomic import atomic_write_bytes
 from hostd.commands.dataset import _size
-from hostd.commands.scan import ApiClient, wait_for_job
+from hostd.api import ApiClient, wait_for_job
 from hostd.config import read_runtime
 from hostd.dataset import contact_sheet, encode_png, load_dataset
 from hostd.errors import HostdError
@@ -44,6 +43,21 @@ _NOISE = (re.compile(rb" onnxscript\.\S*: "), re.compile(rb"torchvision is not i
 class StepFailed(Exception):
     def __init__(self, step: str, code: int) -> None:
         super().__init__(f"{step} failed (exit {code})")
+
+
+def write_pipeline_config(data_dir: Path, args: argparse.Namespace) -> Path:
+    """<data-dir>/hostd.toml: the demo's [pipeline] (training budget, threads, export options)."""
+    export_args: list[str] = []
+    for flag, value in (("--fit-iterations", args.fit_iterations), ("--fit-pool", args.fit_pool),
+                        ("--colour-iterations", args.colour_iterations)):
+        if value is not None:
+            export_args += [flag, str(value)]
+    lines = ["[pipeline]", f"minutes = {float(args.train_minutes)!r}", f"downscale = {args.downscale}",
+             "threads = 2", f"evaluate = {'true' if args.eval_views != 0 else 'false'}",
+             f"eval_views = {max(args.eval_views, 0)}",
+             "export_args = [" + ", ".join(f'"{a}"' for a in export_args) + "]"]
+    data_dir.mkdir(parents=True, exist_ok=True)
+    return atomic_write_bytes(data_dir / "hostd.toml", ("\n".join(lines) + "\n").encode())
 
 
 def start_hostd(data_dir: Path, time_scale: float, size: str, timeout: float = 60.0
@@ -74,18 +88,26 @@ def start_hostd(data_dir: Path, time_scale: float, size: str, timeout: float = 6
     raise HostdError(f"hostd did not come up in {timeout:g}s; see {log_path}")
 
 
-def scan(out: Path, views: int, holdout: int, time_scale: float, size: str) -> tuple[Path, Path]:
-    """Part one: scan with a fresh hostd; the scan folder and its contact sheet."""
+def run_job(out: Path, args: argparse.Namespace) -> tuple[dict, Path]:
+    """Part one: the whole job in a fresh hostd (capture, then train, evaluate, export unless
+    --no-train); its record and the scan's contact sheet."""
     data_dir = out / "data"
     name = time.strftime("gear-%Y%m%d-%H%M%S", time.gmtime())
     t0 = time.monotonic()
-    print(f"demo: starting hostd (embedded broker, rig-sim at time scale {time_scale:g}, "
-          f"sim camera {size}) in {data_dir}", flush=True)
-    proc, api = start_hostd(data_dir, time_scale, size)
+    write_pipeline_config(data_dir, args)
+    print(f"demo: starting hostd (embedded broker, rig-sim at time scale {args.time_scale:g}, "
+          f"sim camera {args.size}) in {data_dir}", flush=True)
+    proc, api = start_hostd(data_dir, args.time_scale, args.size)
     try:
-        ack = api.request("start", views=views, holdout=holdout, name=name)
-        print(f"demo: scanning {ack['total']} views ({ack['holdout']} held out), "
-              f"estimated {ack['estimate_s']:.0f}s of rig time", flush=True)
+        train: object = False if args.no_train else True
+        ack = api.request("start", views=args.views, holdout=args.holdout, name=name, train=train,
+                          timeout=120)
+        width, height = _size(args.size)
+        what = "" if args.no_train else (
+            f", then the fast field at {width // args.downscale}x{height // args.downscale} for "
+            f"{args.train_minutes:g} min, its evaluation and the ONNX export (about 6 minutes on 2 cores)")
+        print(f"demo: job {ack['job']}: {ack['total']} views ({ack['holdout']} held out), "
+              f"estimated {ack['estimate_s']:.0f}s of rig time{what}", flush=True)
         record = wait_for_job(api, ack["job"], ack["total"])
     finally:
         api.close()
@@ -94,10 +116,14 @@ def scan(out: Path, views: int, holdout: int, time_scale: float, size: str) -> t
             proc.wait(30)
         except subprocess.TimeoutExpired:
             proc.kill()
+    for stage in record.get("stages", []):
+        if stage["state"] == "done" and stage.get("started") and stage.get("ended"):
+            print(f"demo: {stage['name']} done in {stage['ended'] - stage['started']:.0f}s", flush=True)
     if record["state"] != "done":
-        raise HostdError(f"scan ended {record['state']}: {record.get('error')}")
+        raise HostdError(f"job {record['job']} ended {record['state']}: {record.get('error')}"
+                         + (f"; logs in {data_dir / 'logs' / record['job']}" if record.get("run_dir") else ""))
     scan_dir = Path(record["scan_dir"])
-    dataset = load_dataset(scan_dir)  # a missing or incomplete scan stops here, before training
+    dataset = load_dataset(scan_dir)  # a missing or incomplete scan stops here, before the previews
     if not dataset.complete:
         raise HostdError(f"scan {scan_dir} is incomplete")
     sheet = atomic_write_bytes(
@@ -105,8 +131,8 @@ def scan(out: Path, views: int, holdout: int, time_scale: float, size: str) -> t
         encode_png(contact_sheet(dataset, columns=12, thumb_width=96, limit=len(dataset.frames))),
     )
     print(dataset.summary())
-    print(f"demo: scan done in {time.monotonic() - t0:.0f}s", flush=True)
-    return scan_dir, sheet
+    print(f"demo: job done in {time.monotonic() - t0:.0f}s", flush=True)
+    return record, sheet
 
 
 def _pump(src: BinaryIO, dst, log_file: BinaryIO, lock: threading.Lock, dropped: list[int]) -> None:
@@ -180,52 +206,21 @@ def repo_bench_script() -> Path | None:
     return script if script.is_file() else None
 
 
-def fresh_run_dir(run: Path) -> Path:
-    """`run`, emptied of an earlier demo's run (`radiance train` will not overwrite one)."""
-    if run.exists():
-        if not run.is_dir() or (any(run.iterdir()) and not (run / "config.json").is_file()):
-            raise HostdError(f"{run} exists and is not a radiance run; move it away or pick another --out")
-        print(f"demo: replacing the previous demo run in {run}", flush=True)
-        shutil.rmtree(run)
-    return run
-
-
-def train_and_preview(args: argparse.Namespace, out: Path, scan_dir: Path, width: int, height: int
-                      ) -> list[tuple[str, Path]]:
-    """Part two, each step a subprocess; the paths it wrote, as (label, path)."""
+def previews(args: argparse.Namespace, out: Path, record: dict) -> list[tuple[str, Path]]:
+    """Part two, from the job's run folder, each step a subprocess; the paths, as (label, path)."""
     py = sys.executable
-    run = fresh_run_dir(out / "run")
+    run = Path(record["run_dir"])
     logs = out / "logs"
     pw, ph = args.preview_size
-    paths: list[tuple[str, Path]] = [("run", run), ("train-plot", run / "train_psnr.png")]
-
-    tw, th = width // args.downscale, height // args.downscale
-    run_step("train", f"the fast field on {scan_dir.name} at {tw}x{th} (downscale {args.downscale}), "
-                      f"{args.train_minutes:g} min budget, 2 threads",
-             [py, "-m", "radiance", "train", "--data", str(scan_dir), "--out", str(run),
-              "--downscale", str(args.downscale), "--minutes", f"{args.train_minutes:g}",
-              "--threads", "2", "--progress", "log"], logs)
-
-    if args.eval_views != 0:
-        # The field's own renderer takes seconds a view: score the first few held-out views, a quick
-        # look (well under half a minute at the default 2) rather than the full score.
-        which = f"the first {args.eval_views} held-out views" if args.eval_views > 0 else "all held-out views"
-        cmd = [py, "-m", "radiance", "eval", str(run), "--threads", "2"]
-        if args.eval_views > 0:
-            cmd += ["--max-views", str(args.eval_views)]
-        run_step("eval", f"PSNR/SSIM of the field on {which} (eval.json, renders/)", cmd, logs)
+    job_logs = out / "data" / "logs" / record["job"]
+    paths: list[tuple[str, Path]] = [("run", run), ("train-plot", run / "train_psnr.png"),
+                                     ("train-log", job_logs / "train.log")]
+    if record.get("psnr") is not None:
+        print(f"demo: held-out PSNR {record['psnr']:.2f} dB, SSIM {record['ssim']:.4f} "
+              f"(the field's own renderer)", flush=True)
         paths += [("eval", run / "eval.json"), ("eval-renders", run / "renders")]
-
-    cmd = [py, "-m", "radiance", "export", str(run)]
-    if args.fit_iterations is not None:
-        cmd += ["--fit-iterations", str(args.fit_iterations)]
-    if args.fit_pool is not None:
-        cmd += ["--fit-pool", str(args.fit_pool)]
-    if args.colour_iterations is not None:
-        cmd += ["--colour-iterations", str(args.colour_iterations)]
-    run_step("export", "fit the Raymarcher and its colour on the frozen field (about 6 minutes on 2 cores), "
-                       "write onnx/{volume,raymarcher,avr}.onnx", cmd, logs)
-    paths += [(f"onnx-{r}", run / "onnx" / f"{r}.onnx") for r in ONNX_RENDERERS]
+    onnx = record.get("onnx") or {}
+    paths += [(f"onnx-{r}", Path(onnx.get(r, run / "onnx" / f"{r}.onnx"))) for r in ONNX_RENDERERS]
 
     for r in ORBIT_RENDERERS:
         gif = out / f"orbit-{r}.gif"
@@ -297,14 +292,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = args.out.resolve()
     t0 = time.monotonic()
     try:
-        scan_dir, sheet = scan(out, args.views, args.holdout, args.time_scale, args.size)
+        record, sheet = run_job(out, args)
     except HostdError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)
         return 1
+    scan_dir = Path(record["scan_dir"])
     paths: list[tuple[str, Path]] = [("dataset", scan_dir / "transforms.json"), ("overview", sheet)]
     if not args.no_train:
         try:
-            paths += train_and_preview(args, out, scan_dir, width, height)
+            paths += previews(args, out, record)
         except (StepFailed, HostdError, OSError) as exc:
             print(f"demo: error: {exc}", file=sys.stderr)
             return 1

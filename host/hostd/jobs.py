@@ -1,28 +1,38 @@
-"""The job store: every scan job and every planned frame, in SQLite (WAL) in the data dir.
+"""The job store: every job, its stages and its planned frames, in SQLite (WAL) in the data dir.
 
-A job and its planned frames are written before the rig moves, and a frame is marked written
-only after its image is on disk, so a hostd killed at any instant resumes without losing or
-repeating a frame. It stores facts; it never moves the rig or touches image files.
+A job is stages (capture -> train -> evaluate -> export), each with its own state, times and
+result; every change of a job's or a stage's state is one transaction here, so what the runners
+and the API see is always one consistent record. A job and its planned frames are written
+before the rig moves, and a frame is marked written only after its image is on disk, so a hostd
+killed at any instant resumes without losing or repeating a frame. It stores facts; it never
+moves the rig, starts a process or touches image files.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import secrets
 import sqlite3
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from hostd.errors import HostdError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 # A job in one of these is picked up again after a restart.
 ACTIVE = ("queued", "running")
 STATES = ("queued", "running", "paused", "done", "failed", "cancelled", "stopped")
 FINAL = ("done", "failed", "cancelled")
+STAGES = ("capture", "train", "evaluate", "export")
+STAGE_STATES = ("pending", "running", "done", "failed", "skipped")
+# How a stage run ends, as the runner reports it: done and failed end the stage; paused,
+# stopped and queued (hostd shutting down) leave it pending for a later resume; cancelled
+# fails it and skips the rest.
+OUTCOMES = ("done", "failed", "paused", "stopped", "queued", "cancelled")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -34,7 +44,19 @@ CREATE TABLE IF NOT EXISTS jobs (
     created  REAL NOT NULL,
     updated  REAL NOT NULL,
     error    TEXT,
-    total    INTEGER NOT NULL
+    total    INTEGER NOT NULL,
+    run_dir  TEXT
+);
+CREATE TABLE IF NOT EXISTS stages (
+    job_id   TEXT NOT NULL REFERENCES jobs(id),
+    pos      INTEGER NOT NULL,
+    name     TEXT NOT NULL,
+    state    TEXT NOT NULL,
+    started  REAL,
+    ended    REAL,
+    result   TEXT NOT NULL DEFAULT '{}',
+    error    TEXT,
+    PRIMARY KEY (job_id, name)
 );
 CREATE TABLE IF NOT EXISTS frames (
     job_id   TEXT NOT NULL REFERENCES jobs(id),
@@ -56,6 +78,20 @@ class JobError(HostdError):
 
 
 @dataclass(frozen=True)
+class Stage:
+    name: str
+    state: str
+    started: float | None
+    ended: float | None
+    result: dict[str, Any]
+    error: str | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "state": self.state, "started": self.started,
+                "ended": self.ended, "result": self.result, "error": self.error}
+
+
+@dataclass(frozen=True)
 class Job:
     id: str
     kind: str
@@ -67,12 +103,31 @@ class Job:
     error: str | None
     total: int
     written: int
+    run_dir: Path | None = None
+    stages: tuple[Stage, ...] = ()
+
+    def stage(self, name: str) -> Stage | None:
+        return next((s for s in self.stages if s.name == name), None)
+
+    def next_stage(self) -> Stage | None:
+        """The stage to run next (pending, or running when hostd was killed during it)."""
+        return next((s for s in self.stages if s.state in ("pending", "running")), None)
 
     def to_dict(self) -> dict[str, Any]:
+        train = self.stage("train")
+        evaluation = self.stage("evaluate")
+        export = self.stage("export")
         return {
             "job": self.id, "kind": self.kind, "state": self.state, "request": self.request,
             "scan_dir": str(self.scan_dir), "created": self.created, "updated": self.updated,
             "error": self.error, "total": self.total, "done": self.written,
+            "run_dir": str(self.run_dir) if self.run_dir else None,
+            "stages": [s.to_dict() for s in self.stages],
+            # The figures and files a user asks for first, lifted out of the stages' results.
+            "train_psnr": train.result.get("train_psnr") if train else None,
+            "psnr": evaluation.result.get("psnr") if evaluation else None,
+            "ssim": evaluation.result.get("ssim") if evaluation else None,
+            "onnx": export.result.get("onnx") if export else None,
         }
 
 
@@ -104,6 +159,9 @@ class JobStore:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        # Called with the job after every change of a job's or a stage's state (the service
+        # publishes the record); a failing listener never undoes the change.
+        self.listeners: list[Callable[[Job], None]] = []
         try:
             self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=10.0,
                                        isolation_level=None)
@@ -112,13 +170,32 @@ class JobStore:
             self._db.execute("PRAGMA foreign_keys=ON")
             self._db.executescript(_SCHEMA)
             version = self._db.execute("PRAGMA user_version").fetchone()[0]
-            if version == 0:
+            if version == 1:
+                self._upgrade_from_1()
+            elif version == 0:
                 self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
             elif version != SCHEMA_VERSION:
                 raise JobError(f"job store {self.path} has schema {version}, this hostd "
                                f"knows {SCHEMA_VERSION}: upgrade hostd")
         except sqlite3.DatabaseError as exc:
             raise JobError(f"job store {self.path} cannot be opened: {exc}") from None
+
+    def _upgrade_from_1(self) -> None:
+        """A version-1 store (scan jobs only, no stages): each job gets its capture stage."""
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            columns = [r[1] for r in self._db.execute("PRAGMA table_info(jobs)")]
+            if "run_dir" not in columns:
+                self._db.execute("ALTER TABLE jobs ADD COLUMN run_dir TEXT")
+            for job_id, state in self._db.execute("SELECT id, state FROM jobs").fetchall():
+                stage = {"done": "done", "failed": "failed", "cancelled": "skipped"}.get(state, "pending")
+                self._db.execute("INSERT OR IGNORE INTO stages (job_id, pos, name, state) "
+                                 "VALUES (?, 0, 'capture', ?)", (job_id, stage))
+            self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
 
     def close(self) -> None:
         with self._lock:
@@ -135,6 +212,15 @@ class JobStore:
                 self._db.execute("ROLLBACK")
                 raise
 
+    def _changed(self, job_id: str) -> Job:
+        job = self.get(job_id)
+        for listener in self.listeners:
+            try:
+                listener(job)
+            except Exception:
+                logging.getLogger(__name__).exception("job store listener failed")
+        return job
+
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple]:
         with self._lock:
             return self._db.execute(sql, args).fetchall()
@@ -142,15 +228,26 @@ class JobStore:
     # ------------------------------------------------------------ jobs
 
     def create(self, kind: str, request: dict[str, Any], scan_dir: Path,
-               poses: Sequence[Any], job_id: str | None = None) -> Job:
-        """Insert a queued job and all its planned frames in one transaction."""
+               poses: Sequence[Any], job_id: str | None = None,
+               stages: Mapping[str, str] | None = None, run_dir: Path | None = None) -> Job:
+        """Insert a queued job, its stages (name -> "pending" or "skipped", in order; default
+        a capture only) and all its planned frames in one transaction."""
         job_id = job_id or new_job_id()
+        stages = dict(stages or {"capture": "pending"})
+        for name, state in stages.items():
+            if name not in STAGES or state not in ("pending", "skipped"):
+                raise JobError(f"stage {name!r} ({state!r}) is not one of {', '.join(STAGES)}, "
+                               "pending or skipped")
         now = time.time()
         statements: list[tuple[str, Sequence[Any]]] = [(
-            "INSERT INTO jobs (id, kind, state, request, scan_dir, created, updated, total)"
-            " VALUES (?, ?, 'queued', ?, ?, ?, ?, ?)",
-            (job_id, kind, json.dumps(request), str(scan_dir), now, now, len(poses)),
+            "INSERT INTO jobs (id, kind, state, request, scan_dir, created, updated, total, run_dir)"
+            " VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?)",
+            (job_id, kind, json.dumps(request), str(scan_dir), now, now, len(poses),
+             str(run_dir) if run_dir else None),
         )]
+        for pos, (name, state) in enumerate(stages.items()):
+            statements.append(("INSERT INTO stages (job_id, pos, name, state) VALUES (?, ?, ?, ?)",
+                               (job_id, pos, name, state)))
         for pose in poses:
             statements.append((
                 "INSERT INTO frames (job_id, idx, arc, tbl, holdout) VALUES (?, ?, ?, ?, ?)",
@@ -160,31 +257,33 @@ class JobStore:
             self._tx(statements)
         except sqlite3.IntegrityError:
             raise JobError(f"job {job_id} already exists") from None
-        return self.get(job_id)
+        return self._changed(job_id)
+
+    _JOB_COLUMNS = ("SELECT j.id, j.kind, j.state, j.request, j.scan_dir, j.created, j.updated,"
+                    " j.error, j.total, (SELECT COUNT(*) FROM frames f WHERE f.job_id = j.id"
+                    " AND f.sha256 IS NOT NULL), j.run_dir FROM jobs j")
 
     def get(self, job_id: str) -> Job:
-        rows = self._query(
-            "SELECT j.id, j.kind, j.state, j.request, j.scan_dir, j.created, j.updated, j.error,"
-            " j.total, (SELECT COUNT(*) FROM frames f WHERE f.job_id = j.id AND f.sha256 IS NOT NULL)"
-            " FROM jobs j WHERE j.id = ?", (job_id,))
+        rows = self._query(f"{self._JOB_COLUMNS} WHERE j.id = ?", (job_id,))
         if not rows:
             raise JobError(f"no job {job_id!r}")
         return self._job(rows[0])
 
-    @staticmethod
-    def _job(row: tuple) -> Job:
+    def _job(self, row: tuple) -> Job:
+        stages = tuple(
+            Stage(r[0], r[1], r[2], r[3], json.loads(r[4] or "{}"), r[5]) for r in self._query(
+                "SELECT name, state, started, ended, result, error FROM stages WHERE job_id = ?"
+                " ORDER BY pos", (row[0],)))
         return Job(row[0], row[1], row[2], json.loads(row[3]), Path(row[4]), row[5], row[6],
-                   row[7], row[8], row[9])
+                   row[7], row[8], row[9], Path(row[10]) if row[10] else None, stages)
 
     def list(self, limit: int = 50, states: Sequence[str] | None = None) -> list[Job]:
         where, args = "", []
         if states:
             where = f"WHERE j.state IN ({','.join('?' * len(states))})"
             args = list(states)
-        rows = self._query(
-            "SELECT j.id, j.kind, j.state, j.request, j.scan_dir, j.created, j.updated, j.error,"
-            " j.total, (SELECT COUNT(*) FROM frames f WHERE f.job_id = j.id AND f.sha256 IS NOT NULL)"
-            f" FROM jobs j {where} ORDER BY j.created DESC, j.id DESC LIMIT ?", (*args, limit))
+        rows = self._query(f"{self._JOB_COLUMNS} {where} ORDER BY j.created DESC, j.id DESC LIMIT ?",
+                           (*args, limit))
         return [self._job(r) for r in rows]
 
     def active(self) -> list[Job]:
@@ -192,12 +291,100 @@ class JobStore:
         return sorted(self.list(1000, ACTIVE), key=lambda j: (j.created, j.id))
 
     def set_state(self, job_id: str, state: str, error: str | None = None) -> Job:
+        """The job's own state, stages untouched (pause or stop of a job that is not running)."""
         if state not in STATES:
             raise JobError(f"unknown job state {state!r}")
         self.get(job_id)
-        self._tx([("UPDATE jobs SET state = ?, error = ?, updated = ? WHERE id = ?",
-                   (state, error, time.time(), job_id))])
+        self._tx([self._job_update(job_id, state, error)])
+        return self._changed(job_id)
+
+    @staticmethod
+    def _job_update(job_id: str, state: str, error: str | None) -> tuple[str, Sequence[Any]]:
+        return ("UPDATE jobs SET state = ?, error = ?, updated = ? WHERE id = ?",
+                (state, error, time.time(), job_id))
+
+    # ------------------------------------------------------------ stages
+
+    def _stage(self, job_id: str, name: str) -> tuple[Job, Stage]:
+        job = self.get(job_id)
+        stage = job.stage(name)
+        if stage is None:
+            raise JobError(f"job {job_id} has no {name} stage")
+        return job, stage
+
+    def stage_start(self, job_id: str, name: str, result: Mapping[str, Any] | None = None) -> Job:
+        """The stage runs (again, after a restart or a resume); the job is running."""
+        _, stage = self._stage(job_id, name)
+        merged = {**stage.result, **(result or {})}
+        self._tx([
+            ("UPDATE stages SET state = 'running', started = ?, ended = NULL, error = NULL,"
+             " result = ? WHERE job_id = ? AND name = ?",
+             (time.time(), json.dumps(merged), job_id, name)),
+            self._job_update(job_id, "running", None),
+        ])
+        return self._changed(job_id)
+
+    def stage_update(self, job_id: str, name: str, result: Mapping[str, Any]) -> Job:
+        """Merge `result` into a stage's result (figures known before it ends)."""
+        _, stage = self._stage(job_id, name)
+        self._tx([("UPDATE stages SET result = ? WHERE job_id = ? AND name = ?",
+                   (json.dumps({**stage.result, **result}), job_id, name))])
         return self.get(job_id)
+
+    def stage_end(self, job_id: str, name: str, outcome: str, error: str | None = None,
+                  result: Mapping[str, Any] | None = None) -> Job:
+        """How one run of a stage ended, and what that makes of the job, in one transaction:
+
+        done: the stage is done; the job is done when no stage is left, else queued for the next.
+        failed: the stage failed with `error`; the job failed, every earlier stage's output kept.
+        paused / stopped / queued: the stage is pending again (it resumes), the job is so.
+        cancelled: the stage failed ("cancelled on request"), later ones skipped, job cancelled.
+        """
+        if outcome not in OUTCOMES:
+            raise JobError(f"unknown stage outcome {outcome!r}; one of {', '.join(OUTCOMES)}")
+        job, stage = self._stage(job_id, name)
+        now = time.time()
+        merged = json.dumps({**stage.result, **(result or {})})
+        later = [s.name for s in job.stages[job.stages.index(stage) + 1:] if s.state == "pending"]
+        statements: list[tuple[str, Sequence[Any]]] = []
+
+        def set_stage(state: str, ended: float | None, err: str | None) -> None:
+            statements.append(("UPDATE stages SET state = ?, ended = ?, error = ?, result = ?"
+                               " WHERE job_id = ? AND name = ?",
+                               (state, ended, err, merged, job_id, name)))
+
+        if outcome == "done":
+            set_stage("done", now, None)
+            statements.append(self._job_update(job_id, "queued" if later else "done", None))
+        elif outcome == "failed":
+            set_stage("failed", now, error)
+            statements.append(self._job_update(job_id, "failed", f"{name}: {error}"))
+        elif outcome == "cancelled":
+            set_stage("failed", now, error or "cancelled on request")
+            statements += [("UPDATE stages SET state = 'skipped' WHERE job_id = ? AND name = ?",
+                            (job_id, other)) for other in later]
+            statements.append(self._job_update(job_id, "cancelled", error or "cancelled on request"))
+        else:
+            set_stage("pending", None, None)
+            statements.append(self._job_update(job_id, outcome, error))
+        self._tx(statements)
+        return self._changed(job_id)
+
+    def cancel(self, job_id: str, error: str = "cancelled on request") -> Job:
+        """Cancel a job that is not running: its pending stages are skipped."""
+        self.get(job_id)
+        self._tx([("UPDATE stages SET state = 'skipped' WHERE job_id = ? AND state IN"
+                   " ('pending', 'running')", (job_id,)),
+                  self._job_update(job_id, "cancelled", error)])
+        return self._changed(job_id)
+
+    def resume(self, job_id: str) -> Job:
+        """A paused, stopped or failed job is queued again; a failed stage runs again."""
+        self.get(job_id)
+        self._tx([("UPDATE stages SET state = 'pending', error = NULL, ended = NULL"
+                   " WHERE job_id = ? AND state = 'failed'", (job_id,)),
+                  self._job_update(job_id, "queued", None)])
+        return self._changed(job_id)
 
     # ------------------------------------------------------------ frames
 

@@ -5,6 +5,7 @@ Only the pre-exec hook lives here; each launcher keeps its own start/stop logic.
 
 from __future__ import annotations
 
+import os
 import signal
 
 
@@ -23,8 +24,9 @@ _PRCTL = _load_prctl()
 _PR_SET_PDEATHSIG = 1
 
 
-def die_with_parent(sig: int = int(signal.SIGKILL)):
-    """A `preexec_fn` that makes the child get `sig` when its parent dies, even by kill -9.
+def die_with_parent(sig: int = int(signal.SIGKILL), niceness: int = 0):
+    """A `preexec_fn` that makes the child get `sig` when its parent dies, even by kill -9,
+    and (``niceness`` > 0) run at a lower CPU priority.
 
     Linux sends it when the *thread* that started the child exits, so start such children
     from a thread that lives as long as the process (hostd's main thread).
@@ -33,5 +35,7 @@ def die_with_parent(sig: int = int(signal.SIGKILL)):
     def hook() -> None:
         if _PRCTL is not None:
             _PRCTL(_PR_SET_PDEATHSIG, sig)
+        if niceness:
+            os.nice(niceness)
 
     return hook

@@ -203,19 +203,20 @@ class Sequencer:
         return estimate_seconds(poses, self.limits, here, 0.05, self.cfg.time_scale)
 
     def _report(self, job: Job, phase: str, **extra: Any) -> None:
-        info = {"job": job.id, "phase": phase, **extra}
+        info = {"job": job.id, "stage": "capture", "phase": phase, "state": "running", **extra}
         try:
             self.progress(info)
         except Exception:
             log.exception("progress report failed")
 
     def run(self, job_id: str, control: JobControl | None = None) -> Job:
-        """Run the job until it ends; returns the job as recorded in the store."""
+        """Run the job's capture stage until it ends; returns the job as recorded in the store
+        (the store decides what the stage's end makes of the job)."""
         control = control or JobControl()
         job = self.store.get(job_id)
         if job.state in ("done", "cancelled", "failed"):
             return job
-        job = self.store.set_state(job_id, "running")
+        job = self.store.stage_start(job_id, "capture")
         log.info("job %s running: %d of %d frames written", job.id, job.written, job.total,
                  extra={"job": job.id, "state": "running", "done": job.written, "total": job.total})
         try:
@@ -224,24 +225,27 @@ class Sequencer:
         except ScanAborted as exc:
             log.info("job %s: %s (%s)", job.id, exc.state, exc,
                      extra={"job": job.id, "state": exc.state, "reason": str(exc)})
-            job = self.store.set_state(job.id, exc.state, None if exc.state == "queued" else str(exc))
-            self._report(job, exc.state, done=job.written, total=job.total, error=job.error)
-            return job
+            return self._end(job, exc.state, None if exc.state == "queued" else str(exc))
         except CameraError as exc:
             log.error("job %s: camera failed: %s", job.id, exc)
-            job = self.store.set_state(job.id, "paused", f"camera: {exc}")
-            self._report(job, "paused", done=job.written, total=job.total, error=job.error)
-            return job
+            return self._end(job, "paused", f"camera: {exc}")
         except HostdError as exc:
             log.error("job %s failed: %s", job.id, exc)
-            job = self.store.set_state(job.id, "failed", str(exc))
-            self._report(job, "failed", done=job.written, total=job.total, error=job.error)
-            return job
-        job = self.store.set_state(job.id, "done")
-        self._report(job, "done", done=job.written, total=job.total, scan_dir=str(job.scan_dir))
-        log.info("job %s done: %d frames in %s", job.id, job.written, job.scan_dir,
-                 extra={"job": job.id, "state": "done", "done": job.written,
+            return self._end(job, "failed", str(exc))
+        job = self.store.stage_end(job.id, "capture", "done",
+                                   result={"frames": self.store.get(job.id).written,
+                                           "scan_dir": str(job.scan_dir)})
+        self._report(job, "capture", state="done", done=job.written, total=job.total,
+                     scan_dir=str(job.scan_dir))
+        log.info("job %s: capture done, %d frames in %s", job.id, job.written, job.scan_dir,
+                 extra={"job": job.id, "state": job.state, "done": job.written,
                         "scan_dir": str(job.scan_dir)})
+        return job
+
+    def _end(self, job: Job, outcome: str, error: str | None) -> Job:
+        job = self.store.stage_end(job.id, "capture", outcome, error)
+        self._report(job, "capture", state=outcome, done=job.written, total=job.total,
+                     error=job.error)
         return job
 
     def _run(self, job: Job, sink: Any, control: JobControl) -> None:

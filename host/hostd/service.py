@@ -1,15 +1,10 @@
-"""`hostd run`: the scanning service in the foreground, with its job API over MQTT.
+"""`hostd run`: the service in the foreground, with its job API over MQTT (hostd.api).
 
-It wires the layers together (broker, rig link, camera, job store, sequencer) and answers job
-requests on `arcscan/v1/hostd/cmd`; it never moves the rig except through the sequencer, and a
-request it refuses changes nothing.
-
-Topics (JSON payloads):
-  arcscan/v1/hostd/cmd        {"id": "...", "op": "start"|"pause"|"resume"|"cancel"|"status"|"list", ...}
-  arcscan/v1/hostd/ack        {"id": ..., "ok": true, ...} or {"id": ..., "ok": false, "err": "E_...", "msg": ...}
-  arcscan/v1/hostd/progress   {"job", "phase", "done", "total", "eta_s", ...} while a job runs
-  arcscan/v1/hostd/job/<id>   the job's latest record (retained)
-  arcscan/v1/hostd/status     "online" / "offline" (retained; offline is the will)
+It wires the layers together (broker, rig link, camera, job store, sequencer, the radiance
+stage runner) and runs two queues: the rig captures one job while the CPU trains, evaluates and
+exports another (at most `[pipeline] max_trainings` at once). It never moves the rig except
+through the sequencer, never imports radiance (its stages are child processes), and a request
+it refuses changes nothing.
 """
 
 from __future__ import annotations
@@ -23,18 +18,21 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import paho.mqtt.client as mqtt
 
 from hostd import config as cfgmod
+from hostd.api import API_ROOT, ApiError, api_topic, check_envelope, check_name, resolve_training, stages_for
 from hostd.atomic import atomic_write_text
 from hostd.broker import EmbeddedBroker, port_accepts
 from hostd.cameras import make_camera
 from hostd.config import Config
 from hostd.errors import HostdError
 from hostd.jobs import FINAL, Job, JobError, JobStore, new_job_id
+from hostd.pipeline import CPU_STAGES, ModelCatalogue, StageRunner
 from hostd.planner import PlanError, RigLimits, estimate_seconds, plan_scan
 from hostd.rig import RigClient, RigError, RigSim
 from hostd import __version__
@@ -43,28 +41,7 @@ from hostd.sequencer import JobControl, ScanSink, Sequencer
 log = logging.getLogger("hostd")
 
 
-API_ROOT = "arcscan/v1/hostd"
 PORT_FILE = "port"  # in the embedded broker's folder: its port, reused at the next start
-API_OPS = ("start", "pause", "resume", "cancel", "status", "list")
-# Fields each op may carry besides id and op.
-API_FIELDS = {
-    "start": {"views", "holdout", "arc", "table", "plan", "name"},
-    "pause": {"job"},
-    "resume": {"job"},
-    "cancel": {"job"},
-    "status": {"job"},
-    "list": {"limit"},
-}
-
-
-def api_topic(name: str) -> str:
-    return f"{API_ROOT}/{name}"
-
-
-class ApiError(HostdError):
-    def __init__(self, code: str, msg: str) -> None:
-        super().__init__(f"{code}: {msg}")
-        self.code, self.msg = code, msg
 
 
 # ---------------------------------------------------------------- logging
@@ -98,9 +75,17 @@ def setup_logging(fmt: str, verbose: bool = False) -> None:
 # ---------------------------------------------------------------- the service
 
 
+@dataclass
+class _Claim:
+    """A job a worker holds: which stage runs and how to ask it to stop."""
+
+    stage: str
+    control: JobControl = field(default_factory=JobControl)
+
+
 class Service:
     """hostd: owns the embedded broker and rig-sim (when configured), the rig link, the camera,
-    the job store, one job runner thread and the API client."""
+    the job store, the rig worker, the CPU workers and the API client."""
 
     def __init__(self, config: Config) -> None:
         self.config = config
@@ -111,12 +96,13 @@ class Service:
         self.api: mqtt.Client | None = None
         self.store: JobStore | None = None
         self.sequencer: Sequencer | None = None
+        self.stages: StageRunner | None = None
+        self.models: ModelCatalogue | None = None
         self.stop_event = threading.Event()
         self._wake = threading.Condition()
-        self._lock = threading.Lock()  # job state changes from the API vs the runner
-        self._running_job: str | None = None
-        self._control = JobControl()
-        self._runner: threading.Thread | None = None
+        self._lock = threading.Lock()  # claims and job state changes: API vs workers
+        self._claims: dict[str, _Claim] = {}
+        self._workers: list[threading.Thread] = []
         self._last_progress: dict[str, dict[str, Any]] = {}
         self.limits = RigLimits()
 
@@ -128,6 +114,9 @@ class Service:
         cfg.scans_dir.mkdir(parents=True, exist_ok=True)
         self._reap_stale_children()
         self.store = JobStore(cfg.jobs_db)
+        self.store.listeners.append(self._publish_job)
+        python = cfg.pipeline.python or sys.executable
+        self.models = ModelCatalogue(python).start()
         if cfg.broker.embedded:
             folder = self.data_dir / "broker"
             self.broker = EmbeddedBroker(folder, port=cfg.broker.port or _reusable_port(folder),
@@ -160,11 +149,22 @@ class Service:
         self.sequencer = Sequencer(self.store, self.rig, self.camera,
                                    lambda job, cam: ScanSink(job.scan_dir, cam, self.geometry),
                                    cfg.rig, progress=self._publish_progress)
+        self.stages = StageRunner(cfg.pipeline, self.store, self.data_dir / "logs",
+                                  progress=self._publish_progress)
         self._start_api(host, port, cfg.broker.username, password)
         for job in self.store.active():
-            log.info("job %s will resume (%d of %d frames written)", job.id, job.written, job.total)
-        self._runner = threading.Thread(target=self._run_jobs, name="jobs", daemon=True)
-        self._runner.start()
+            stage = job.next_stage()
+            log.info("job %s will resume at %s (%d of %d frames written)", job.id,
+                     stage.name if stage else "its end", job.written, job.total)
+        # Each worker starts its radiance children and lives as long as they do, so the
+        # children's parent-death signal (sent when the starting thread ends) only comes with
+        # hostd's own end.
+        workers = [("rig", ("capture",))] + [(f"cpu-{n}", CPU_STAGES)
+                                             for n in range(cfg.pipeline.max_trainings)]
+        for name, stages in workers:
+            thread = threading.Thread(target=self._work, args=(stages,), name=name, daemon=True)
+            thread.start()
+            self._workers.append(thread)
         log.info("hostd %s ready: broker %s:%s, rig %s (%s), camera %s, data %s", __version__,
                  host, port, cfg.rig.id, cfg.rig.kind, cfg.camera.kind, self.data_dir)
         return self
@@ -204,16 +204,19 @@ class Service:
                     time.sleep(0.05)
 
     def close(self) -> None:
-        """Clean shutdown: the running job goes back to queued at a pose boundary."""
+        """Clean shutdown: a capture goes back to queued at a pose boundary, a training stops
+        at a checkpoint, an evaluation or export starts again at the next start."""
         self.stop_event.set()
-        self._control.shutdown.set()
+        with self._lock:
+            for claim in self._claims.values():
+                claim.control.shutdown.set()
         with self._wake:
             self._wake.notify_all()
         if self.rig:
             # Ends a wait for `arrived` at once; a frame being written is finished first.
             self.rig.close()
-        if self._runner:
-            self._runner.join(timeout=60)
+        for thread in self._workers:
+            thread.join(timeout=60)
         if self.api:
             self.api.publish(api_topic("status"), b"offline", qos=1, retain=True).wait_for_publish(2)
             self.api.disconnect()
@@ -231,35 +234,43 @@ class Service:
             (self.data_dir / cfgmod.RUNTIME_FILE).unlink(missing_ok=True)
         log.info("hostd stopped")
 
-    # ------------------------------------------------------------ job runner
+    # ------------------------------------------------------------ the two queues
 
-    def _next_job(self) -> Job | None:
+    def _claim_next(self, stages: Sequence[str]) -> tuple[Job, _Claim] | None:
+        """The oldest active job whose next stage is one of `stages` and that no worker holds."""
         assert self.store is not None
-        active = self.store.active()
-        return active[0] if active else None
+        with self._lock:
+            for job in self.store.active():
+                stage = job.next_stage()
+                if stage is None or stage.name not in stages or job.id in self._claims:
+                    continue
+                claim = _Claim(stage.name)
+                self._claims[job.id] = claim
+                return job, claim
+        return None
 
-    def _run_jobs(self) -> None:
-        assert self.sequencer is not None
+    def _work(self, stages: Sequence[str]) -> None:
+        assert self.sequencer is not None and self.stages is not None and self.store is not None
         while not self.stop_event.is_set():
-            job = self._next_job()
-            if job is None:
+            picked = self._claim_next(stages)
+            if picked is None:
                 with self._wake:
                     self._wake.wait(1.0)
                 continue
-            with self._lock:
-                self._control = JobControl()
-                self._running_job = job.id
+            job, claim = picked
             try:
-                done = self.sequencer.run(job.id, self._control)
+                if claim.stage == "capture":
+                    self.sequencer.run(job.id, claim.control)
+                else:
+                    self.stages.run(job.id, claim.stage, claim.control)
             except Exception:
-                log.exception("job %s crashed", job.id)
-                done = self.store.set_state(job.id, "failed", "internal error; see the hostd log")
+                log.exception("job %s crashed in %s", job.id, claim.stage)
+                self.store.stage_end(job.id, claim.stage, "failed", "internal error; see the hostd log")
             finally:
                 with self._lock:
-                    self._running_job = None
-            # A paused, stopped or failed job is not active, so it is not picked again until
-            # someone resumes it.
-            self._publish_job(done)
+                    self._claims.pop(job.id, None)
+            # The next stage of this job may be another worker's.
+            self._wake_runner()
 
     def _wake_runner(self) -> None:
         with self._wake:
@@ -311,11 +322,9 @@ class Service:
                 request = json.loads(msg.payload)
             except (ValueError, UnicodeDecodeError) as exc:
                 raise ApiError("E_PARSE", f"request is not JSON: {exc}") from None
-            if not isinstance(request, dict):
-                raise ApiError("E_PARSE", "request must be a JSON object")
-            rid = request.get("id")
-            if rid is not None and not isinstance(rid, (str, int)):
-                raise ApiError("E_ID", "id must be a string or a number")
+            if isinstance(request, dict) and isinstance(request.get("id"), (str, int)) \
+                    and not isinstance(request.get("id"), bool):
+                rid = request["id"]
             result = self.handle(request)
             self._ack(rid, {"ok": True, **result})
         except ApiError as exc:
@@ -328,32 +337,31 @@ class Service:
             log.exception("API request crashed")
             self._ack(rid, {"ok": False, "err": "E_INTERNAL", "msg": f"{type(exc).__name__}: {exc}"})
 
-    def handle(self, request: dict[str, Any]) -> dict[str, Any]:
+    def handle(self, request: Any) -> dict[str, Any]:
         """Validate and carry out one API request; raises ApiError and then changes nothing."""
-        if "op" not in request:
-            raise ApiError("E_FIELD", f"op missing; one of {', '.join(API_OPS)}")
-        op = request["op"]
-        if op not in API_OPS:
-            raise ApiError("E_OP", f"unknown op {str(op)[:32]!r}; one of {', '.join(API_OPS)}")
-        extra = set(request) - {"id", "op"} - API_FIELDS[op]
-        if extra:
-            raise ApiError("E_FIELD", f"unknown field {sorted(extra)[0]!r} for {op} "
-                           f"(allowed: {', '.join(sorted(API_FIELDS[op])) or 'none'})")
+        op = check_envelope(request)
         return getattr(self, f"_op_{op}")(request)
 
-    def _job_arg(self, request: dict[str, Any], required: bool = True) -> Job | None:
+    def _job_arg(self, request: dict[str, Any], required: bool = True, field_name: str = "job"
+                 ) -> Job | None:
         assert self.store is not None
-        job_id = request.get("job")
+        job_id = request.get(field_name)
         if job_id is None:
             if required:
-                raise ApiError("E_FIELD", f"{request['op']} needs job (a job id)")
+                raise ApiError("E_FIELD", f"{request['op']} needs {field_name} (a job id)")
             return None
         if not isinstance(job_id, str):
-            raise ApiError("E_FIELD", "job must be a job id string")
+            raise ApiError("E_FIELD", f"{field_name} must be a job id string")
         try:
             return self.store.get(job_id)
         except JobError as exc:
             raise ApiError("E_JOB", str(exc)) from None
+
+    def _training(self, value: Any, where: str) -> dict[str, Any] | None:
+        if value is False or (value is None and not self.config.pipeline.train):
+            return None
+        assert self.models is not None
+        return resolve_training(value, self.config.pipeline, self.models.get(), where)
 
     def _op_start(self, request: dict[str, Any]) -> dict[str, Any]:
         assert self.store is not None
@@ -363,14 +371,11 @@ class Service:
                            "ranges [min, max, step], or plan \"grid\" (the default 30-degree grid)")
         if "plan" in request and request["plan"] not in ("grid", "even"):
             raise ApiError("E_FIELD", f"plan must be \"grid\" or \"even\", got {request['plan']!r}")
-        name = request.get("name")
-        if name is not None and (not isinstance(name, str) or not name
-                                 or not all(ch.isalnum() or ch in "-_." for ch in name)
-                                 or name.startswith(".")):
-            raise ApiError("E_FIELD", f"name {name!r} must be letters, digits, - _ . only")
+        name = check_name(request.get("name"))
         plan_req = {k: v for k, v in request.items() if k in ("views", "holdout", "arc", "table")}
         if request.get("plan") == "even" and "views" not in plan_req:
             raise ApiError("E_FIELD", "plan \"even\" needs views")
+        training = self._training(request.get("train"), "train")
         limits = self._current_limits()
         try:
             plan = plan_scan(plan_req, limits, self.config.scan.arc_step, self.config.scan.table_step)
@@ -380,17 +385,47 @@ class Service:
         scan_dir = self.config.scans_dir / (name or job_id)
         if scan_dir.exists() and any(scan_dir.iterdir()):
             raise ApiError("E_EXISTS", f"scan folder {scan_dir} already exists; pick another name")
+        stored = plan_req | ({"name": name} if name else {}) | {"train": training}
         with self._lock:
-            job = self.store.create("scan", plan_req | ({"name": name} if name else {}),
-                                    scan_dir, plan.poses, job_id=job_id)
+            job = self.store.create("scan", stored, scan_dir, plan.poses, job_id=job_id,
+                                    stages=stages_for(training),
+                                    run_dir=self.config.runs_dir / job_id if training else None)
         estimate = estimate_seconds(plan.poses, limits, (limits.arc_min, 0.0), 0.05,
                                     self.config.rig.time_scale)
-        log.info("job %s queued: %d views (%d held out), about %.0fs", job.id, plan.train_count,
-                 plan.holdout_count, estimate)
-        self._publish_job(job)
+        log.info("job %s queued: %d views (%d held out), about %.0fs%s", job.id, plan.train_count,
+                 plan.holdout_count, estimate,
+                 f", then {training['model']} training" if training else "")
         self._wake_runner()
         return {"job": job.id, "total": job.total, "holdout": plan.holdout_count,
-                "estimate_s": round(estimate, 1), "scan_dir": str(scan_dir)}
+                "estimate_s": round(estimate, 1), "scan_dir": str(scan_dir),
+                "run_dir": str(job.run_dir) if job.run_dir else None,
+                "stages": [s.name for s in job.stages if s.state != "skipped"], "train": training}
+
+    def _op_train(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Train (evaluate, export) the scan of an earlier job again, with other settings."""
+        assert self.store is not None
+        source = self._job_arg(request, field_name="scan")
+        assert source is not None
+        capture = source.stage("capture")
+        if capture is None or capture.state != "done" or not (source.scan_dir / "transforms.json").is_file():
+            raise ApiError("E_STATE", f"job {source.id} has no finished scan to train on "
+                           f"(capture {capture.state if capture else 'absent'})")
+        settings = {k: v for k, v in request.items() if k not in ("id", "op", "scan")}
+        training = resolve_training(settings, self.config.pipeline, self._models(), "train")
+        assert training is not None
+        job_id = new_job_id()
+        with self._lock:
+            job = self.store.create("train", {"scan": source.id, "train": training}, source.scan_dir,
+                                    [], job_id=job_id, stages=stages_for(training, capture=False),
+                                    run_dir=self.config.runs_dir / job_id)
+        log.info("job %s queued: %s training on the scan of %s", job.id, training["model"], source.id)
+        self._wake_runner()
+        return {"job": job.id, "total": 0, "scan_dir": str(job.scan_dir), "run_dir": str(job.run_dir),
+                "stages": [s.name for s in job.stages if s.state != "skipped"], "train": training}
+
+    def _models(self) -> dict[str, Any]:
+        assert self.models is not None
+        return self.models.get()
 
     def _current_limits(self) -> RigLimits:
         if self.rig is not None and self.rig.online:
@@ -404,25 +439,26 @@ class Service:
         job = self._job_arg(request)
         assert job is not None and self.store is not None
         with self._lock:
-            if job.id == self._running_job:
-                self._control.pause.set()
-                return {"job": job.id, "state": "pausing"}
-            if job.state != "queued":
+            claim = self._claims.get(job.id)
+            if claim is not None:
+                claim.control.pause.set()
+                return {"job": job.id, "state": "pausing", "stage": claim.stage}
+            job = self.store.get(job.id)
+            if job.state not in ("queued", "running"):
                 raise ApiError("E_STATE", f"job {job.id} is {job.state}; only a queued or "
                                "running job can be paused")
             job = self.store.set_state(job.id, "paused", "paused on request")
-        self._publish_job(job)
         return {"job": job.id, "state": job.state}
 
     def _op_resume(self, request: dict[str, Any]) -> dict[str, Any]:
         job = self._job_arg(request)
         assert job is not None and self.store is not None
         with self._lock:
-            if job.state not in ("paused", "stopped", "failed"):
+            job = self.store.get(job.id)
+            if job.state not in ("paused", "stopped", "failed") or job.id in self._claims:
                 raise ApiError("E_STATE", f"job {job.id} is {job.state}; only a paused, stopped "
                                "or failed job can be resumed")
-            job = self.store.set_state(job.id, "queued")
-        self._publish_job(job)
+            job = self.store.resume(job.id)
         self._wake_runner()
         return {"job": job.id, "state": job.state}
 
@@ -430,13 +466,14 @@ class Service:
         job = self._job_arg(request)
         assert job is not None and self.store is not None
         with self._lock:
-            if job.id == self._running_job:
-                self._control.cancel.set()
-                return {"job": job.id, "state": "cancelling"}
+            claim = self._claims.get(job.id)
+            if claim is not None:
+                claim.control.cancel.set()
+                return {"job": job.id, "state": "cancelling", "stage": claim.stage}
+            job = self.store.get(job.id)
             if job.state in FINAL:
                 raise ApiError("E_STATE", f"job {job.id} is already {job.state}")
-            job = self.store.set_state(job.id, "cancelled", "cancelled on request")
-        self._publish_job(job)
+            job = self.store.cancel(job.id)
         return {"job": job.id, "state": job.state}
 
     def _op_status(self, request: dict[str, Any]) -> dict[str, Any]:
@@ -445,8 +482,11 @@ class Service:
         if job is not None:
             return {"job": self._job_record(job), "rig": rig}
         assert self.store is not None
-        return {"running": self._running_job, "jobs": [self._job_record(j) for j in self.store.list(10)],
-                "rig": rig}
+        with self._lock:
+            running = {job_id: claim.stage for job_id, claim in self._claims.items()}
+        capture = next((j for j, s in running.items() if s == "capture"), None)
+        return {"running": capture, "stages": running,
+                "jobs": [self._job_record(j) for j in self.store.list(10)], "rig": rig}
 
     def _op_list(self, request: dict[str, Any]) -> dict[str, Any]:
         limit = request.get("limit", 50)
@@ -464,7 +504,7 @@ class Service:
     def _job_record(self, job: Job) -> dict[str, Any]:
         record = job.to_dict()
         progress = self._last_progress.get(job.id)
-        if progress and job.state == "running":
+        if progress and job.state == "running" and progress.get("eta_s") is not None:
             record["eta_s"] = progress.get("eta_s")
         return record
 
@@ -474,13 +514,14 @@ class Service:
                              qos=1, retain=True)
 
     def _publish_progress(self, info: dict[str, Any]) -> None:
+        info = {k: v for k, v in info.items() if v is not None}
         self._last_progress[info["job"]] = info
         if self.api is not None:
             self.api.publish(api_topic("progress"), json.dumps(info), qos=1)
-        if info.get("phase") == "capture":
-            log.info("job %s: frame %s/%s, eta %ss", info["job"], info.get("done"),
+        if info.get("state") == "running" and info.get("phase") in ("capture", "train"):
+            log.info("job %s: %s %s/%s, eta %ss", info["job"], info["phase"], info.get("done"),
                      info.get("total"), info.get("eta_s"),
-                     extra={"job": info["job"], "done": info.get("done"),
+                     extra={"job": info["job"], "stage": info.get("stage"), "done": info.get("done"),
                             "total": info.get("total"), "eta_s": info.get("eta_s")})
 
 

@@ -11,17 +11,37 @@ import sys
 import time
 from pathlib import Path
 
-from hostd.commands.scan import ApiClient
+from hostd.api import ApiClient
 from hostd.config import read_runtime
 
 VENV_BIN = Path(sys.executable).parent
 
 
+# Small radiance children for tests: one thread, checkpoints every second, a quick export.
+TEST_PIPELINE = {"threads": 1, "checkpoint_every": 1.0, "eval_views": 1,
+                 "export_args": ["--fit-iterations", "50", "--fit-pool", "8192",
+                                 "--colour-iterations", "20", "--volume-samples", "32"]}
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+
+
 class HostdProc:
+    """`pipeline`: the [pipeline] table written to <data-dir>/hostd.toml (unless args name a
+    --config); by default no training, so scan tests end at the capture."""
+
     def __init__(self, data_dir: Path, args: list[str], username: str | None = None,
-                 password: str | None = None) -> None:
+                 password: str | None = None, pipeline: dict | None = None) -> None:
         self.data_dir = Path(data_dir)
         self.args = args
+        self.pipeline = {"train": False} if pipeline is None else pipeline
         self.username, self.password = username, password
         self.proc: subprocess.Popen | None = None
         self.log_path = self.data_dir / "hostd-test.log"
@@ -29,6 +49,9 @@ class HostdProc:
 
     def start(self, timeout: float = 60.0) -> "HostdProc":
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        if "--config" not in self.args:
+            lines = ["[pipeline]"] + [f"{k} = {_toml_value(v)}" for k, v in self.pipeline.items()]
+            (self.data_dir / "hostd.toml").write_text("\n".join(lines) + "\n")
         log = self.log_path.open("ab")
         self.proc = subprocess.Popen(
             [str(VENV_BIN / "hostd"), "run", "--data-dir", str(self.data_dir), *self.args],
@@ -126,3 +149,79 @@ def alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except (OSError, IndexError):
         return False
+
+
+class HostdWatch:
+    """Every message on arcscan/v1/hostd/# (retained ones included), each checked against its
+    JSON Schema (protocol/schemas/hostd-*.json); `violations` lists the ones that failed.
+    `cmd=False` leaves requests unchecked (tests that send malformed ones on purpose)."""
+
+    def __init__(self, address: str, cmd: bool = True) -> None:
+        import threading
+
+        import paho.mqtt.client as mqtt
+
+        from hostd.api import API_ROOT, validate_message
+
+        self._validate, self._root, self.check_cmd = validate_message, API_ROOT, cmd
+        self.messages: list[tuple[str, object]] = []
+        self.violations: list[str] = []
+        self._cond = threading.Condition()
+        host, port = address.rsplit(":", 1)
+        self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
+        subscribed = threading.Event()
+        self.client.on_connect = lambda c, u, f, rc, p: c.subscribe(f"{API_ROOT}/#", qos=1)
+        self.client.on_subscribe = lambda c, u, mid, rcs, p: subscribed.set()
+        self.client.on_message = self._on_message
+        self.client.reconnect_delay_set(min_delay=0.1, max_delay=1)
+        self.client.connect(host, int(port), keepalive=10)
+        self.client.loop_start()
+        if not subscribed.wait(5):
+            raise TimeoutError(f"HostdWatch could not subscribe on {address}")
+
+    def _on_message(self, client, userdata, msg) -> None:
+        name = msg.topic[len(self._root) + 1:]
+        try:
+            body = msg.payload.decode() if name == "status" else json.loads(msg.payload)
+        except ValueError as exc:
+            body = None
+            self.violations.append(f"{msg.topic}: not JSON ({exc})")
+        if body is not None and (name != "cmd" or self.check_cmd):
+            try:
+                self._validate(name, body)
+            except Exception as exc:
+                self.violations.append(f"{msg.topic}: {exc}: {str(body)[:300]}")
+        with self._cond:
+            self.messages.append((name, body))
+            self._cond.notify_all()
+
+    def wait_for(self, predicate, timeout: float = 60.0):
+        """The first (name, body) so far or to come that matches `predicate(name, body)`."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for item in self.messages:
+                    if predicate(*item):
+                        return item
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"no hostd message matched in {timeout}s; last: "
+                                         f"{[str(m)[:160] for m in self.messages[-5:]]}")
+                self._cond.wait(left)
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+def radiance_children(pid: int) -> list[int]:
+    """hostd's `python -m radiance ...` children."""
+    out = []
+    for child in child_pids(pid):
+        try:
+            cmd = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"radiance" in cmd and b"-m" in cmd:
+            out.append(child)
+    return out

@@ -35,6 +35,15 @@ BAD = [
     ({"op": "cancel"}, "E_FIELD", "cancel needs job"),
     ({"op": "pause", "job": "nope"}, "E_JOB", "no job 'nope'"),
     ({"op": "list", "limit": "all"}, "E_FIELD", "limit must be an integer"),
+    ({"op": "start", "views": 12, "train": {"model": "warp"}}, "E_FIELD", "train.model 'warp' is not a model; one of fast"),
+    ({"op": "start", "views": 12, "train": {"minutes": -1}}, "E_FIELD", "train.minutes must be positive"),
+    ({"op": "start", "views": 12, "train": {"set": {"warp": 1}}}, "E_FIELD", "model 'fast' has no option 'warp'"),
+    ({"op": "start", "views": 12, "train": {"set": {"levels": "many"}}}, "E_FIELD", "train.set.levels must be like"),
+    ({"op": "start", "views": 12, "train": {"minutes": 1, "steps": 5}}, "E_FIELD", "minutes or steps, not both"),
+    ({"op": "start", "views": 12, "train": {"speed": 5}}, "E_FIELD", "unknown field 'speed' in train"),
+    ({"op": "start", "views": 12, "train": "yes"}, "E_FIELD", "train must be true, false or an object"),
+    ({"op": "train"}, "E_FIELD", "train needs scan"),
+    ({"op": "train", "scan": "nope", "minutes": 2}, "E_JOB", "no job 'nope'"),
 ]
 
 
@@ -45,8 +54,9 @@ def test_bad_job_requests_get_a_clear_error_and_change_nothing(hostd_no_rig, mqt
     for n, (request_, code, words) in enumerate(BAD):
         rid = f"r{n}"
         probe.client.publish("arcscan/v1/hostd/cmd", json.dumps({"id": rid, **request_}), qos=1)
+        # The first training check waits for radiance's model list (a child at hostd's start).
         msg = probe.wait_for("arcscan/v1/hostd/ack", lambda m: json.loads(m.payload)["id"] == rid,
-                             timeout=10)
+                             timeout=60)
         ack = json.loads(msg.payload)
         assert (ack["ok"], ack["err"]) == (False, code), (request_, ack)
         assert words in ack["msg"], (request_, ack)

@@ -1,7 +1,8 @@
-"""The demo from nothing: it starts hostd with everything embedded, scans, prints where the dataset
-is, writes a contact sheet and leaves no process behind (part one, `--no-train`); then trains the
-fast field, exports the ONNX previews, renders an orbit with each and prints the preview table,
-every step a subprocess (part two)."""
+"""The demo from nothing: it starts hostd with everything embedded and submits one job, which
+scans, and (part two) trains the fast field, evaluates and exports the ONNX previews as hostd's
+radiance children; it prints where the dataset is, writes a contact sheet, renders an orbit with
+each renderer and prints the preview table from the job's run folder, and leaves no process
+behind."""
 
 from __future__ import annotations
 
@@ -50,17 +51,20 @@ def test_demo_trains_exports_and_renders_the_previews(tmp_path):
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
     steps = [line.split(":")[1].strip() for line in out.stdout.splitlines()
              if line.startswith("demo: ") and line.endswith(" ...")]
-    assert steps == ["train", "eval", "export", "orbit-raymarcher", "orbit-avr", "orbit-volume", "table"]
-    assert "step 1 " in out.stderr and "eta" in out.stderr  # training's progress lines came through
-    assert " onnxscript." not in out.stderr  # the exporter's log noise stays in logs/export.log
+    assert steps == ["orbit-raymarcher", "orbit-avr", "orbit-volume", "table"]
+    for stage in ("capture", "train", "evaluate", "export"):
+        assert f"demo: {stage} done in " in out.stdout, stage
+    # One hostd job, watched with the CLI's bar per stage, the training's with PSNR and ETA.
+    assert "train gear-" not in out.stderr and "psnr" in out.stderr and "eta" in out.stderr
+    assert " onnxscript." not in out.stderr  # the exporter's log noise stays in the stage's log
 
     lines = _paths(out.stdout)
-    assert set(lines) >= {"dataset", "overview", "run", "train-plot", "eval", "onnx-volume", "onnx-raymarcher",
-                          "onnx-avr", "orbit-volume", "orbit-raymarcher", "orbit-avr", "table"}
+    assert set(lines) >= {"dataset", "overview", "run", "train-plot", "train-log", "eval", "onnx-volume",
+                          "onnx-raymarcher", "onnx-avr", "orbit-volume", "orbit-raymarcher", "orbit-avr", "table"}
     for label, path in lines.items():
         assert Path(path).exists(), f"{label}: {path}"
     run = Path(lines["run"])
-    assert run == root.resolve() / "run"
+    assert run.parent == root.resolve() / "data" / "runs"  # the job's run folder
     assert load_dataset(Path(lines["dataset"]).parent).complete
 
     for r in ("volume", "raymarcher", "avr"):
@@ -97,10 +101,10 @@ class _FakeApi:
         pass
 
 
-def test_demo_missing_scan_never_reaches_training(tmp_path, monkeypatch, capsys):
+def test_demo_missing_scan_never_reaches_the_previews(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(demo, "start_hostd", lambda *a, **k: (_FakeProc(), _FakeApi()))
     monkeypatch.setattr(demo, "wait_for_job",
-                        lambda *a, **k: {"state": "done", "scan_dir": str(tmp_path / "gone")})
+                        lambda *a, **k: {"job": "j1", "state": "done", "scan_dir": str(tmp_path / "gone")})
     ran = []
     monkeypatch.setattr(demo, "run_step", lambda *a, **k: ran.append(a))
     assert demo.main(["--out", str(tmp_path / "demo")]) == 1
@@ -109,13 +113,19 @@ def test_demo_missing_scan_never_reaches_training(tmp_path, monkeypatch, capsys)
     assert ran == []
 
 
-def test_demo_stops_at_the_first_failing_step(tmp_path, monkeypatch, capsys):
-    empty = tmp_path / "empty-scan"
-    empty.mkdir()
-    monkeypatch.setattr(demo, "scan", lambda *a, **k: (empty, tmp_path / "sheet.png"))
+def test_demo_stops_when_a_stage_of_the_job_fails_and_says_which(tmp_path, monkeypatch, capsys):
+    failed = {"job": "j1", "state": "failed", "scan_dir": str(tmp_path), "run_dir": str(tmp_path / "run"),
+              "error": "train: radiance train: error: scan: no images", "stages": [
+                  {"name": "capture", "state": "done", "started": 1.0, "ended": 3.0},
+                  {"name": "train", "state": "failed", "started": 3.0, "ended": 4.0}]}
+    monkeypatch.setattr(demo, "start_hostd", lambda *a, **k: (_FakeProc(), _FakeApi()))
+    monkeypatch.setattr(demo, "wait_for_job", lambda *a, **k: failed)
+    ran = []
+    monkeypatch.setattr(demo, "run_step", lambda *a, **k: ran.append(a))
     assert demo.main(["--out", str(tmp_path / "demo"), "--train-minutes", "0.1"]) == 1
     captured = capsys.readouterr()
-    assert "demo: train: " in captured.out
-    assert "demo: error: train failed (exit " in captured.err
-    assert "demo: export" not in captured.out and not (tmp_path / "demo" / "run" / "onnx").exists()
-    assert (tmp_path / "demo" / "logs" / "train.log").is_file()
+    assert "demo: capture done in 2s" in captured.out
+    assert "demo: error: job j1 ended failed: train: radiance train: error: scan: no images" in captured.err
+    assert ran == []  # no orbit, no table
+    toml = (tmp_path / "demo" / "data" / "hostd.toml").read_text()
+    assert "minutes = 0.1" in toml and "threads = 2" in toml

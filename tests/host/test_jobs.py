@@ -77,3 +77,86 @@ def test_a_corrupt_job_store_gives_a_clear_error(tmp_path):
     with pytest.raises(JobError, match="cannot be opened"):
         JobStore(bad)
     assert bad.read_bytes().startswith(b"this is not")
+
+
+PIPELINE = {"capture": "pending", "train": "pending", "evaluate": "pending", "export": "skipped"}
+
+
+def test_stages_move_the_job_through_capture_train_evaluate_and_each_change_is_announced(tmp_path):
+    store = JobStore(tmp_path / "j.sqlite")
+    seen = []
+    store.listeners.append(lambda job: seen.append((job.state, [s.state for s in job.stages])))
+    job = store.create("scan", {}, tmp_path / "scan", plan_scan({"views": 2}).poses, stages=PIPELINE,
+                       run_dir=tmp_path / "run")
+    assert job.next_stage().name == "capture" and job.run_dir == tmp_path / "run"
+    store.stage_start(job.id, "capture")
+    job = store.stage_end(job.id, "capture", "done", result={"frames": 2})
+    assert job.state == "queued" and job.next_stage().name == "train"  # waits for the CPU
+    store.stage_start(job.id, "train")
+    store.stage_update(job.id, "train", {"resumed_from": 0})
+    job = store.stage_end(job.id, "train", "paused", "paused on request", {"step": 40})
+    assert job.state == "paused" and job.stage("train").state == "pending"
+    assert job.stage("train").result == {"resumed_from": 0, "step": 40}  # kept for the resume
+    store.resume(job.id)
+    store.stage_start(job.id, "train")
+    store.stage_end(job.id, "train", "done", result={"step": 60, "train_psnr": 25.0})
+    store.stage_start(job.id, "evaluate")
+    job = store.stage_end(job.id, "evaluate", "done", result={"psnr": 24.5, "ssim": 0.8})
+    assert job.state == "done" and job.next_stage() is None
+    record = job.to_dict()
+    assert (record["psnr"], record["ssim"], record["train_psnr"], record["onnx"]) == (24.5, 0.8, 25.0, None)
+    assert [s["state"] for s in record["stages"]] == ["done", "done", "done", "skipped"]
+    assert seen[0] == ("queued", ["pending", "pending", "pending", "skipped"])
+    assert seen[-1] == ("done", ["done", "done", "done", "skipped"])
+
+
+def test_a_failed_stage_keeps_the_earlier_ones_and_resume_runs_it_again(tmp_path):
+    store = JobStore(tmp_path / "j.sqlite")
+    job = store.create("scan", {}, tmp_path, [], stages=PIPELINE)
+    store.stage_end(job.id, "capture", "done", result={"frames": 0})
+    store.stage_start(job.id, "train")
+    job = store.stage_end(job.id, "train", "failed", "radiance train: error: no images")
+    assert job.state == "failed" and job.error == "train: radiance train: error: no images"
+    assert job.stage("capture").state == "done" and job.stage("evaluate").state == "pending"
+    job = store.resume(job.id)
+    assert job.state == "queued" and job.next_stage().name == "train" and job.stage("train").error is None
+
+
+def test_cancel_fails_the_running_stage_and_skips_the_rest(tmp_path):
+    store = JobStore(tmp_path / "j.sqlite")
+    job = store.create("scan", {}, tmp_path, [], stages=PIPELINE)
+    store.stage_end(job.id, "capture", "done")
+    store.stage_start(job.id, "train")
+    job = store.stage_end(job.id, "train", "cancelled")
+    assert job.state == "cancelled"
+    assert [(s.state, s.error) for s in job.stages] == [
+        ("done", None), ("failed", "cancelled on request"), ("skipped", None), ("skipped", None)]
+    other = store.create("scan", {}, tmp_path, [], stages=PIPELINE)
+    assert [s.state for s in store.cancel(other.id).stages] == ["skipped"] * 4
+    with pytest.raises(JobError, match="unknown stage outcome 'later'"):
+        store.stage_end(other.id, "train", "later")
+    with pytest.raises(JobError, match="stage 'mesh'"):
+        store.create("scan", {}, tmp_path, [], stages={"mesh": "pending"})
+
+
+def test_a_version_1_store_is_upgraded_with_a_capture_stage_per_job(tmp_path):
+    import sqlite3
+
+    db = tmp_path / "jobs.sqlite"
+    con = sqlite3.connect(db)
+    con.executescript("""
+        CREATE TABLE jobs (id TEXT PRIMARY KEY, kind TEXT NOT NULL, state TEXT NOT NULL,
+            request TEXT NOT NULL, scan_dir TEXT NOT NULL, created REAL NOT NULL,
+            updated REAL NOT NULL, error TEXT, total INTEGER NOT NULL);
+        CREATE TABLE frames (job_id TEXT NOT NULL, idx INTEGER NOT NULL, arc REAL NOT NULL,
+            tbl REAL NOT NULL, holdout INTEGER NOT NULL, file TEXT, sha256 TEXT, info TEXT,
+            written REAL, PRIMARY KEY (job_id, idx));
+        INSERT INTO jobs VALUES ('old', 'scan', 'done', '{}', '/s', 1, 2, NULL, 0);
+        INSERT INTO jobs VALUES ('half', 'scan', 'paused', '{}', '/t', 1, 2, NULL, 0);
+        PRAGMA user_version=1;
+    """)
+    con.close()
+    store = JobStore(db)
+    assert [s.state for s in store.get("old").stages] == ["done"]
+    assert store.get("half").next_stage().name == "capture" and store.get("half").run_dir is None
+    assert store._query("PRAGMA user_version")[0][0] == 2

@@ -147,8 +147,13 @@ def test_scan_visits_every_pose_once_and_writes_a_verified_dataset(tmp_path, cam
     assert rig.homes == 1
     # Frames record the reported pose next to the commanded one.
     assert rows[0].info["arc"] == pytest.approx(rows[0].arc + 0.01)
-    caps = [p for p in progress if p["phase"] == "capture"]
+    caps = [p for p in progress if p["phase"] == "capture" and p["state"] == "running"]
     assert [p["done"] for p in caps] == list(range(1, 11))
+    assert progress[-1] | {"scan_dir": None} == {"job": job.id, "stage": "capture", "phase": "capture",
+                                                 "state": "done", "done": 10, "total": 10, "scan_dir": None}
+    capture = done.stage("capture")
+    assert capture.state == "done" and capture.result["frames"] == 10
+    assert capture.started <= capture.ended
     assert caps[-1]["eta_s"] == 0 and all(p["eta_s"] >= 0 for p in caps)
     # The simulated camera's backdrop and object box reach the dataset, as `arcscan synth` writes
     # them: without the backdrop a trainer composites on white and cannot carve the grey room.

@@ -1,5 +1,6 @@
-"""`arcscan preview RUN`: a view, an orbit (GIF/MP4) or a contact sheet from a run's exported ONNX
-renderers, or the three side by side with their fps.
+"""`arcscan preview RUN|JOB`: a view, an orbit (GIF/MP4) or a contact sheet from a run's exported
+ONNX renderers, or the three side by side with their fps. A job id is looked up in the running
+hostd (its job API) for the job's run folder.
 
 Thin glue over radiance.preview, which runs on onnxruntime alone: nothing here may import torch,
 and the output file is written atomically or not at all.
@@ -17,6 +18,7 @@ import numpy as np
 
 from hostd.atomic import atomic_write_bytes
 from hostd.commands.dataset import _size
+from hostd.commands.rig import add_connection_args
 from hostd.errors import HostdError
 
 log = logging.getLogger(__name__)
@@ -30,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Render with onnxruntime from RUN/onnx (written by `python -m radiance export RUN`). "
                     "--out's suffix picks the kind: .png is a view (or a contact sheet with --orbit), "
                     ".gif / .mp4 an orbit.")
-    p.add_argument("run", type=Path, help="run directory with onnx/{volume,raymarcher,avr}.onnx")
+    p.add_argument("run", help="run directory with onnx/{volume,raymarcher,avr}.onnx, or a hostd job id")
     p.add_argument("--renderer", choices=RENDERERS, default="raymarcher", help="default raymarcher")
     p.add_argument("--orbit", type=int, default=0, metavar="N", help="N views around the object (default: one)")
     p.add_argument("--size", type=_size, default=None, help="WxH (default: the scan's image size)")
@@ -39,6 +41,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     p.add_argument("--out", type=Path, required=True, help="output file: .png, .gif or .mp4")
     p.set_defaults(func=run_preview)
+    add_connection_args(p)
+
+
+def resolve_run(args: argparse.Namespace) -> Path:
+    """The run folder: RUN itself when it is a folder, else the run of hostd's job RUN."""
+    path = Path(args.run)
+    if path.is_dir():
+        return path
+    if "/" in args.run or not args.run:
+        raise HostdError(f"{args.run}: no such run folder")
+    from hostd.commands.scan import _api
+
+    with _api(args) as api:
+        record = api.request("status", job=args.run)["job"]
+    if not record.get("run_dir"):
+        raise HostdError(f"job {args.run} has no run folder (it was a capture only)")
+    export = next((s for s in record.get("stages", []) if s["name"] == "export"), None)
+    if export is not None and export["state"] != "done":
+        raise HostdError(f"job {args.run}'s export is {export['state']}; its previews are not there yet")
+    return Path(record["run_dir"])
 
 
 def run_preview(args: argparse.Namespace) -> int:
@@ -61,7 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     if suffix in (".gif", ".mp4") and args.orbit < 2:
         raise HostdError(f"--out {args.out}: an animation needs --orbit N with N >= 2")
     names = ["volume", "raymarcher", "avr"] if args.compare else [args.renderer]
-    models = pv.load_previews(args.run, names, threads=args.threads)
+    models = pv.load_previews(resolve_run(args), names, threads=args.threads)
     camera = models[names[0]].meta["camera"]
     width, height = args.size or (int(camera["width"]), int(camera["height"]))
     cams = pv.orbit_cameras(camera, max(args.orbit, 1), width, height)

@@ -1,4 +1,5 @@
-"""`arcscan scan ...`: start, watch, list, pause, resume and cancel scan jobs of a running hostd.
+"""`arcscan scan ...`: start (capture, then train, evaluate, export), train again, watch, list,
+pause, resume and cancel jobs of a running hostd.
 
 Talks to hostd's job API over MQTT (arcscan/v1/hostd/...) exactly as a script would; it never
 opens the job store or the rig itself.
@@ -7,122 +8,14 @@ opens the job store or the rig itself.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
-import secrets
-import sys
-import threading
-import time
-from typing import Any, Callable
+from typing import Any
 
-import paho.mqtt.client as mqtt
-
+from hostd.api import ApiClient, END_STATES, fmt_eta, wait_for_job
 from hostd.commands.rig import add_connection_args, endpoint
 from hostd.errors import HostdError
 
-API_ROOT = "arcscan/v1/hostd"
-END_STATES = ("done", "failed", "cancelled", "paused", "stopped")
-
-
-class ApiClient:
-    """Requests to hostd with ids, matched to their acks; progress messages to a callback."""
-
-    def __init__(self, host: str, port: int, username: str | None = None,
-                 password: str | None = None, source: str = "") -> None:
-        self.host, self.port, self.source = host, port, source
-        self._cond = threading.Condition()
-        self._acks: dict[str, dict[str, Any]] = {}
-        self._ids = itertools.count(1)
-        self._prefix = secrets.token_hex(3)
-        self.hostd_status: str | None = None
-        self.on_progress: Callable[[dict[str, Any]], None] | None = None
-        self.on_job: Callable[[dict[str, Any]], None] | None = None
-        self._client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2,
-                                   client_id=f"arcscan-cli-{self._prefix}")
-        if username:
-            self._client.username_pw_set(username, password)
-        self._client.on_connect = self._on_connect
-        self._client.on_message = self._on_message
-        # A hostd restarted on the same data dir comes back on the same port: follow it.
-        self._client.reconnect_delay_set(min_delay=0.1, max_delay=2)
-        self._connected = False
-        self._refused: str | None = None
-
-    def _on_connect(self, c, userdata, flags, reason_code, properties) -> None:
-        if reason_code.is_failure:
-            with self._cond:
-                self._refused = str(reason_code)
-                self._cond.notify_all()
-            return
-        for name in ("ack", "progress", "status", "job/+"):
-            c.subscribe(f"{API_ROOT}/{name}", qos=1)
-        with self._cond:
-            self._connected = True
-            self._cond.notify_all()
-
-    def _on_message(self, c, userdata, msg) -> None:
-        name = msg.topic[len(API_ROOT) + 1:]
-        if name == "status":
-            with self._cond:
-                self.hostd_status = msg.payload.decode(errors="replace")
-                self._cond.notify_all()
-            return
-        try:
-            body = json.loads(msg.payload)
-        except ValueError:
-            return
-        if name == "ack" and isinstance(body, dict) and isinstance(body.get("id"), str):
-            with self._cond:
-                self._acks[body["id"]] = body
-                self._cond.notify_all()
-        elif name == "progress" and self.on_progress:
-            self.on_progress(body)
-        elif name.startswith("job/") and self.on_job:
-            self.on_job(body)
-
-    def connect(self, timeout: float = 5.0) -> "ApiClient":
-        if self._connected:
-            return self
-        try:
-            self._client.connect(self.host, self.port, keepalive=10)
-        except OSError as exc:
-            raise HostdError(f"cannot reach the broker at {self.host}:{self.port} ({exc.strerror or exc}); "
-                             f"is `hostd run` running? (address from {self.source or 'flags'})") from None
-        self._client.loop_start()
-        with self._cond:
-            self._cond.wait_for(lambda: self._connected or self._refused, timeout)
-        if self._refused:
-            self.close()
-            raise HostdError(f"broker at {self.host}:{self.port} refused the connection: "
-                             f"{self._refused}; check --username and --password-file")
-        if not self._connected:
-            self.close()
-            raise HostdError(f"broker at {self.host}:{self.port} did not accept the connection")
-        return self
-
-    def close(self) -> None:
-        self._client.disconnect()
-        self._client.loop_stop()
-
-    def __enter__(self) -> "ApiClient":
-        return self.connect()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def request(self, op: str, timeout: float = 10.0, **fields: Any) -> dict[str, Any]:
-        """Send one request; return the ack body, or raise HostdError with hostd's message."""
-        rid = f"c{self._prefix}{next(self._ids)}"
-        self._client.publish(f"{API_ROOT}/cmd", json.dumps({"id": rid, "op": op, **fields}), qos=1)
-        with self._cond:
-            if not self._cond.wait_for(lambda: rid in self._acks, timeout):
-                hint = " (hostd is offline)" if self.hostd_status == "offline" else ""
-                raise HostdError(f"no answer from hostd on {self.host}:{self.port} in {timeout:g}s"
-                                 f"{hint}: is `hostd run` running?")
-            ack = self._acks.pop(rid)
-        if not ack.get("ok"):
-            raise HostdError(f"hostd refused {op}: {ack.get('err')}: {ack.get('msg')}")
-        return ack
+__all__ = ["ApiClient", "END_STATES", "register", "wait_for_job"]
 
 
 def _api(args: argparse.Namespace) -> ApiClient:
@@ -140,64 +33,38 @@ def _range(text: str) -> list[float]:
     return values
 
 
-def _fmt_eta(seconds: Any) -> str:
-    if not isinstance(seconds, (int, float)):
-        return "?"
-    seconds = int(round(seconds))
-    return f"{seconds // 60}:{seconds % 60:02d}"
-
-
-def wait_for_job(api: ApiClient, job_id: str, total: int, timeout: float | None = None,
-                 show: bool = True) -> dict[str, Any]:
-    """Block until the job reaches an end state; a progress bar with the ETA on stderr."""
-    from tqdm import tqdm
-
-    ended = threading.Event()
-    last: dict[str, Any] = {}
-    bar = tqdm(total=total, unit="view", desc=f"scan {job_id}", disable=not show,
-               file=sys.stderr, dynamic_ncols=True)
-
-    def progress(info: dict[str, Any]) -> None:
-        if info.get("job") != job_id:
-            return
-        if "done" in info:
-            bar.n = int(info["done"])
-            eta = f", eta {_fmt_eta(info['eta_s'])}" if "eta_s" in info else ""
-            bar.set_postfix_str(f"{info.get('phase')}{eta}")
-        if info.get("phase") in END_STATES:
-            last.update(info)
-            ended.set()
-
-    def job(record: dict[str, Any]) -> None:
-        # The retained job record also ends the wait (a job that ended before we subscribed).
-        if record.get("job") == job_id and record.get("state") in END_STATES:
-            last.update({"phase": record["state"], "done": record.get("done"),
-                         "total": record.get("total"), "error": record.get("error")})
-            ended.set()
-
-    api.on_progress, api.on_job = progress, job
-    deadline = None if timeout is None else time.monotonic() + timeout
-    try:
-        while not ended.wait(2.0):
-            # Also ask now and then, in case a message was lost while the broker restarted.
+def training_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """The training settings given on the command line (hostd's [pipeline] fills in the rest)."""
+    out: dict[str, Any] = {}
+    for key in ("model", "minutes", "steps", "downscale"):
+        if getattr(args, key, None) is not None:
+            out[key] = getattr(args, key)
+    if getattr(args, "set", None):
+        options = {}
+        for item in args.set:
+            key, sep, value = item.partition("=")
+            if not sep or not key:
+                raise HostdError(f"--set expects KEY=VALUE, got {item!r}")
             try:
-                rec = api.request("status", timeout=5.0, job=job_id)["job"]
-                if rec.get("state") in END_STATES:
-                    job(rec)
-                else:
-                    bar.n = int(rec.get("done", bar.n))
-                    bar.refresh()
-            except HostdError:
-                pass
-            if deadline and time.monotonic() > deadline:
-                raise HostdError(f"job {job_id} did not end in {timeout:g}s")
-        rec = api.request("status", timeout=10.0, job=job_id)["job"]
-        bar.n = int(rec.get("done", bar.n))
-        bar.refresh()
-    finally:
-        bar.close()
-        api.on_progress = api.on_job = None
-    return rec
+                options[key.strip()] = json.loads(value)
+            except ValueError:
+                options[key.strip()] = value
+        out["set"] = options
+    if getattr(args, "no_eval", False):
+        out["evaluate"] = False
+    if getattr(args, "no_export", False):
+        out["export"] = False
+    return out
+
+
+def print_job_end(rec: dict[str, Any]) -> None:
+    print(f"job {rec['job']}: {rec['state']}, {rec['done']}/{rec['total']} frames"
+          + (f": {rec['error']}" if rec.get("error") else "") + f" -> {rec['scan_dir']}")
+    if rec.get("run_dir"):
+        figures = [f"{name} {rec[name]:.4g}" for name in ("psnr", "ssim") if rec.get(name) is not None]
+        print(f"job {rec['job']}: run {rec['run_dir']}" + (f", held-out {', '.join(figures)}" if figures else ""))
+    for name, path in (rec.get("onnx") or {}).items():
+        print(f"job {rec['job']}: {name} {path}")
 
 
 def _start(args: argparse.Namespace) -> int:
@@ -214,26 +81,64 @@ def _start(args: argparse.Namespace) -> int:
         fields["holdout"] = args.holdout
     if args.name:
         fields["name"] = args.name
+    if args.no_train:
+        fields["train"] = False
+    elif training_fields(args):
+        fields["train"] = training_fields(args)
     with _api(args) as api:
         ack = api.request("start", **fields)
+        stages = " -> ".join(ack.get("stages") or ["capture"])
         print(f"job {ack['job']}: {ack['total']} views ({ack.get('holdout', 0)} held out), "
-              f"about {_fmt_eta(ack.get('estimate_s'))}, into {ack['scan_dir']}")
+              f"about {fmt_eta(ack.get('estimate_s'))} of capture, into {ack['scan_dir']}; {stages}")
         if not args.wait:
             return 0
         rec = wait_for_job(api, ack["job"], ack["total"], args.wait_timeout, not args.quiet)
-    print(f"job {rec['job']}: {rec['state']}, {rec['done']}/{rec['total']} frames"
-          + (f": {rec['error']}" if rec.get("error") else "") + f" -> {rec['scan_dir']}")
+    print_job_end(rec)
     return 0 if rec["state"] == "done" else 1
+
+
+def _train(args: argparse.Namespace) -> int:
+    with _api(args) as api:
+        ack = api.request("train", scan=args.job, **training_fields(args))
+        t = ack.get("train") or {}
+        budget = f"{t['steps']} steps" if "steps" in t else f"{t.get('minutes', 0):g} min"
+        print(f"job {ack['job']}: {t.get('model')} for {budget} on {ack['scan_dir']} -> {ack['run_dir']}; "
+              + " -> ".join(ack.get("stages") or []))
+        if not args.wait:
+            return 0
+        rec = wait_for_job(api, ack["job"], 0, args.wait_timeout, not args.quiet)
+    print_job_end(rec)
+    return 0 if rec["state"] == "done" else 1
+
+
+def add_training_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="radiance model (default: hostd's [pipeline] model, fast)")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--minutes", type=float, help="training budget in minutes")
+    budget.add_argument("--steps", type=int, help="training budget in optimiser steps")
+    p.add_argument("--downscale", type=int, help="training image downscale")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="model option (repeatable)")
+    p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    p.add_argument("--no-export", action="store_true", help="skip the ONNX export")
+
+
+def current_stage(job: dict[str, Any]) -> str:
+    """The stage running or next (else the last that ran), for one-line listings."""
+    stages = job.get("stages") or []
+    live = next((st for st in stages if st["state"] in ("running", "pending")), None)
+    ran = [st for st in stages if st["state"] != "skipped"]
+    chosen = live or (ran[-1] if ran else None)
+    return f"{chosen['name']}:{chosen['state']}" if chosen else "-"
 
 
 def _print_jobs(jobs: list[dict[str, Any]]) -> None:
     if not jobs:
         print("no jobs")
         return
-    print(f"{'job':24} {'state':10} {'frames':>9}  scan dir")
+    print(f"{'job':24} {'state':10} {'stage':18} {'frames':>9}  scan dir")
     for j in jobs:
-        print(f"{j['job']:24} {j['state']:10} {j['done']:>4}/{j['total']:<4}  {j['scan_dir']}"
-              + (f"  ({j['error']})" if j.get("error") else ""))
+        print(f"{j['job']:24} {j['state']:10} {current_stage(j):18} {j['done']:>4}/{j['total']:<4}  "
+              f"{j['scan_dir']}" + (f"  ({j['error']})" if j.get("error") else ""))
 
 
 def _status(args: argparse.Namespace) -> int:
@@ -286,10 +191,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     start.add_argument("--table", type=_range, help="grid table range MIN,MAX[,STEP] degrees")
     start.add_argument("--holdout", type=int, default=0, help="extra held-out views for evaluation")
     start.add_argument("--name", help="scan folder name under <data-dir>/scans (default: job id)")
-    start.add_argument("--wait", action="store_true", help="block with a progress bar until it ends")
+    start.add_argument("--no-train", action="store_true", help="capture only (no train, evaluate, export)")
+    add_training_args(start)
+    start.add_argument("--wait", action="store_true", help="block with a progress bar per stage until it ends")
     start.add_argument("--wait-timeout", type=float, default=None)
-    start.add_argument("--quiet", action="store_true", help="no progress bar")
+    start.add_argument("--quiet", action="store_true", help="no progress bars")
     start.set_defaults(func=_start)
+
+    train = sub.add_parser("train", help="train (evaluate, export) the scan of an earlier job again")
+    train.add_argument("job", help="the job whose scan to train on")
+    add_training_args(train)
+    train.add_argument("--wait", action="store_true", help="block with a progress bar per stage until it ends")
+    train.add_argument("--wait-timeout", type=float, default=None)
+    train.add_argument("--quiet", action="store_true", help="no progress bars")
+    train.set_defaults(func=_train)
 
     status = sub.add_parser("status", help="hostd, rig and recent jobs, or one job")
     status.add_argument("job", nargs="?")
@@ -308,5 +223,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         p.add_argument("job")
         p.set_defaults(func=_job_op(op))
 
-    for p in (start, status, lst, *[sub.choices[o] for o in ("cancel", "pause", "resume")]):
+    for p in (start, train, status, lst, *[sub.choices[o] for o in ("cancel", "pause", "resume")]):
         add_connection_args(p)

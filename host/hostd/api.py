@@ -1,0 +1,417 @@
+"""hostd's job API, once: topics, ops and their fields, request validation, the client and
+`wait_for_job`, shared by the service, the CLI, the demo and the tests.
+
+Validation here is pure (it reads the request, the pipeline defaults and the model catalogue,
+and returns what to queue or raises ApiError); it never touches the job store or the rig.
+
+Topics (JSON payloads; protocol/asyncapi.yaml and protocol/schemas/hostd-*.json specify them):
+  arcscan/v1/hostd/cmd        {"id": "...", "op": "start"|"train"|"pause"|"resume"|"cancel"|"status"|"list", ...}
+  arcscan/v1/hostd/ack        {"id": ..., "ok": true, ...} or {"id": ..., "ok": false, "err": "E_...", "msg": ...}
+  arcscan/v1/hostd/progress   {"job", "stage", "phase", "state", "done", "total", "eta_s", ...}
+  arcscan/v1/hostd/job/<id>   the job's latest record, stages included (retained)
+  arcscan/v1/hostd/status     "online" / "offline" (retained; offline is the will)
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import secrets
+import sys
+import threading
+import time
+from typing import Any, Callable, Mapping
+
+import paho.mqtt.client as mqtt
+
+from hostd.errors import HostdError
+
+API_ROOT = "arcscan/v1/hostd"
+TOPICS = ("cmd", "ack", "progress", "job/+", "status")
+OPS = ("start", "train", "pause", "resume", "cancel", "status", "list")
+ERRORS = ("E_PARSE", "E_ID", "E_OP", "E_FIELD", "E_PLAN", "E_JOB", "E_STATE", "E_EXISTS",
+          "E_FAILED", "E_INTERNAL")
+# The training settings a request may give (the `train` object of start, the top level of train).
+TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export")
+# Fields each op may carry besides id and op.
+FIELDS: dict[str, frozenset[str]] = {
+    "start": frozenset({"views", "holdout", "arc", "table", "plan", "name", "train"}),
+    "train": frozenset({"scan", *TRAIN_KEYS}),
+    "pause": frozenset({"job"}),
+    "resume": frozenset({"job"}),
+    "cancel": frozenset({"job"}),
+    "status": frozenset({"job"}),
+    "list": frozenset({"limit"}),
+}
+STAGES = ("capture", "train", "evaluate", "export")
+# Job states a waiting client stops at (queued and running go on).
+END_STATES = ("done", "failed", "cancelled", "paused", "stopped")
+
+
+def api_topic(name: str) -> str:
+    return f"{API_ROOT}/{name}"
+
+
+class ApiError(HostdError):
+    """A refused request: ``code`` goes on the ack as ``err``, ``msg`` names what was wrong."""
+
+    def __init__(self, code: str, msg: str) -> None:
+        super().__init__(f"{code}: {msg}")
+        self.code, self.msg = code, msg
+
+
+# ---------------------------------------------------------------- validation
+
+
+def check_envelope(request: Any) -> str:
+    """The op of a request whose fields are all known for it; ApiError otherwise."""
+    if not isinstance(request, dict):
+        raise ApiError("E_PARSE", "request must be a JSON object")
+    rid = request.get("id")
+    if rid is not None and (isinstance(rid, bool) or not isinstance(rid, (str, int))):
+        raise ApiError("E_ID", "id must be a string or a number")
+    if "op" not in request:
+        raise ApiError("E_FIELD", f"op missing; one of {', '.join(OPS)}")
+    op = request["op"]
+    if op not in OPS:
+        raise ApiError("E_OP", f"unknown op {str(op)[:32]!r}; one of {', '.join(OPS)}")
+    extra = set(request) - {"id", "op"} - FIELDS[op]
+    if extra:
+        raise ApiError("E_FIELD", f"unknown field {sorted(extra)[0]!r} for {op} "
+                       f"(allowed: {', '.join(sorted(FIELDS[op])) or 'none'})")
+    return op
+
+
+def check_name(name: Any) -> str | None:
+    """A scan folder name: letters, digits, - _ . only, never hidden; None when not given."""
+    if name is None:
+        return None
+    if (not isinstance(name, str) or not name or len(name) > 64 or name.startswith(".")
+            or not all(ch.isalnum() or ch in "-_." for ch in name)):
+        raise ApiError("E_FIELD", f"name {name!r} must be letters, digits, - _ . only")
+    return name
+
+
+def _number(where: str, value: Any, integer: bool = False) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+            isinstance(value, float) and not math.isfinite(value)):
+        raise ApiError("E_FIELD", f"{where} must be a {'whole ' if integer else ''}number, got {value!r}")
+    if integer and not float(value).is_integer():
+        raise ApiError("E_FIELD", f"{where} must be a whole number, got {value!r}")
+    return int(value) if integer else value
+
+
+def _option_matches(default: Any, value: Any) -> bool:
+    """Whether `value` has the type of the option's default (an int where a float goes is fine)."""
+    if isinstance(default, bool):
+        return isinstance(value, bool)
+    if isinstance(default, int):
+        return isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(default, float):
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if isinstance(default, str):
+        return isinstance(value, str)
+    if isinstance(default, list):
+        return isinstance(value, list)
+    return default is None or not isinstance(value, (dict,))
+
+
+def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], where: str = "train"
+                     ) -> dict[str, Any] | None:
+    """The training settings a job runs with: `defaults` ([pipeline]) overridden by `value`
+    (True/absent: the defaults; False: none; an object of TRAIN_KEYS). `catalogue` is
+    radiance's models with their options (`python -m radiance models --json`)."""
+    if value is False:
+        return None
+    if value is None or value is True:
+        value = {}
+    if not isinstance(value, dict):
+        raise ApiError("E_FIELD", f"{where} must be true, false or an object of "
+                       f"{', '.join(TRAIN_KEYS)}, got {value!r}")
+    extra = set(value) - set(TRAIN_KEYS)
+    if extra:
+        raise ApiError("E_FIELD", f"unknown field {sorted(extra)[0]!r} in {where} "
+                       f"(allowed: {', '.join(TRAIN_KEYS)})")
+    model = value.get("model", defaults.model)
+    if not isinstance(model, str) or model not in catalogue:
+        raise ApiError("E_FIELD", f"{where}.model {model!r} is not a model; one of "
+                       f"{', '.join(catalogue)}")
+    if "minutes" in value and "steps" in value:
+        raise ApiError("E_FIELD", f"{where}: give minutes or steps, not both")
+    out: dict[str, Any] = {"model": model}
+    if "steps" in value:
+        steps = _number(f"{where}.steps", value["steps"], integer=True)
+        if steps < 1:
+            raise ApiError("E_FIELD", f"{where}.steps must be at least 1, got {steps}")
+        out["steps"] = steps
+    else:
+        minutes = _number(f"{where}.minutes", value.get("minutes", defaults.minutes))
+        if not minutes > 0:
+            raise ApiError("E_FIELD", f"{where}.minutes must be positive, got {minutes}")
+        out["minutes"] = minutes
+    downscale = _number(f"{where}.downscale", value.get("downscale", defaults.downscale), integer=True)
+    if downscale < 1:
+        raise ApiError("E_FIELD", f"{where}.downscale must be at least 1, got {downscale}")
+    out["downscale"] = downscale
+    options = value.get("set", {})
+    if not isinstance(options, dict):
+        raise ApiError("E_FIELD", f"{where}.set must be an object of model options, got {options!r}")
+    known = catalogue[model].get("options", {})
+    for key, option in options.items():
+        if key not in known:
+            raise ApiError("E_FIELD", f"{where}.set: model {model!r} has no option {key!r}; known: "
+                           f"{', '.join(sorted(known))}")
+        if not _option_matches(known[key], option):
+            raise ApiError("E_FIELD", f"{where}.set.{key} must be like its default {known[key]!r}, "
+                           f"got {option!r}")
+    out["set"] = dict(options)
+    for flag in ("evaluate", "export"):
+        chosen = value.get(flag, getattr(defaults, flag))
+        if not isinstance(chosen, bool):
+            raise ApiError("E_FIELD", f"{where}.{flag} must be true or false, got {chosen!r}")
+        out[flag] = chosen
+    return out
+
+
+def stages_for(training: Mapping[str, Any] | None, capture: bool = True) -> dict[str, str]:
+    """Each stage of a job and whether it runs ("pending") or not ("skipped")."""
+    run = {"capture": capture, "train": training is not None,
+           "evaluate": bool(training and training["evaluate"]),
+           "export": bool(training and training["export"])}
+    return {name: "pending" if run[name] else "skipped" for name in STAGES}
+
+
+def validate_message(name: str, body: Any) -> None:
+    """Check one message of topic `name` (cmd, ack, progress, job/<id>, status) against its JSON
+    Schema in protocol/schemas (hostd-*.json); ProtocolError(E_MESSAGE) names the first fault."""
+    from hostd.protocol import ProtocolError, validate
+
+    if name == "cmd":
+        op = body.get("op") if isinstance(body, dict) else None
+        if op not in OPS:
+            raise ProtocolError("E_MESSAGE", f"cmd: op {op!r} is not one of {', '.join(OPS)}")
+        schema = f"hostd-cmd-{op}"
+    elif name.startswith("job/"):
+        schema = "hostd-job"
+        if isinstance(body, dict) and body.get("job") != name[4:]:
+            raise ProtocolError("E_MESSAGE", f"{name}: record of job {body.get('job')!r}")
+    else:
+        schema = {"ack": "hostd-ack", "progress": "hostd-progress", "status": "status"}.get(name)
+        if schema is None:
+            raise ProtocolError("E_MESSAGE", f"{API_ROOT}/{name} is not a hostd topic")
+    validate(schema, body)
+
+
+# ---------------------------------------------------------------- client
+
+
+class ApiClient:
+    """Requests to hostd with ids, matched to their acks; progress messages and job records to
+    callbacks (`on_message` sees every message, as (topic name, decoded body))."""
+
+    def __init__(self, host: str, port: int, username: str | None = None,
+                 password: str | None = None, source: str = "") -> None:
+        self.host, self.port, self.source = host, port, source
+        self._cond = threading.Condition()
+        self._acks: dict[str, dict[str, Any]] = {}
+        self._ids = itertools.count(1)
+        self._prefix = secrets.token_hex(3)
+        self.hostd_status: str | None = None
+        self.on_progress: Callable[[dict[str, Any]], None] | None = None
+        self.on_job: Callable[[dict[str, Any]], None] | None = None
+        self.on_message: Callable[[str, Any], None] | None = None
+        self._client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2,
+                                   client_id=f"arcscan-cli-{self._prefix}")
+        if username:
+            self._client.username_pw_set(username, password)
+        self._client.on_connect = self._on_connect
+        self._client.on_message = self._on_message
+        # A hostd restarted on the same data dir comes back on the same port: follow it.
+        self._client.reconnect_delay_set(min_delay=0.1, max_delay=2)
+        self._connected = False
+        self._refused: str | None = None
+
+    def _on_connect(self, c, userdata, flags, reason_code, properties) -> None:
+        if reason_code.is_failure:
+            with self._cond:
+                self._refused = str(reason_code)
+                self._cond.notify_all()
+            return
+        for name in ("ack", "progress", "status", "job/+"):
+            c.subscribe(api_topic(name), qos=1)
+        with self._cond:
+            self._connected = True
+            self._cond.notify_all()
+
+    def _on_message(self, c, userdata, msg) -> None:
+        name = msg.topic[len(API_ROOT) + 1:]
+        if name == "status":
+            text = msg.payload.decode(errors="replace")
+            with self._cond:
+                self.hostd_status = text
+                self._cond.notify_all()
+            if self.on_message:
+                self.on_message(name, text)
+            return
+        try:
+            body = json.loads(msg.payload)
+        except ValueError:
+            return
+        if self.on_message:
+            self.on_message(name, body)
+        if name == "ack" and isinstance(body, dict) and isinstance(body.get("id"), str):
+            with self._cond:
+                self._acks[body["id"]] = body
+                self._cond.notify_all()
+        elif name == "progress" and self.on_progress:
+            self.on_progress(body)
+        elif name.startswith("job/") and self.on_job:
+            self.on_job(body)
+
+    def connect(self, timeout: float = 5.0) -> "ApiClient":
+        if self._connected:
+            return self
+        try:
+            self._client.connect(self.host, self.port, keepalive=10)
+        except OSError as exc:
+            raise HostdError(f"cannot reach the broker at {self.host}:{self.port} ({exc.strerror or exc}); "
+                             f"is `hostd run` running? (address from {self.source or 'flags'})") from None
+        self._client.loop_start()
+        with self._cond:
+            self._cond.wait_for(lambda: self._connected or self._refused, timeout)
+        if self._refused:
+            self.close()
+            raise HostdError(f"broker at {self.host}:{self.port} refused the connection: "
+                             f"{self._refused}; check --username and --password-file")
+        if not self._connected:
+            self.close()
+            raise HostdError(f"broker at {self.host}:{self.port} did not accept the connection")
+        return self
+
+    def close(self) -> None:
+        self._client.disconnect()
+        self._client.loop_stop()
+
+    def __enter__(self) -> "ApiClient":
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def request(self, op: str, timeout: float = 10.0, **fields: Any) -> dict[str, Any]:
+        """Send one request; return the ack body, or raise HostdError with hostd's message."""
+        rid = f"c{self._prefix}{next(self._ids)}"
+        self._client.publish(api_topic("cmd"), json.dumps({"id": rid, "op": op, **fields}), qos=1)
+        with self._cond:
+            if not self._cond.wait_for(lambda: rid in self._acks, timeout):
+                hint = " (hostd is offline)" if self.hostd_status == "offline" else ""
+                raise HostdError(f"no answer from hostd on {self.host}:{self.port} in {timeout:g}s"
+                                 f"{hint}: is `hostd run` running?")
+            ack = self._acks.pop(rid)
+        if not ack.get("ok"):
+            raise HostdError(f"hostd refused {op}: {ack.get('err')}: {ack.get('msg')}")
+        return ack
+
+
+# ---------------------------------------------------------------- waiting with bars
+
+
+def fmt_eta(seconds: Any) -> str:
+    if not isinstance(seconds, (int, float)):
+        return "?"
+    seconds = int(round(seconds))
+    return f"{seconds // 60}:{seconds % 60:02d}"
+
+
+class _StageBars:
+    """One tqdm bar per stage that runs, each made when its stage first reports."""
+
+    UNITS = {"capture": "view", "train": "s", "evaluate": "stage", "export": "stage"}
+
+    def __init__(self, job_id: str, show: bool) -> None:
+        self.job_id, self.show = job_id, show
+        self.bars: dict[str, Any] = {}
+
+    def bar(self, stage: str, total: Any, unit: str | None = None) -> Any:
+        from tqdm import tqdm
+
+        if stage not in self.bars:
+            # Bars of earlier stages are closed first, so each stays on its own finished line.
+            for other in list(self.bars):
+                self.close(other)
+            self.bars[stage] = tqdm(total=total, unit=unit or self.UNITS.get(stage, "it"),
+                                    desc=f"{stage} {self.job_id}", disable=not self.show,
+                                    file=sys.stderr, dynamic_ncols=True)
+        return self.bars[stage]
+
+    def update(self, info: Mapping[str, Any]) -> None:
+        stage = info.get("stage") or "capture"
+        if stage in self.bars and self.bars[stage] is None:
+            return  # closed
+        total = info.get("total")
+        bar = self.bar(stage, total if isinstance(total, (int, float)) else None, info.get("unit"))
+        if isinstance(total, (int, float)) and bar.total != total:
+            bar.total = total
+        if isinstance(info.get("done"), (int, float)):
+            bar.n = info["done"]
+        parts = [str(info.get("phase", stage))]
+        if "psnr" in info and isinstance(info["psnr"], (int, float)):
+            parts.append(f"psnr {info['psnr']:.2f} dB")
+        if "eta_s" in info:
+            parts.append(f"eta {fmt_eta(info['eta_s'])}")
+        if info.get("state") not in (None, "running"):
+            parts.append(str(info["state"]))
+        if info.get("state") == "done" and bar.total:
+            bar.n = bar.total
+        bar.set_postfix_str(", ".join(parts), refresh=False)
+        bar.refresh()
+        if info.get("state") == "done":
+            self.close(stage)
+
+    def close(self, stage: str) -> None:
+        bar = self.bars.get(stage)
+        if bar is not None:
+            bar.close()
+            self.bars[stage] = None
+
+    def close_all(self) -> None:
+        for stage in list(self.bars):
+            self.close(stage)
+
+
+def wait_for_job(api: ApiClient, job_id: str, total: int | None = None, timeout: float | None = None,
+                 show: bool = True) -> dict[str, Any]:
+    """Block until the job reaches an end state (END_STATES); one progress bar per stage, with
+    its ETA, on stderr. Returns the job's record."""
+    ended = threading.Event()
+    bars = _StageBars(job_id, show)
+    lock = threading.Lock()
+
+    def progress(info: dict[str, Any]) -> None:
+        if isinstance(info, dict) and info.get("job") == job_id:
+            with lock:
+                bars.update(info)
+
+    def job(record: dict[str, Any]) -> None:
+        # The retained job record ends the wait, also for a job that ended before we subscribed.
+        if isinstance(record, dict) and record.get("job") == job_id and record.get("state") in END_STATES:
+            ended.set()
+
+    api.on_progress, api.on_job = progress, job
+    deadline = None if timeout is None else time.monotonic() + timeout
+    try:
+        while not ended.wait(2.0):
+            # Also ask now and then, in case a message was lost while the broker restarted.
+            try:
+                job(api.request("status", timeout=5.0, job=job_id)["job"])
+            except HostdError:
+                pass
+            if deadline and time.monotonic() > deadline:
+                raise HostdError(f"job {job_id} did not end in {timeout:g}s")
+        rec = api.request("status", timeout=10.0, job=job_id)["job"]
+    finally:
+        api.on_progress = api.on_job = None
+        with lock:
+            bars.close_all()
+    return rec

@@ -1,0 +1,178 @@
+"""A job is the whole way from the turntable to a previewable model: the real `hostd run` with
+its embedded broker, rig-sim and sim camera, and real (tiny) radiance children: 80x60 images,
+tens of steps, one thread, a small Raymarcher fit. Every hostd message seen is checked against
+protocol/schemas."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hostd.api import STAGES
+
+from hostd_proc import (TEST_PIPELINE, HostdProc, HostdWatch, alive, radiance_children,
+                        wait_job)
+
+ARCSCAN = str(Path(sys.executable).parent / "arcscan")
+SCAN = ["--time-scale", "50", "--size", "160x120"]
+# 160x120 captures trained at 80x60.
+PIPELINE = {**TEST_PIPELINE, "downscale": 2}
+TRAIN_ONLY = {**PIPELINE, "evaluate": False, "export": False}
+
+
+def _wait(condition, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"{what}: not within {timeout}s")
+
+
+def _checkpoint_step(run: Path) -> int:
+    try:
+        return int(json.loads((run / "checkpoint.json").read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def _stage(record: dict, name: str) -> dict:
+    return next(s for s in record["stages"] if s["name"] == name)
+
+
+def test_one_start_request_captures_trains_evaluates_and_exports(tmp_path):
+    import onnxruntime as ort
+
+    data = tmp_path / "data"
+    hostd = HostdProc(data, SCAN, pipeline=PIPELINE).start()
+    watch = HostdWatch(hostd.api_address())
+    try:
+        out = subprocess.run([ARCSCAN, "scan", "start", "--views", "10", "--holdout", "2", "--steps", "30",
+                              "--wait", "--data-dir", str(data)], capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stdout + out.stderr[-3000:] + hostd.log_tail()
+        job_id = out.stdout.split()[1].rstrip(":")
+        for stage in STAGES:
+            assert f"{stage} {job_id}" in out.stderr, stage  # one progress bar per stage
+        assert "psnr" in out.stderr  # the training bar shows it
+        api = hostd.api()
+        try:
+            record = api.request("status", job=job_id)["job"]
+        finally:
+            api.close()
+        assert [s["state"] for s in record["stages"]] == ["done"] * 4
+        assert record["state"] == "done" and record["done"] == 12
+        assert _stage(record, "train")["result"]["step"] == 30
+        assert 0 < record["psnr"] < 60 and 0 < record["ssim"] <= 1
+        run = Path(record["run_dir"])
+        assert run == data / "runs" / job_id and (run / "eval.json").is_file()
+        assert set(record["onnx"]) == {"volume", "raymarcher", "avr"}
+        rays = {"origins": np.tile(np.float32([[0, 0, 0.6]]), (4, 1)),
+                "directions": np.tile(np.float32([[0, 0, -1]]), (4, 1))}
+        for name, path in record["onnx"].items():
+            assert Path(path).parent == run / "onnx"
+            session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+            rgb = session.run(["rgb"], rays)[0]
+            assert rgb.shape == (4, 3) and np.isfinite(rgb).all(), name
+
+        show = subprocess.run([ARCSCAN, "job", "show", job_id, "--data-dir", str(data)],
+                              capture_output=True, text=True, timeout=60)
+        assert show.returncode == 0, show.stderr
+        for words in ("capture   done", "train     done", "evaluate  done", "export    done",
+                      "held-out PSNR", str(run / "onnx" / "avr.onnx")):
+            assert words in show.stdout, (words, show.stdout)
+        progress = [b for n, b in watch.messages if n == "progress" and b["stage"] == "train"]
+        assert any("psnr" in b and "eta_s" in b for b in progress)
+        assert {b["stage"] for n, b in watch.messages if n == "progress"} == set(STAGES)
+        assert watch.violations == []
+    finally:
+        watch.close()
+        hostd.stop()
+
+
+def test_kill_9_during_training_resumes_from_its_checkpoint_and_pause_resume_continue(tmp_path):
+    steps = 60
+    data = tmp_path / "data"
+    hostd = HostdProc(data, SCAN, pipeline=TRAIN_ONLY).start()
+    api = hostd.api()
+    try:
+        ack = api.request("start", views=8, holdout=1, train={"steps": steps})
+        job, run = ack["job"], Path(ack["run_dir"])
+        _wait(lambda: _checkpoint_step(run) >= 3, 180, "a training checkpoint")
+        (trainer,) = radiance_children(hostd.proc.pid)
+        api.close()
+        hostd.kill9()
+        _wait(lambda: not alive(trainer), 10, "the training child ending with hostd")
+        killed_at = _checkpoint_step(run)
+        assert 0 < killed_at < steps
+
+        hostd.start()
+        api = hostd.api()
+        resumed = _wait(lambda: _stage(api.request("status", job=job)["job"], "train")["result"]
+                        .get("resumed_from"), 120, "the training resuming")
+        assert resumed >= killed_at  # from the checkpoint, not from step 0
+
+        assert api.request("pause", job=job)["state"] in ("pausing", "paused")
+        paused = wait_job(api, job, ("paused",), timeout=60)
+        assert _stage(paused, "train")["state"] == "pending"
+        assert radiance_children(hostd.proc.pid) == []
+        api.request("resume", job=job)
+        done = wait_job(api, job, ("done", "failed"), timeout=300)
+        train = _stage(done, "train")
+        assert done["state"] == "done" and train["state"] == "done", done
+        assert train["result"]["step"] == steps  # the step count of an uninterrupted run
+        logged = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+        assert logged == sorted(set(logged)) and logged[-1] == steps  # no step twice
+        assert [s["state"] for s in done["stages"]] == ["done", "done", "skipped", "skipped"]
+    finally:
+        api.close()
+        hostd.stop()
+
+
+def test_second_capture_overlaps_the_first_training_cancel_ends_it_and_a_failed_stage_says_why(tmp_path):
+    data = tmp_path / "data"
+    hostd = HostdProc(data, SCAN, pipeline=TRAIN_ONLY).start()
+    watch = HostdWatch(hostd.api_address())
+    api = hostd.api()
+    try:
+        first = api.request("start", views=6, holdout=1, train={"steps": 100000})["job"]
+        watch.wait_for(lambda n, b: n == "progress" and b.get("job") == first and b["stage"] == "train"
+                       and b.get("done", 0) > 0, timeout=180)
+        second = api.request("start", views=6, holdout=1, train=False)["job"]
+        scanned = wait_job(api, second, ("done",), timeout=120)
+        training = api.request("status", job=first)["job"]
+        # The rig captured job 2 while job 1 trained: job 2 did not wait for the CPU.
+        assert _stage(training, "train")["state"] == "running" and training["state"] == "running"
+        assert _stage(scanned, "capture")["started"] >= _stage(training, "capture")["ended"]
+        assert _stage(scanned, "capture")["ended"] > _stage(training, "train")["started"]
+
+        (trainer,) = radiance_children(hostd.proc.pid)
+        t0 = time.monotonic()
+        assert api.request("cancel", job=first)["state"] == "cancelling"
+        _wait(lambda: not alive(trainer), 5, "the training child ending")
+        assert time.monotonic() - t0 < 2.0
+        cancelled = wait_job(api, first, ("cancelled",), timeout=30)
+        assert _stage(cancelled, "train") | {"started": 0, "ended": 0, "result": {}} == {
+            "name": "train", "state": "failed", "started": 0, "ended": 0, "result": {},
+            "error": "cancelled on request"}
+        assert _stage(cancelled, "capture")["state"] == "done"
+
+        # A stage that fails keeps what came before and names the child's last log line.
+        scan_dir = Path(scanned["scan_dir"])
+        (scan_dir / "transforms.json").write_text("{broken")
+        retrain = api.request("train", scan=second, steps=5, evaluate=False, export=False)
+        failed = wait_job(api, retrain["job"], ("failed",), timeout=120)
+        error = _stage(failed, "train")["error"]
+        assert error.startswith("radiance train: error:") and "transforms.json" in error, error
+        assert failed["error"] == f"train: {error}"
+        assert len(list((scan_dir / "images").iterdir())) == 7  # the scan is untouched
+        assert watch.violations == []
+    finally:
+        api.close()
+        watch.close()
+        hostd.stop()
