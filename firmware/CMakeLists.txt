@@ -44,6 +44,26 @@ set_target_properties(rigcore-decode PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE
 target_link_libraries(rigcore-decode PRIVATE rigcore)
 target_compile_options(rigcore-decode PRIVATE ${RIGCORE_WARNINGS})
 
+# The ESP8266 glue (src/) itself, compiled for Linux against stand-ins of the Arduino core,
+# ESP8266WiFi, PubSubClient, Servo, LittleFS, EEPROM and ArduinoOTA (host/include), with a
+# simulated clock that drives the step timer and a socket that can stall and drop.
+add_library(firmware_host_edge STATIC
+  host/src/arduino.cpp
+  host/src/net.cpp
+  host/src/pubsub.cpp
+  host/src/storage.cpp
+  host/src/devices.cpp)
+target_include_directories(firmware_host_edge PUBLIC host/include PRIVATE host/src)
+target_compile_options(firmware_host_edge PRIVATE -Wall -Wextra -Werror)
+add_library(firmware_glue_host STATIC src/main.cpp src/settings.cpp src/console.cpp)
+target_include_directories(firmware_glue_host PUBLIC src)
+target_link_libraries(firmware_glue_host PUBLIC rigcore firmware_host_edge)
+target_compile_options(firmware_glue_host PRIVATE -Wall -Wextra -Werror)
+add_executable(rig-host host/src/rig_host.cpp)
+set_target_properties(rig-host PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR})
+target_link_libraries(rig-host PRIVATE firmware_glue_host)
+target_compile_options(rig-host PRIVATE -Wall -Wextra -Werror)
+
 # --- tests -----------------------------------------------------------------------------------
 option(ARCSCAN_FIRMWARE_TESTS "Build the GoogleTest suite" ON)
 if(ARCSCAN_FIRMWARE_TESTS)

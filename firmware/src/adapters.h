@@ -1,55 +1,59 @@
-// rigcore's hardware interfaces on the board: AccelStepper for the arc, Servo for the
-// turntable, digital inputs. Thin translations only (degrees <-> steps, pins); no decisions.
+// rigcore's hardware interfaces on the board: the step generator for the arc (ticked by the
+// timer interrupt), Servo for the turntable, digital inputs. Thin translations only
+// (degrees <-> steps, pins); no decisions.
 #pragma once
 
-#include <AccelStepper.h>
 #include <Arduino.h>
 #include <Servo.h>
 
 #include "board.h"
 #include "config.h"
 #include "hal.h"
+#include "stepgen.h"
 
 class StepperAxis : public rigcore::Axis {
  public:
-  StepperAxis() : stepper_(AccelStepper::DRIVER, board::kPinStep, board::kPinDir) {}
+  explicit StepperAxis(rigcore::StepGen& gen) : gen_(gen) {}
   void begin() {
-    stepper_.setEnablePin(board::kPinEnable);
-    stepper_.setPinsInverted(false, false, true);  // enable is active low
-    stepper_.enableOutputs();
+    pinMode(board::kPinStep, OUTPUT);
+    pinMode(board::kPinDir, OUTPUT);
+    digitalWrite(board::kPinStep, LOW);
+    digitalWrite(board::kPinDir, HIGH);  // the generator starts out forward
+    pinMode(board::kPinEnable, OUTPUT);
+    digitalWrite(board::kPinEnable, LOW);  // enabled; the e-stop's contact can still cut it
   }
   void apply_config(const rigcore::Config& c) override {
     float keep = position();
     steps_per_deg_ = rigcore::steps_per_deg(c);
-    stepper_.setCurrentPosition(to_steps(keep));
+    gen_.set_position(to_steps(keep));
   }
   void set_speed(float max_dps, float accel_dps2) override {
-    stepper_.setMaxSpeed(max_dps * steps_per_deg_);
-    stepper_.setAcceleration(accel_dps2 * steps_per_deg_);
+    speed_ = max_dps * steps_per_deg_;
+    accel_ = accel_dps2 * steps_per_deg_;
   }
-  void target(float deg) override { stepper_.moveTo(to_steps(deg)); }
-  float position() const override {
-    return static_cast<float>(stepper_.currentPosition()) /
-           steps_per_deg_;
-  }
-  // AccelStepper::run() makes at most one step per call and never waits.
-  void run(uint32_t) override { stepper_.run(); }
-  bool moving() const override { return stepper_.isRunning(); }
-  void stop() override { stepper_.stop(); }  // sets the target to the braking point
-  // setCurrentPosition() also zeroes the speed: no further step is made.
-  void halt() override { stepper_.setCurrentPosition(stepper_.currentPosition()); }
-  void set_position(float deg) override { stepper_.setCurrentPosition(to_steps(deg)); }
+  void target(float deg) override { gen_.move_to(to_steps(deg), speed_, accel_); }
+  float position() const override { return static_cast<float>(gen_.position()) / steps_per_deg_; }
+  void run(uint32_t) override {}  // the timer interrupt makes the steps
+  bool moving() const override { return gen_.moving(); }
+  void stop() override { gen_.stop(); }
+  void halt() override { gen_.halt(); }
+  void set_position(float deg) override { gen_.set_position(to_steps(deg)); }
 
  private:
-  long to_steps(float deg) const { return lroundf(deg * steps_per_deg_); }
-  mutable AccelStepper stepper_;  // its getters are not const
+  int32_t to_steps(float deg) const { return static_cast<int32_t>(lroundf(deg * steps_per_deg_)); }
+  rigcore::StepGen& gen_;
   float steps_per_deg_ = 1;
+  float speed_ = 1;
+  float accel_ = 1;
 };
 
 class ServoPin : public rigcore::ServoOut {
  public:
-  // attach() with an explicit pulse range: the library's default (544-2400 us) is not ours.
-  void begin(uint16_t min_us, uint16_t max_us) { servo_.attach(board::kPinServo, min_us, max_us); }
+  // attach() with an explicit pulse range (the library's default is not ours) and the first
+  // pulse rigcore will send, so the servo does not snap to the library's 1500 us at boot.
+  void begin(uint16_t min_us, uint16_t max_us, uint16_t first_us) {
+    servo_.attach(board::kPinServo, min_us, max_us, first_us);
+  }
   void write_us(uint16_t us) override { servo_.writeMicroseconds(us); }
 
  private:
@@ -60,10 +64,12 @@ class BoardInputs : public rigcore::Inputs {
  public:
   void begin() {
     pinMode(board::kPinEndstop, INPUT_PULLUP);
+    pinMode(board::kPinEstop, INPUT_PULLUP);
     if (board::kPinStall >= 0) pinMode(board::kPinStall, INPUT);
   }
   bool endstop() override { return digitalRead(board::kPinEndstop) == board::kEndstopPressedLevel; }
   bool arc_stalled() override {
     return board::kPinStall >= 0 && digitalRead(board::kPinStall) == HIGH;
   }
+  bool estop_switch() override { return digitalRead(board::kPinEstop) == board::kEstopPressedLevel; }
 };

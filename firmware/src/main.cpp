@@ -1,39 +1,67 @@
 // The rig firmware: rigcore wired to the board, Wi-Fi, MQTT (PubSubClient), OTA and a serial
 // console. Thin by design: every decision that a test would want to check lives in rigcore.
-// loop() never blocks while an axis moves: no reconnect, no flash write, no OTA start then.
+// Motion never waits for the network: step pulses come from the timer interrupt, nothing that
+// can block (reconnect, WiFi.begin, flash write, OTA) runs while an axis moves, and a message
+// goes out only when the socket takes it whole.
 #include <Arduino.h>
 #include <ArduinoOTA.h>
 #include <ESP8266WiFi.h>
 #include <PubSubClient.h>
+#include <core_esp8266_waveform.h>
 
 #include "adapters.h"
 #include "board.h"
+#include "console.h"
 #include "dispatch.h"
+#include "link.h"
 #include "motion.h"
 #include "rig.h"
 #include "settings.h"
+#include "stepgen.h"
 
 namespace {
 
 Settings g_settings;
 WiFiClient g_tcp;
-PubSubClient g_mqtt(g_tcp);
+WholePacketClient g_link(g_tcp);
+PubSubClient g_mqtt(g_link);
 
 char g_topic_cmd[64], g_topic_ack[64], g_topic_event[64], g_topic_state[64], g_topic_status[64];
+
+// The latest state that could not go out (socket full or link down): sent as soon as the link
+// takes it, so the retained state catches up after a stall. Events and acks are not kept:
+// the state says where the rig is, and the host resends a command whose ack it missed.
+char g_pending_state[rigcore::kOutMax];
+size_t g_pending_len = 0;
+uint32_t g_dropped = 0;
+
+bool publish_now(rigcore::Topic t, const char* payload, size_t len) {
+  const char* topic = t == rigcore::Topic::kAck     ? g_topic_ack
+                      : t == rigcore::Topic::kEvent ? g_topic_event
+                                                    : g_topic_state;
+  return g_mqtt.connected() &&
+         g_mqtt.publish(topic, reinterpret_cast<const uint8_t*>(payload),
+                        static_cast<unsigned>(len), t == rigcore::Topic::kState);
+}
 
 class MqttSink : public rigcore::Sink {
  public:
   void publish(rigcore::Topic t, const char* payload, size_t len) override {
-    if (!g_mqtt.connected()) return;  // lost while away; the state on reconnect says where we are
-    const char* topic = t == rigcore::Topic::kAck     ? g_topic_ack
-                        : t == rigcore::Topic::kEvent ? g_topic_event
-                                                      : g_topic_state;
-    g_mqtt.publish(topic, reinterpret_cast<const uint8_t*>(payload), len,
-                   t == rigcore::Topic::kState);
+    if (publish_now(t, payload, len)) {
+      if (t == rigcore::Topic::kState) g_pending_len = 0;
+      return;
+    }
+    if (t != rigcore::Topic::kState) {
+      ++g_dropped;
+      return;
+    }
+    g_pending_len = len < sizeof(g_pending_state) ? len : 0;
+    memcpy(g_pending_state, payload, g_pending_len);
   }
 };
 
-StepperAxis g_arc;
+rigcore::StepGen g_steps;
+StepperAxis g_arc(g_steps);
 ServoPin g_servo_pin;
 rigcore::ServoAxis g_table(g_servo_pin);
 BoardInputs g_inputs;
@@ -46,11 +74,23 @@ rigcore::Codec g_config_codec;
 // is published (the dispatcher's codec copies again, which costs nothing to rely on twice).
 char g_payload[rigcore::kMaxPayload + 1];
 
-uint32_t g_wifi_next_ms = 0, g_wifi_backoff_ms = board::kBackoffFirstMs;
+uint32_t g_wifi_next_ms = 0, g_wifi_backoff_ms = board::kBackoffFirstMs, g_wifi_begin_ms = 0;
+bool g_wifi_associating = false;
 uint32_t g_mqtt_next_ms = 0, g_mqtt_backoff_ms = board::kBackoffFirstMs;
 uint32_t g_rssi_ms = 0;
 rigcore::Config g_saved_config;
 bool g_ota_running = false;
+
+// The timer interrupt (the core's waveform NMI, which the Servo library shares): one tick of
+// the step generator, then the pins. Everything it runs is inline, so it all lands in IRAM.
+IRAM_ATTR uint32_t step_isr() {
+  uint8_t out = g_steps.tick();
+  if (out & rigcore::kStepFall) digitalWrite(board::kPinStep, LOW);
+  if (out & rigcore::kDirChange) digitalWrite(board::kPinDir, g_steps.forward() ? HIGH : LOW);
+  if (out & rigcore::kStepRise) digitalWrite(board::kPinStep, HIGH);
+  return microsecondsToClockCycles(rigcore::kStepTickUs);
+}
+static_assert(rigcore::kStepTickUs >= board::kDriverMinPulseUs, "step pulse too short");
 
 void on_message(char* topic, uint8_t* payload, unsigned int len) {
   if (strcmp(topic, g_topic_cmd) != 0) return;
@@ -69,27 +109,44 @@ void make_topics() {
 }
 
 uint32_t next_backoff(uint32_t ms) { return ms * 2 > board::kBackoffMaxMs ? board::kBackoffMaxMs : ms * 2; }
+bool due(uint32_t now, uint32_t at) { return static_cast<int32_t>(now - at) >= 0; }
 
-// Wi-Fi: WiFi.begin() returns at once; retry with backoff while the link is down.
+// Wi-Fi: one WiFi.begin() at a time (a second one restarts the association, so a retry period
+// shorter than association would never connect), never while an axis moves, backoff between.
 void wifi_step(uint32_t now) {
-  if (WiFi.status() == WL_CONNECTED) {
+  wl_status_t st = WiFi.status();
+  if (st == WL_CONNECTED) {
+    g_wifi_associating = false;
     g_wifi_backoff_ms = board::kBackoffFirstMs;
     return;
   }
-  if (g_settings.wifi_ssid[0] == '\0' || static_cast<int32_t>(now - g_wifi_next_ms) < 0) return;
+  if (g_settings.wifi_ssid[0] == '\0') return;
+  if (g_wifi_associating) {
+    bool failed = st == WL_NO_SSID_AVAIL || st == WL_CONNECT_FAILED || st == WL_WRONG_PASSWORD;
+    if (!failed && now - g_wifi_begin_ms < board::kWifiAssocTimeoutMs) return;
+    g_wifi_associating = false;
+    g_wifi_next_ms = now + g_wifi_backoff_ms;
+    g_wifi_backoff_ms = next_backoff(g_wifi_backoff_ms);
+    return;
+  }
+  if (g_rig.axes_moving() || !due(now, g_wifi_next_ms)) return;
   WiFi.begin(g_settings.wifi_ssid, g_settings.wifi_pass);
-  g_wifi_next_ms = now + g_wifi_backoff_ms;
-  g_wifi_backoff_ms = next_backoff(g_wifi_backoff_ms);
+  g_wifi_associating = true;
+  g_wifi_begin_ms = now;
 }
 
-// MQTT: connect() blocks for up to seconds, so it is only tried while no axis moves.
+// MQTT: connect() waits for the TCP handshake and CONNACK, so it is only tried while no axis
+// moves; loop() never waits (the link offers it whole packets only).
 void mqtt_step(uint32_t now) {
   if (g_mqtt.connected()) {
     g_mqtt.loop();
+    if (g_pending_len && publish_now(rigcore::Topic::kState, g_pending_state, g_pending_len)) {
+      g_pending_len = 0;
+    }
     return;
   }
   if (WiFi.status() != WL_CONNECTED || g_settings.broker_host[0] == '\0') return;
-  if (g_rig.axes_moving() || static_cast<int32_t>(now - g_mqtt_next_ms) < 0) return;
+  if (g_rig.axes_moving() || !due(now, g_mqtt_next_ms)) return;
   char client_id[48];
   snprintf(client_id, sizeof(client_id), "arcscan-rig-%s", g_settings.rig_id);
   const char* user = g_settings.mqtt_user[0] ? g_settings.mqtt_user : nullptr;
@@ -98,9 +155,10 @@ void mqtt_step(uint32_t now) {
     g_mqtt_backoff_ms = board::kBackoffFirstMs;
     g_mqtt.subscribe(g_topic_cmd, 1);
     g_mqtt.publish(g_topic_status, "online", true);
+    g_pending_len = 0;  // on_connect publishes the state as it is now
     g_rig.on_connect(millis());
   } else {
-    g_mqtt_next_ms = now + g_mqtt_backoff_ms;
+    g_mqtt_next_ms = millis() + g_mqtt_backoff_ms;
     g_mqtt_backoff_ms = next_backoff(g_mqtt_backoff_ms);
   }
 }
@@ -139,40 +197,23 @@ void ota_begin() {
   ArduinoOTA.begin();
 }
 
-// Serial console: `show`, `set KEY VALUE`, `save`, `reboot`, `help`. Line-based, non-blocking.
-void console_step() {
-  static char line[128];
-  static size_t n = 0;
-  while (Serial.available() > 0) {
-    char c = static_cast<char>(Serial.read());
-    if (c != '\n' && c != '\r') {
-      if (n + 1 < sizeof(line)) line[n++] = c;
-      continue;
-    }
-    if (n == 0) continue;
-    line[n] = '\0';
-    n = 0;
-    char* cmd = strtok(line, " ");
-    char* key = strtok(nullptr, " ");
-    char* value = strtok(nullptr, "");
-    if (strcmp(cmd, "show") == 0) {
-      settings_print(g_settings);
-    } else if (strcmp(cmd, "set") == 0 && key) {
-      const char* why = nullptr;
-      if (settings_set(&g_settings, key, value ? value : "", &why)) {
-        Serial.printf("ok %s (save, then reboot to apply)\n", key);
-      } else {
-        Serial.printf("error: %s\n", why);
-      }
-    } else if (strcmp(cmd, "save") == 0) {
-      Serial.println(settings_save(g_settings) ? "saved" : "error: cannot write settings");
-    } else if (strcmp(cmd, "reboot") == 0) {
-      ESP.restart();
-    } else {
-      Serial.println("commands: show | set KEY VALUE | save | reboot");
-    }
-  }
+LinkStatus link_status() {
+  LinkStatus s;
+  s.wifi = WiFi.status() == WL_CONNECTED ? LinkStatus::kUp
+           : g_settings.wifi_ssid[0] == '\0' ? LinkStatus::kNotSet
+           : g_wifi_associating ? LinkStatus::kTrying
+                                : LinkStatus::kDown;
+  s.rssi = s.wifi == LinkStatus::kUp ? WiFi.RSSI() : 0;
+  s.mqtt = g_mqtt.connected() ? LinkStatus::kUp
+           : g_settings.broker_host[0] == '\0' ? LinkStatus::kNotSet
+                                                : LinkStatus::kDown;
+  s.mqtt_state = g_mqtt.state();
+  s.dropped = g_dropped;
+  s.refused_writes = g_link.refused();
+  return s;
 }
+
+Console g_console(g_settings, g_rig, g_inputs, link_status);
 
 }  // namespace
 
@@ -180,17 +221,20 @@ void setup() {
   Serial.begin(board::kSerialBaud);
   g_inputs.begin();
   g_arc.begin();
-  if (!settings_mount()) Serial.println("LittleFS: cannot mount; settings from the console only");
-  if (!settings_load(&g_settings)) Serial.println("settings: none stored; use the console (help)");
+  if (!settings_mount()) Serial.println("# LittleFS: cannot mount; settings from the console only");
+  if (!settings_load(&g_settings)) Serial.println("# settings: none stored; use the console (help)");
   make_topics();
   rigcore::Config cfg = rig_config_load(g_config_codec);
   g_saved_config = cfg;
   // Servo::writeMicroseconds clamps to the attach() range, so attach with the widest range a
   // config may ask for; rigcore clamps each pulse to the configured calibration itself, and a
-  // set_config of servo_min_us/servo_max_us then needs no re-attach.
+  // set_config of servo_min_us/servo_max_us then needs no re-attach. The first pulse is the
+  // parked one rigcore sends at once (table 0), so the servo never jumps to mid-travel.
   g_servo_pin.begin(static_cast<uint16_t>(rigcore::kConfigKeys[rigcore::kServoMinUs].min),
-                    static_cast<uint16_t>(rigcore::kConfigKeys[rigcore::kServoMaxUs].max));
+                    static_cast<uint16_t>(rigcore::kConfigKeys[rigcore::kServoMaxUs].max),
+                    rigcore::servo_pulse_us(cfg, g_table.position()));
   g_rig.begin(cfg, millis());
+  setTimer1Callback(step_isr);
 
   WiFi.mode(WIFI_STA);
   WiFi.setAutoReconnect(false);  // we reconnect ourselves, with backoff
@@ -198,11 +242,14 @@ void setup() {
   // Small acks must leave at once: with Nagle's algorithm each one waits for the broker's
   // delayed TCP ACK (~40 ms), which is most of a command's round trip.
   g_tcp.setNoDelay(true);
+  g_tcp.setTimeout(board::kTcpTimeoutMs);
   g_mqtt.setBufferSize(board::kMqttBuffer);
   g_mqtt.setKeepAlive(board::kMqttKeepaliveS);
+  g_mqtt.setSocketTimeout(board::kMqttSocketTimeoutS);
   g_mqtt.setServer(g_settings.broker_host, static_cast<uint16_t>(g_settings.broker_port));
   g_mqtt.setCallback(on_message);
   ota_begin();
+  Serial.printf("# arcscan rig %s ready; help lists the console commands\n", rigcore::kFirmwareVersion);
 }
 
 void loop() {
@@ -212,11 +259,11 @@ void loop() {
     ArduinoOTA.handle();
     return;
   }
-  console_step();
+  g_console.step(now);
   wifi_step(now);
   mqtt_step(now);
   if (g_settings.ota_pass[0] && !g_rig.axes_moving()) ArduinoOTA.handle();
-  if (static_cast<int32_t>(now - g_rssi_ms) >= 0) {
+  if (due(now, g_rssi_ms)) {
     g_rssi_ms = now + board::kRssiPeriodMs;
     g_rig.set_rssi(WiFi.status() == WL_CONNECTED ? WiFi.RSSI() : 0);
   }

@@ -1,8 +1,12 @@
-// LittleFS storage for settings and rig config, written to a temporary name and renamed so a
-// power cut mid-write never leaves a half file. Never logs a password.
+// Storage for settings and the rig config. Files are written to a temporary name and renamed
+// over the old one (LittleFS renames atomically), so a power cut leaves the old file or the new
+// one, never none. The rig config (the calibration) also lives in the EEPROM sector, outside
+// the filesystem, so `pio run -t uploadfs` (which rewrites the whole filesystem) keeps it.
+// Never logs a password.
 #include "settings.h"
 
 #include <Arduino.h>
+#include <EEPROM.h>
 #include <LittleFS.h>
 #include <string.h>
 
@@ -44,8 +48,7 @@ bool write_atomic(const char* path, const char* data, size_t len) {
   bool ok = f.write(reinterpret_cast<const uint8_t*>(data), len) == len;
   f.close();
   if (!ok) return false;
-  LittleFS.remove(path);
-  return LittleFS.rename(tmp, path);
+  return LittleFS.rename(tmp, path);  // replaces `path` in one step
 }
 
 size_t read_file(const char* path, char* buf, size_t cap) {
@@ -97,12 +100,12 @@ bool settings_load(Settings* s) {
   size_t bad = 0;
   static jsmntok_t toks[2 * kFields + 8];
   if (!rigcore::json_valid(buf, len, &bad)) {
-    Serial.printf("settings: %s is not JSON (byte %u)\n", kSettingsPath, unsigned(bad));
+    Serial.printf("# settings: %s is not JSON (byte %u)\n", kSettingsPath, unsigned(bad));
     return false;
   }
   int n = rigcore::json_tokenize(buf, len, toks, sizeof(toks) / sizeof(toks[0]));
   if (n < 1 || toks[0].type != JSMN_OBJECT) {
-    Serial.printf("settings: %s must be one small JSON object\n", kSettingsPath);
+    Serial.printf("# settings: %s must be one small JSON object\n", kSettingsPath);
     return false;
   }
   int i = 1;
@@ -120,7 +123,7 @@ bool settings_load(Settings* s) {
       value[vl] = '\0';
     }
     const char* why = nullptr;
-    if (!settings_set(s, key, value, &why)) Serial.printf("settings: %s: %s\n", key, why);
+    if (!settings_set(s, key, value, &why)) Serial.printf("# settings: %s: %s\n", key, why);
     i = rigcore::json_skip(toks, n, i + 1);
   }
   return true;
@@ -151,28 +154,112 @@ void settings_print(const Settings& in) {
   Field f[kFields];
   size_t n = fields(&copy, f);
   for (size_t i = 0; i < n; ++i) {
-    if (f[i].number) {
-      Serial.printf("  %-12s %u\n", f[i].name, *f[i].number);
-    } else {
-      Serial.printf("  %-12s %s\n", f[i].name,
-                    f[i].secret ? (f[i].text[0] ? "(set)" : "(empty)") : f[i].text);
-    }
+    char value[80];
+    const char* why = nullptr;
+    settings_get(in, f[i].name, value, sizeof(value), &why);
+    Serial.printf("%-12s %s\n", f[i].name, value);
   }
 }
+
+bool settings_get(const Settings& in, const char* key, char* out, size_t cap, const char** why) {
+  Settings copy = in;
+  Field f[kFields];
+  size_t n = fields(&copy, f);
+  for (size_t i = 0; i < n; ++i) {
+    if (strcmp(f[i].name, key) != 0) continue;
+    if (f[i].number) {
+      snprintf(out, cap, "%u", *f[i].number);
+    } else if (f[i].secret) {
+      snprintf(out, cap, "%s", f[i].text[0] ? "(set)" : "(empty)");
+    } else {
+      snprintf(out, cap, "%s", f[i].text);
+    }
+    return true;
+  }
+  *why = "unknown key (wifi_ssid wifi_pass broker_host broker_port mqtt_user mqtt_pass rig_id ota_pass)";
+  return false;
+}
+
+namespace {
+
+// The EEPROM record: magic, length, CRC-32 of the JSON, the JSON (the get_config object).
+constexpr uint32_t kCalMagic = 0x41524331;  // "ARC1"
+constexpr size_t kCalHeader = 12;
+constexpr size_t kCalSize = kCalHeader + rigcore::kMaxPayload;
+
+uint32_t crc32(const uint8_t* p, size_t n) {
+  uint32_t c = 0xFFFFFFFFu;
+  for (size_t i = 0; i < n; ++i) {
+    c ^= p[i];
+    for (int k = 0; k < 8; ++k) c = (c >> 1) ^ (0xEDB88320u & (0u - (c & 1u)));
+  }
+  return ~c;
+}
+
+uint32_t get32(const uint8_t* p) {
+  return static_cast<uint32_t>(p[0]) | static_cast<uint32_t>(p[1]) << 8 |
+         static_cast<uint32_t>(p[2]) << 16 | static_cast<uint32_t>(p[3]) << 24;
+}
+void put32(uint8_t* p, uint32_t v) {
+  for (int i = 0; i < 4; ++i) p[i] = static_cast<uint8_t>(v >> (8 * i));
+}
+
+// The calibration from the EEPROM sector; 0 when there is no intact record.
+size_t calibration_read(char* buf, size_t cap) {
+  EEPROM.begin(kCalSize);
+  const uint8_t* d = EEPROM.getConstDataPtr();
+  size_t len = get32(d + 4);
+  size_t n = 0;
+  if (get32(d) == kCalMagic && len > 0 && len < cap && len <= rigcore::kMaxPayload &&
+      crc32(d + kCalHeader, len) == get32(d + 8)) {
+    memcpy(buf, d + kCalHeader, len);
+    buf[len] = '\0';
+    n = len;
+  }
+  EEPROM.end();
+  return n;
+}
+
+bool calibration_write(const char* json, size_t len) {
+  if (len > rigcore::kMaxPayload) return false;
+  EEPROM.begin(kCalSize);
+  uint8_t* d = EEPROM.getDataPtr();
+  put32(d, kCalMagic);
+  put32(d + 4, static_cast<uint32_t>(len));
+  put32(d + 8, crc32(reinterpret_cast<const uint8_t*>(json), len));
+  memcpy(d + kCalHeader, json, len);
+  bool ok = EEPROM.commit();
+  EEPROM.end();
+  return ok;
+}
+
+}  // namespace
 
 rigcore::Config rig_config_load(rigcore::Codec& codec) {
   rigcore::Config cfg = rigcore::config_defaults();
   static char buf[rigcore::kMaxPayload + 2];
-  size_t len = read_file(kRigConfigPath, buf, sizeof(buf));
+  // The EEPROM copy first (it survives uploadfs); the file if that record is torn or missing.
+  const char* from = "EEPROM";
+  size_t len = calibration_read(buf, sizeof(buf));
+  if (len == 0) {
+    from = kRigConfigPath;
+    len = read_file(kRigConfigPath, buf, sizeof(buf));
+  }
   if (len == 0) return cfg;
   char msg_buf[rigcore::kMsgMax];
   rigcore::Text msg(msg_buf, sizeof(msg_buf));
   rigcore::Err err = codec.read_config_file(buf, len, cfg, &cfg, msg);
   if (err != rigcore::Err::kOk) {
-    Serial.printf("config: %s refused (%s %s); using defaults\n", kRigConfigPath,
+    Serial.printf("# config: %s refused (%s %s); using defaults\n", from,
                   rigcore::err_name(err), msg.c_str());
   }
   return cfg;
 }
 
-bool rig_config_save(const char* json, size_t len) { return write_atomic(kRigConfigPath, json, len); }
+// The file first, then the EEPROM: a power cut during the sector's erase and write leaves a
+// torn record (its CRC fails) and the file still holds the new config.
+bool rig_config_save(const char* json, size_t len) {
+  bool file_ok = write_atomic(kRigConfigPath, json, len);
+  bool eeprom_ok = calibration_write(json, len);
+  return file_ok || eeprom_ok;
+}

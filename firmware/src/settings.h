@@ -27,10 +27,13 @@ bool settings_load(Settings* s);
 bool settings_save(const Settings& s);
 // Sets one field by name from text; false with a reason for an unknown key or bad value.
 bool settings_set(Settings* s, const char* key, const char* value, const char** why);
-// Prints the settings with passwords masked.
+// One field as text, passwords as (set) / (empty); false with a reason for an unknown key.
+bool settings_get(const Settings& s, const char* key, char* out, size_t cap, const char** why);
+// Prints the settings, one `key value` line each, passwords masked.
 void settings_print(const Settings& s);
 
-// The rig config: stored as the same JSON object get_config returns, read back through the
-// codec (so a stored file is validated like set_config). Missing or bad file: defaults.
+// The rig config (calibration): stored as the same JSON object get_config returns, in the
+// EEPROM sector (outside the filesystem, so uploadfs keeps it) and in /rig-config.json, read
+// back through the codec (validated like set_config). Missing or bad: defaults.
 rigcore::Config rig_config_load(rigcore::Codec& codec);
 bool rig_config_save(const char* json, size_t len);

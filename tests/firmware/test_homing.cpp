@@ -78,14 +78,52 @@ TEST(Homing, EndstopStillClosedAfterBackoffFaults) {
   EXPECT_NEAR(arc.position(), -95.0f, 1e-3);
 }
 
-TEST(Homing, StopDuringHomingLeavesTheRigUnhomed) {
+TEST(Homing, StopDuringHomingDeceleratesAndLeavesTheRigUnhomed) {
   Bench b;
   b.send(R"({"id":"h1","op":"home"})");
-  b.tick(300);
+  b.tick(1000);  // cruising toward the endstop at arc_home_speed
+  float at_stop = b.rig.arc().position();
   b.send(R"({"id":"s1","op":"stop"})");
-  EXPECT_EQ(b.rig.rig().mode(), Mode::kUnhomed);
+  EXPECT_EQ(b.rig.rig().mode(), Mode::kHoming);  // still ramping down
+  ASSERT_TRUE(b.until_mode(Mode::kUnhomed, 5000));
   EXPECT_FALSE(b.rig.arc().moving());
+  // It braked at arc_accel from 20 deg/s: v^2 / 2a = 400 / 120 degrees further on.
+  EXPECT_NEAR(at_stop - b.rig.arc().position(), 400.0f / 120.0f, 0.05f);
   EXPECT_EQ(b.events("stopped").at(0)->json.at("id").str, "h1");
+  EXPECT_EQ(b.events("stopped").at(0)->json.at("reason").str, "stop");
+}
+
+TEST(Homing, ApproachesTwiceTheSecondTimeSlowly) {
+  Bench b;
+  b.send(R"({"id":"h1","op":"home"})");
+  int contacts = 0;
+  bool closed = false;
+  float last = b.rig.arc().physical(), speed_at_contact[2] = {0, 0};
+  ASSERT_TRUE(b.until([&] {
+    float now = b.rig.arc().physical();
+    bool c = now <= sim::kEndstopDeg;
+    if (c && !closed && contacts < 2) speed_at_contact[contacts++] = (last - now) * 1000.0f;
+    closed = c;
+    last = now;
+    return b.rig.rig().mode() == Mode::kIdle;
+  }));
+  ASSERT_EQ(contacts, 2);
+  EXPECT_NEAR(speed_at_contact[0], 20.0f, 0.5f);        // arc_home_speed
+  EXPECT_NEAR(speed_at_contact[1], 20.0f / 4, 0.5f);    // a quarter of it
+  EXPECT_NEAR(b.rig.arc().physical(), -95.0f, 0.02f);  // zeroed by the slow contact
+}
+
+TEST(Homing, SeeksNoFurtherThanTheArcsTravelPlusAMargin) {
+  sim::Faults f;
+  f.endstop_never = true;
+  Bench b(f);  // home_timeout 30 s: the travel runs out first
+  uint32_t t0 = b.now;
+  b.send(R"({"id":"h1","op":"home"})");
+  ASSERT_TRUE(b.until_mode(Mode::kFault));
+  EXPECT_EQ(b.events("fault").at(0)->json.at("code").str, "F_HOME_TIMEOUT");
+  float travel = 95 - (-98) + rigcore::kHomeSeekMargin;
+  EXPECT_NEAR(b.rig.arc().physical(), -travel, 0.01f);
+  EXPECT_LT(b.now - t0, 12000u);  // 203 deg at 20 deg/s and the ramps, not 30 s
 }
 
 TEST(Homing, RehomingFromIdleFindsTheSameZero) {

@@ -12,12 +12,14 @@ const char* const kErrNames[] = {
 static_assert(sizeof(kErrNames) / sizeof(kErrNames[0]) == static_cast<int>(Err::kCount),
               "every error code has a wire name");
 
-const char* const kFaultNames[] = {"F_NONE", "F_HOME_TIMEOUT", "F_ENDSTOP_STUCK", "F_STALL"};
+const char* const kFaultNames[] = {"F_NONE", "F_HOME_TIMEOUT", "F_ENDSTOP_STUCK", "F_STALL",
+                                   "F_ENDSTOP_HIT"};
 const char* const kFaultTexts[] = {
     "no fault",
-    "endstop did not close within home_timeout",
+    "endstop not found within home_timeout or the arc's travel",
     "endstop still closed after the back-off",
     "arc driver reports a stall",
+    "endstop closed during a move",
 };
 static_assert(sizeof(kFaultNames) / sizeof(kFaultNames[0]) == static_cast<int>(Fault::kCount),
               "every fault code has a wire name");

@@ -25,9 +25,10 @@ enum class Err : uint8_t {
 
 enum class Fault : uint8_t {
   kNone = 0,
-  kHomeTimeout,   // endstop did not close within home_timeout
+  kHomeTimeout,   // endstop not found within home_timeout or the arc's travel
   kEndstopStuck,  // endstop still closed after the back-off
   kStall,         // the arc driver reports a stall
+  kEndstopHit,    // the endstop closed during a move (lost steps or a bad limit)
   kCount
 };
 

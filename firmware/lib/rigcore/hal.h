@@ -31,6 +31,8 @@ class Inputs {
  public:
   virtual bool endstop() = 0;      // arc endstop closed
   virtual bool arc_stalled() = 0;  // arc driver's stall/diag line; false when not wired
+  // The hardware e-stop switch is pressed (or its wire is broken); false when none is wired.
+  virtual bool estop_switch() { return false; }
 
  protected:
   ~Inputs() = default;

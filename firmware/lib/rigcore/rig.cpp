@@ -3,6 +3,7 @@
 // the only waiting is comparing the injected clock against a deadline.
 #include "rig.h"
 
+#include <math.h>
 #include <string.h>
 
 namespace rigcore {
@@ -42,6 +43,8 @@ void Rig::begin(const Config& cfg, uint32_t now_ms) {
   arc_target_ = arc_.position();
   table_target_ = table_.position();
   last_state_ms_ = now_ms;
+  endstop_.reset(inputs_.endstop(), now_ms);
+  estop_in_.reset(inputs_.estop_switch(), now_ms);
   dirty_ = true;
 }
 
@@ -101,6 +104,7 @@ Err Rig::execute(const Command& cmd, uint32_t now_ms, Text& msg) {
         msg.s("reset refused while ").s(mode_name(mode_));
         return Err::kBusy;
       }
+      if (estop_in_.state) return refuse(msg, "reset refused: e-stop switch pressed", Err::kEstop);
       homed_ = false;
       current_id_[0] = '\0';
       rest_targets();
@@ -140,14 +144,23 @@ void Rig::start_home(const Command& cmd, uint32_t now_ms) {
   homed_ = false;
   stopping_ = false;
   home_start_ms_ = now_ms;
-  phase_ = HomePhase::kSeek;
-  arc_.set_speed(cfg_[kArcHomeSpeed], cfg_[kArcAccel]);
-  arc_target_ = arc_.position() - kHomeSeekSpan;
-  arc_.target(arc_target_);
+  phase_ = HomePhase::kSeekFast;
+  home_approach(true);
   table_.set_speed(cfg_[kTableMaxSpeed], 0);
   table_target_ = cfg_[kTableMin];
   table_.target(table_target_);
   set_mode(Mode::kHoming);
+  dirty_ = true;
+}
+
+// One approach toward the endstop: fast from anywhere on the arc (its whole travel plus a
+// margin, never further), or slow from just off the switch (twice the back-off).
+void Rig::home_approach(bool fast) {
+  float speed = fast ? cfg_[kArcHomeSpeed] : cfg_[kArcHomeSpeed] / kHomeSlowDivisor;
+  float span = fast ? cfg_[kArcMax] - cfg_[kArcHome] + kHomeSeekMargin : 2.0f * cfg_[kHomeBackoff];
+  arc_.set_speed(speed, cfg_[kArcAccel]);
+  arc_target_ = arc_.position() - span;
+  arc_.target(arc_target_);
   dirty_ = true;
 }
 
@@ -157,6 +170,7 @@ void Rig::start_move(const Command& cmd, uint32_t now_ms) {
   }
   memcpy(current_id_, cmd.id, sizeof(current_id_));
   stopping_ = false;
+  endstop_at_start_ = endstop_.state;
   if (cmd.has_arc) arc_target_ = static_cast<float>(cmd.arc);
   if (cmd.has_table) table_target_ = static_cast<float>(cmd.table);
   float speed = cmd.has_speed ? static_cast<float>(cmd.speed) : cfg_[kArcMaxSpeed];
@@ -170,14 +184,7 @@ void Rig::start_move(const Command& cmd, uint32_t now_ms) {
 
 void Rig::do_stop(uint32_t now_ms) {
   switch (mode_) {
-    case Mode::kHoming:
-      arc_.halt();
-      table_.stop();
-      push(EvKind::kStopped, static_cast<uint8_t>(StopReason::kStop), now_ms);
-      current_id_[0] = '\0';
-      rest_targets();
-      set_mode(Mode::kUnhomed);
-      break;
+    case Mode::kHoming:  // decelerates like a move; step_homing ends it unhomed at rest
     case Mode::kMoving:
       if (!stopping_) {
         stopping_ = true;
@@ -189,7 +196,7 @@ void Rig::do_stop(uint32_t now_ms) {
       push(EvKind::kStopped, static_cast<uint8_t>(StopReason::kStop), now_ms);
       current_id_[0] = '\0';
       rest_targets();
-      set_mode(Mode::kIdle);
+      set_mode(rest_mode());
       break;
     default:
       break;  // nothing moves: stop is a no-op
@@ -238,26 +245,48 @@ Err Rig::do_set_config(const Command& cmd, Text& msg) {
 }
 
 void Rig::step_homing(uint32_t now_ms) {
+  if (stopping_) {  // a stop: ramp down, then the rig is unhomed where it came to rest
+    if (arc_.moving() || table_.moving()) return;
+    stopping_ = false;
+    push(EvKind::kStopped, static_cast<uint8_t>(StopReason::kStop), now_ms);
+    current_id_[0] = '\0';
+    rest_targets();
+    set_mode(Mode::kUnhomed);
+    return;
+  }
   if (inputs_.arc_stalled()) return latch_fault(Fault::kStall, now_ms);
   if (now_ms - home_start_ms_ > seconds_to_ms(cfg_[kHomeTimeout])) {
     return latch_fault(Fault::kHomeTimeout, now_ms);
   }
-  if (phase_ == HomePhase::kSeek) {
-    if (inputs_.endstop()) {
-      // The endstop defines the arc angle: from here on the step count means degrees.
-      arc_.halt();
-      arc_.set_position(cfg_[kArcHome]);
-      arc_target_ = cfg_[kArcHome] + cfg_[kHomeBackoff];
-      arc_.target(arc_target_);
-      phase_ = HomePhase::kBackoff;
-      dirty_ = true;
-    } else if (!arc_.moving()) {
-      latch_fault(Fault::kHomeTimeout, now_ms);  // seek span used up without the endstop
-    }
-    return;
+  switch (phase_) {
+    case HomePhase::kSeekFast:
+    case HomePhase::kSeekSlow:
+      if (endstop_.state) {
+        // The switch defines the arc angle: from here on the step count means degrees. The
+        // fast approach overshoots by its speed times the loop's latency; the slow one, a
+        // quarter of that, sets the zero that counts.
+        arc_.halt();
+        arc_.set_position(cfg_[kArcHome]);
+        arc_.set_speed(cfg_[kArcHomeSpeed], cfg_[kArcAccel]);
+        arc_target_ = cfg_[kArcHome] + cfg_[kHomeBackoff];
+        arc_.target(arc_target_);
+        phase_ = phase_ == HomePhase::kSeekFast ? HomePhase::kBackoffFirst : HomePhase::kBackoff;
+        dirty_ = true;
+      } else if (!arc_.moving()) {
+        latch_fault(Fault::kHomeTimeout, now_ms);  // the whole travel without the endstop
+      }
+      return;
+    case HomePhase::kBackoffFirst:
+      if (arc_.moving()) return;
+      if (endstop_.state) return latch_fault(Fault::kEndstopStuck, now_ms);
+      phase_ = HomePhase::kSeekSlow;
+      home_approach(false);
+      return;
+    case HomePhase::kBackoff:
+      break;
   }
   if (arc_.moving() || table_.moving()) return;
-  if (inputs_.endstop()) return latch_fault(Fault::kEndstopStuck, now_ms);
+  if (endstop_.state) return latch_fault(Fault::kEndstopStuck, now_ms);
   homed_ = true;
   push(EvKind::kHomed, 0, now_ms);
   current_id_[0] = '\0';
@@ -265,6 +294,11 @@ void Rig::step_homing(uint32_t now_ms) {
 }
 
 void Rig::step_moving(uint32_t now_ms) {
+  // The endstop sits below arc_min: closing during a move means lost steps or bad limits.
+  // A move that starts on it (a jog off the switch) may leave it, never drive further in.
+  if (endstop_.state && (!endstop_at_start_ || arc_target_ < arc_.position())) {
+    return latch_fault(Fault::kEndstopHit, now_ms);
+  }
   if (mode_ == Mode::kMoving) {
     if (inputs_.arc_stalled()) return latch_fault(Fault::kStall, now_ms);
     if (arc_.moving() || table_.moving()) return;
@@ -273,7 +307,7 @@ void Rig::step_moving(uint32_t now_ms) {
       push(EvKind::kStopped, static_cast<uint8_t>(StopReason::kStop), now_ms);
       current_id_[0] = '\0';
       rest_targets();
-      set_mode(Mode::kIdle);
+      set_mode(rest_mode());
       return;
     }
     settle_start_ms_ = now_ms;
@@ -283,7 +317,7 @@ void Rig::step_moving(uint32_t now_ms) {
   if (now_ms - settle_start_ms_ >= seconds_to_ms(cfg_[kSettleTime])) {
     push(EvKind::kArrived, 0, now_ms);
     current_id_[0] = '\0';
-    set_mode(Mode::kIdle);
+    set_mode(rest_mode());
   }
 }
 
@@ -292,7 +326,12 @@ void Rig::loop(uint32_t now_ms) {
   arc_.run(now_ms);
   table_.run(now_ms);
   work_ += 2;
-  if (mode_ == Mode::kHoming) {
+  endstop_.update(inputs_.endstop(), now_ms);
+  estop_in_.update(inputs_.estop_switch(), now_ms);
+  if (estop_in_.state && mode_ != Mode::kEstop) {
+    do_estop(now_ms);  // the switch already cut the driver; the firmware follows
+    ++work_;
+  } else if (mode_ == Mode::kHoming) {
     step_homing(now_ms);
     ++work_;
   } else if (mode_ == Mode::kMoving || mode_ == Mode::kSettling) {
@@ -356,6 +395,44 @@ void Rig::publish_state(uint32_t now_ms) {
   sink_.publish(Topic::kState, t.c_str(), t.size());
   last_state_ms_ = now_ms;
   dirty_ = false;
+}
+
+Err Rig::jog(bool arc, float delta, uint32_t now_ms, Text& msg) {
+  if (mode_ == Mode::kEstop) return refuse(msg, "jog refused: e-stop latched", Err::kEstop);
+  if (mode_ == Mode::kFault) return refuse(msg, "jog refused: fault latched", Err::kFault);
+  if (running()) {
+    msg.s("jog refused while ").s(mode_name(mode_));
+    return Err::kBusy;
+  }
+  Command c;
+  memset(&c, 0, sizeof(c));
+  memcpy(c.id, "console", 8);
+  c.op = Op::kMove;
+  float from = arc ? arc_.position() : table_.position();
+  float to = from + delta;
+  ConfigKey lo = arc ? kArcMin : kTableMin, hi = arc ? kArcMax : kTableMax;
+  if (arc && !homed_) {
+    if (fabsf(delta) > kJogUnhomedMax) {
+      msg.s("unhomed: arc jog at most ").num(kJogUnhomedMax).s(" deg");
+      return Err::kRange;
+    }
+  } else if (!(to >= cfg_[lo] && to <= cfg_[hi])) {
+    msg.s(arc ? "arc " : "table ").num(to).s(" outside [").num(cfg_[lo]).s(", ").num(cfg_[hi]).c(']');
+    return Err::kRange;
+  }
+  if (arc) {
+    c.has_arc = true;
+    c.arc = to;
+  } else {
+    c.has_table = true;
+    c.table = to;
+  }
+  if (!homed_) {  // the targets of an unhomed rig are wherever it stands
+    arc_target_ = arc_.position();
+    table_target_ = table_.position();
+  }
+  start_move(c, now_ms);
+  return Err::kOk;
 }
 
 void Rig::write_config(Text& out) const {

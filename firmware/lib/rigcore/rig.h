@@ -19,8 +19,14 @@ constexpr const char* kFirmwareVersion = "1.0.0";
 constexpr int kEventQueue = 4;
 // Bytes of one event or state payload, NUL included (a state is about 200).
 constexpr size_t kOutMax = 320;
-// Homing seeks at most this far before it gives up (more than any arc can travel).
-constexpr float kHomeSeekSpan = 400.0f;
+// Homing's first, fast approach seeks at most the arc's travel (arc_max - arc_home) plus this;
+// the second approaches at a quarter of arc_home_speed, at most twice home_backoff.
+constexpr float kHomeSeekMargin = 10.0f;
+constexpr float kHomeSlowDivisor = 4.0f;
+// An input (endstop, e-stop switch) counts as changed once it has read the same for this long.
+constexpr uint32_t kDebounceMs = 2;
+// A console jog before homing moves the arc at most this far (bring-up: which way is up?).
+constexpr float kJogUnhomedMax = 10.0f;
 // Work units per loop(): two axis runs, one transition, the queued events, one state report.
 constexpr uint8_t kMaxLoopWork = 2 + 1 + kEventQueue + 1;
 
@@ -43,11 +49,17 @@ class Rig {
   Err execute(const Command& cmd, uint32_t now_ms, Text& msg);
   // Publish queued events, then the state if it changed.
   void flush(uint32_t now_ms);
+  // Console jog: one axis by delta degrees from where it is. Homed (idle): a move with the
+  // limits of any move, events under id "console". Unhomed: the arc at most kJogUnhomedMax.
+  Err jog(bool arc, float delta, uint32_t now_ms, Text& msg);
 
   void write_config(Text& out) const;
   const Config& config() const { return cfg_; }
   Mode mode() const { return mode_; }
   bool homed() const { return homed_; }
+  float arc_position() const { return arc_.position(); }
+  float table_position() const { return table_.position(); }
+  bool endstop() const { return endstop_.state; }
   // The device must not block (e.g. reconnect) while this is true.
   bool axes_moving() const { return arc_.moving() || table_.moving(); }
   uint32_t uptime_ms(uint32_t now_ms) const { return now_ms - boot_ms_; }
@@ -59,7 +71,23 @@ class Rig {
 
  private:
   enum class EvKind : uint8_t { kBoot, kHomed, kArrived, kStopped, kEstop, kFault };
-  enum class HomePhase : uint8_t { kSeek, kBackoff };
+  enum class HomePhase : uint8_t { kSeekFast, kBackoffFirst, kSeekSlow, kBackoff };
+  struct Debounced {
+    bool state = false;
+    bool raw = false;
+    uint32_t since = 0;
+    void reset(bool level, uint32_t now_ms) {
+      state = raw = level;
+      since = now_ms;
+    }
+    void update(bool level, uint32_t now_ms) {
+      if (level != raw) {
+        raw = level;
+        since = now_ms;
+      }
+      if (raw != state && now_ms - since >= kDebounceMs) state = raw;
+    }
+  };
   struct Pending {
     EvKind kind;
     uint8_t code;  // StopReason or Fault
@@ -79,6 +107,8 @@ class Rig {
   void latch_fault(Fault f, uint32_t now_ms);
   Err do_set_config(const Command& cmd, Text& msg);
   void step_homing(uint32_t now_ms);
+  void home_approach(bool fast);
+  Mode rest_mode() const { return homed_ ? Mode::kIdle : Mode::kUnhomed; }
   void step_moving(uint32_t now_ms);
   void publish_event(const Pending& p);
   void publish_state(uint32_t now_ms);
@@ -90,7 +120,10 @@ class Rig {
   Sink& sink_;
   Config cfg_;
   Mode mode_ = Mode::kUnhomed;
-  HomePhase phase_ = HomePhase::kSeek;
+  HomePhase phase_ = HomePhase::kSeekFast;
+  Debounced endstop_;
+  Debounced estop_in_;
+  bool endstop_at_start_ = false;  // the move began on the endstop (a jog off it)
   bool homed_ = false;
   bool stopping_ = false;
   bool boot_sent_ = false;
