@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("radiance.commands.train", "train a model on a dataset into a run directory"),
     "eval": ("radiance.commands.evaluate", "score a run on its held-out views (eval.json, renders/)"),
     "export": ("radiance.commands.export", "export a trained run to ONNX"),
+    "mesh": ("radiance.commands.mesh", "the scanned object as an STL/PLY/glTF mesh at true scale"),
     "models": ("radiance.commands.models", "list the models and their options (--json for services)"),
 }
 

@@ -1,0 +1,58 @@
+"""`radiance mesh RUN --out part.stl|ply|glb`: the scanned object as a mesh at true scale.
+
+Parses options only; the extraction is in radiance.mesh.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from radiance.errors import RadianceError
+from radiance.mesh import DEFAULT_HIDDEN, DEFAULT_THRESHOLD, FORMATS, MeshOptions, extract_mesh, parse_box, write_mesh
+
+
+def _box(text: str):
+    # argparse reports only its own error types as a usage line; anything else would be a traceback.
+    try:
+        return parse_box(text)
+    except RadianceError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", type=Path, help="run directory written by `radiance train`")
+    p.add_argument("--out", type=Path, required=True,
+                   help=f"mesh file: {', '.join(FORMATS)} (STL and PLY in millimetres, glTF in metres)")
+    p.add_argument("--resolution", type=int, default=MeshOptions.resolution,
+                   help=f"grid points along the box's longest side (default {MeshOptions.resolution})")
+    p.add_argument("--threshold", type=float,
+                   help=f"surface density, 1 / world unit (default {DEFAULT_THRESHOLD:g}, for the fast field)")
+    p.add_argument("--hidden", type=float, default=DEFAULT_HIDDEN,
+                   help=f"optical depth from outside past which a point is inside whatever its density "
+                        f"(default {DEFAULT_HIDDEN:g})")
+    p.add_argument("--box", type=_box, metavar="X0,Y0,Z0,X1,Y1,Z1",
+                   help="extract within this box (world units); default the object box the scan records, "
+                        "cut at the turntable's top plane")
+    p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations (default 0)")
+    p.add_argument("--faces", type=int, help="decimate to about this many triangles")
+    p.add_argument("--checkpoint", type=Path, help="mesh this checkpoint instead of the run's latest")
+    p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    options = MeshOptions(resolution=args.resolution, threshold=args.threshold, hidden=args.hidden, box=args.box,
+                          smooth=args.smooth, faces=args.faces)
+    mesh = extract_mesh(args.run, options, checkpoint=args.checkpoint)
+    unit = write_mesh(mesh, args.out)
+    scale = 1000.0 if unit == "mm" else 1.0
+    size = " x ".join(f"{scale * e:.4g}" for e in mesh.vertices.max(0) - mesh.vertices.min(0))
+    info = mesh.info
+    print(f"{len(mesh.faces)} faces, {'watertight' if info['watertight'] else 'not watertight'}, {size} {unit} "
+          f"(threshold {info['threshold']:g}, {info['resolution']} points across {info['box_source']}) "
+          f"in {info['timing_s']['total']:.1f} s -> {args.out}")
+    return 0

@@ -1,0 +1,432 @@
+"""The scanned object as a triangle mesh: density on a grid through a trained field, marching
+cubes, the largest piece, vertex colours from the field, written as STL/PLY (mm) or glTF (m).
+
+Reads a run and its dataset's recorded object box; it must never train or change the run, and it
+never imports hostd (the turntable is known only through the box the dataset records).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from radiance.atomic import atomic_write_bytes
+from radiance.errors import RadianceError
+
+log = logging.getLogger(__name__)
+
+FORMATS = {".stl": "stl", ".ply": "ply", ".glb": "glb"}
+# STL and PLY carry no unit; CAD tools and slicers read them as millimetres. glTF is metres by its
+# specification, so a .glb keeps the dataset's world units.
+UNIT_SCALE = {"stl": 1000.0, "ply": 1000.0, "glb": 1.0}
+UNIT_NAME = {"stl": "mm", "ply": "mm", "glb": "m"}
+
+# The level set is taken on log density: the fast field's density is exp() of an MLP output, so
+# the logarithm is what varies smoothly between grid points and what marching cubes interpolates
+# linearly. Carved (empty) space gets this floor rather than -inf.
+_LOG_FLOOR = -30.0
+
+
+# Optical depth from outside beyond which a point counts as inside whatever its density: e^-3 is
+# 5 % of the light. The field is free to leave any density deep inside an opaque object (no ray
+# sees it), and such pockets would otherwise come out as inner shells.
+DEFAULT_HIDDEN = 0.5
+
+# The fast field leaves low density all over its box and renders through its occupancy grid, so a
+# threshold must sit far above that fog and still below the surface's density. 1000 / m makes a
+# surface of 1 mm depth 63 % opaque (1 - e^-1): the scale the camera resolves. Measured on the
+# demo's field (README, Meshes): the Chamfer distance is flat from 300 to 3000 / m.
+DEFAULT_THRESHOLD = 150.0
+
+
+@dataclass(frozen=True)
+class MeshOptions:
+    """How to extract a mesh.
+
+    resolution: grid points along the longest side of the extraction box (voxels are cubes).
+    threshold: density (1 / world unit) of the surface; None = DEFAULT_THRESHOLD.
+    box: (min, max) world corners to extract within; None = the dataset's recorded object box
+    (its bottom is the turntable's top plane), else the run's scene box.
+    margin: how far beyond the recorded object box (world units) the grid reaches, except below
+    it, where the turntable is cut.
+    smooth: Taubin smoothing iterations (0 = none). faces: decimate to about this many triangles.
+    chunk: points per field evaluation; bounds the memory a grid of any size needs.
+    """
+
+    resolution: int = 256
+    threshold: float | None = None
+    box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    margin: float = 0.005
+    hidden: float = DEFAULT_HIDDEN
+    smooth: int = 0
+    faces: int | None = None
+    chunk: int = 1 << 18
+
+
+
+@dataclass
+class Mesh:
+    """A mesh in the dataset's world frame (metres): vertices (V, 3) float64, faces (F, 3) int64,
+    colours (V, 3) uint8 (or None), and what was done to make it."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colours: np.ndarray | None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def trimesh(self) -> Any:
+        import trimesh
+
+        colours = None if self.colours is None else np.concatenate(
+            [self.colours, np.full((len(self.colours), 1), 255, np.uint8)], axis=1)
+        return trimesh.Trimesh(self.vertices, self.faces, vertex_colors=colours, process=False)
+
+
+# -- the extraction box ---------------------------------------------------------------------------
+
+
+def recorded_object_box(data: Path | str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The object's box an ArcScan scan records (`arcscan.scene_aabb` in transforms.json, world
+    units, its bottom on the turntable's top plane), or None when the dataset has none."""
+    path = Path(data)
+    if path.is_dir():
+        path = path / "transforms.json"
+    if path.suffix != ".json" or not path.is_file():
+        return None
+    try:
+        block = json.loads(path.read_text()).get("arcscan")
+    except (OSError, ValueError):
+        return None
+    if not isinstance(block, dict) or "scene_aabb" not in block:
+        return None
+    try:
+        lo, hi = (np.asarray(c, dtype=np.float64) for c in block["scene_aabb"])
+    except (TypeError, ValueError):
+        lo = hi = np.zeros(0)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo)) or not np.all(hi > lo):
+        raise RadianceError(f"{path}: arcscan.scene_aabb must be [[x, y, z], [x, y, z]] with min < max, "
+                            f"got {block['scene_aabb']!r}")
+    return lo, hi
+
+
+def parse_box(text: str) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """'x0,y0,z0,x1,y1,z1' (world units) -> (min, max); a clear error for anything else."""
+    try:
+        v = [float(s) for s in text.replace(" ", "").split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6 or not all(math.isfinite(x) for x in v):
+        raise RadianceError(f"--box must be six numbers x0,y0,z0,x1,y1,z1 (world units), got {text!r}")
+    lo, hi = tuple(v[:3]), tuple(v[3:])
+    if not all(b > a for a, b in zip(lo, hi)):
+        raise RadianceError(f"--box {text!r}: each max must exceed its min")
+    return lo, hi  # type: ignore[return-value]
+
+
+def extraction_box(scene_min: np.ndarray, scene_max: np.ndarray, options: MeshOptions,
+                   recorded: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray, str]:
+    """(min, max, where it came from): the explicit box, else the recorded object box grown by the
+    margin on every side but the bottom (the turntable's top plane), else the scene box; always
+    clipped to the scene box, outside which the field was never trained."""
+    if options.box is not None:
+        lo, hi, source = np.asarray(options.box[0], float), np.asarray(options.box[1], float), "--box"
+    elif recorded is not None:
+        lo, hi = recorded[0].copy(), recorded[1] + options.margin
+        lo[:2] -= options.margin
+        source = "the dataset's object box, cut at the turntable's top plane"
+    else:
+        lo, hi, source = scene_min.astype(float), scene_max.astype(float), "the scene box (no object box recorded)"
+    lo, hi = np.maximum(lo, scene_min), np.minimum(hi, scene_max)
+    if not np.all(hi > lo):
+        raise RadianceError(f"the extraction box ({source}) does not overlap the run's scene box "
+                            f"{scene_min.round(4).tolist()} .. {scene_max.round(4).tolist()}")
+    return lo, hi, source
+
+
+# -- the grid -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Grid points origin + index * voxel, shape (nx, ny, nz), one voxel beyond the box on every
+    side, so that the level set is closed (those points are outside by construction)."""
+
+    origin: np.ndarray
+    voxel: float
+    shape: tuple[int, int, int]
+    box_min: np.ndarray
+    box_max: np.ndarray
+
+    @classmethod
+    def around(cls, lo: np.ndarray, hi: np.ndarray, resolution: int) -> "Grid":
+        if not 8 <= resolution <= 1024:
+            raise RadianceError(f"--resolution must be in 8..1024, got {resolution}")
+        voxel = float(np.max(hi - lo)) / (resolution - 1)
+        n = np.ceil((hi - lo) / voxel - 1e-9).astype(int) + 1
+        # Centre the grid on the box so the slack of the rounding is shared by both sides.
+        origin = 0.5 * (lo + hi) - 0.5 * (n - 1) * voxel - voxel
+        return cls(origin, voxel, tuple(int(v) + 2 for v in n), lo, hi)  # type: ignore[arg-type]
+
+    def points(self, k0: int, k1: int) -> np.ndarray:
+        """World points of z-slices k0..k1-1, x fastest... in (nx, ny, k) order, flattened (N, 3)."""
+        nx, ny, _ = self.shape
+        i, j, k = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(k0, k1), indexing="ij")
+        return self.origin + self.voxel * np.stack([i, j, k], -1).reshape(-1, 3).astype(np.float64)
+
+
+def _box_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance to the nearest face of the box, positive inside; exact (linear) near each face."""
+    return np.minimum(points - lo, hi - points).min(axis=1)
+
+
+def _point_field(model: Any, run_dir: Path) -> Any:
+    """density(points) and query(points, directions) of the run's field, carved by its occupancy
+    grid (the fog it leaves in empty cells is never rendered, so it is not the object either)."""
+    from radiance.distill import as_point_field
+
+    try:
+        return as_point_field(model)
+    except RadianceError:
+        raise RadianceError(f"{run_dir}: its model ({type(model).__name__}) has no density field to mesh") from None
+
+
+@torch.no_grad()
+def log_density_grid(density: Callable[[Tensor], Tensor], grid: Grid, chunk: int,
+                     skip: Callable[[Tensor], Tensor] | None = None) -> tuple[np.ndarray, float]:
+    """float32 (nx, ny, nz) log density at the grid points inside the box, _LOG_FLOOR outside it
+    (what lies outside is cut away, the turntable below its top plane among it). Evaluated in
+    z-slabs of at most `chunk` points; `skip(points) -> bool` marks points known empty (an
+    occupancy grid), which are not evaluated at all. Also returns the highest density met."""
+    nx, ny, nz = grid.shape
+    out = np.full((nx, ny, nz), _LOG_FLOOR, dtype=np.float32)
+    per_slab = max(1, chunk // (nx * ny))
+    top = _LOG_FLOOR
+    for k0 in range(0, nz, per_slab):
+        k1 = min(nz, k0 + per_slab)
+        pts = grid.points(k0, k1)
+        live = _box_distance(pts, grid.box_min, grid.box_max) >= 0
+        pts_t = torch.from_numpy(pts[live]).float()
+        if skip is not None and len(pts_t):
+            empty = skip(pts_t).numpy()
+            live[np.flatnonzero(live)[empty]] = False
+            pts_t = pts_t[torch.from_numpy(~empty)]
+        if len(pts_t):
+            value = np.full(len(pts), _LOG_FLOOR, dtype=np.float32)
+            value[live] = torch.log(density(pts_t).float().clamp(min=1e-30)).numpy()
+            top = max(top, float(value[live].max()))
+            out[:, :, k0:k1] = value.reshape(nx, ny, k1 - k0)
+    return out, math.exp(top) if top > _LOG_FLOOR else 0.0
+
+
+def hidden_depth(log_sigma: np.ndarray, voxel: float) -> np.ndarray:
+    """float32 (nx, ny, nz): the optical depth between each grid point and the outside along the
+    least obstructed of five axis directions (from above, and from either side along x and y;
+    from below is the turntable). Large where no light reaches: inside the object."""
+    nx, ny, nz = log_sigma.shape
+    best = np.empty_like(log_sigma)
+    # Per z-slab for x and y (independent rows), per y-slab for z, so the temporaries stay small.
+    for k in range(nz):
+        tau = np.exp(log_sigma[:, :, k]) * voxel
+        d = np.minimum(np.cumsum(tau, 0), np.cumsum(tau[::-1], 0)[::-1])
+        d = np.minimum(d, np.minimum(np.cumsum(tau, 1), np.cumsum(tau[:, ::-1], 1)[:, ::-1]))
+        best[:, :, k] = d
+    for j in range(ny):
+        tau = np.exp(log_sigma[:, j, :]) * voxel
+        np.minimum(best[:, j, :], np.cumsum(tau[:, ::-1], 1)[:, ::-1], out=best[:, j, :])
+    return best
+
+
+def level_grid(log_sigma: np.ndarray, grid: Grid, threshold: float, hidden: float) -> np.ndarray:
+    """In place, float32: positive inside the object, zero on its surface. Inside is where the
+    density is above `threshold`, or where less than e^-hidden of the light from outside arrives
+    (see hidden_depth); capped by the distance in voxels to the box's faces, so the box cuts the
+    object with flat, exact faces (the turntable's top plane among them)."""
+    od = hidden_depth(log_sigma, grid.voxel)
+    log_t, log_h = math.log(threshold), math.log(hidden)
+    nx, ny, nz = grid.shape
+    for k in range(nz):
+        cap = _box_distance(grid.points(k, k + 1), grid.box_min, grid.box_max).reshape(nx, ny) / grid.voxel
+        hid = np.log(np.maximum(od[:, :, k], 1e-30)) - log_h
+        log_sigma[:, :, k] = np.minimum(np.maximum(log_sigma[:, :, k] - log_t, hid), cap)
+    return log_sigma
+
+
+# -- the surface ----------------------------------------------------------------------------------
+
+
+def _largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Faces of the connected piece with the most faces, vertices renumbered; and how many pieces."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(vertices)
+    rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+    count, label = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
+    face_label = label[faces[:, 0]]
+    keep = face_label == np.bincount(face_label).argmax()
+    faces = faces[keep]
+    used = np.unique(faces)
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[faces], int(count)
+
+
+def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation (Open3D's, installed already for the simulated world)."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces.astype(np.int32)))
+    m = m.simplify_quadric_decimation(int(target))
+    m.remove_unreferenced_vertices()
+    return np.asarray(m.vertices), np.asarray(m.triangles).astype(np.int64)
+
+
+@torch.no_grad()
+def vertex_colours(query: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]], vertices: np.ndarray,
+                   normals: np.ndarray, voxel: float, chunk: int) -> np.ndarray:
+    """uint8 (V, 3): the field's colour half a voxel inside each vertex, seen head-on (looking
+    along -normal). The level set sits where density starts; the colour that rendering shows
+    comes from just behind it."""
+    out = []
+    for s in range(0, len(vertices), chunk):
+        n = torch.from_numpy(normals[s:s + chunk]).float()
+        p = torch.from_numpy(vertices[s:s + chunk]).float() - 0.5 * voxel * n
+        _, rgb = query(p, -n)
+        out.append(rgb.float().clamp(0, 1).numpy())
+    rgb = np.concatenate(out) if out else np.zeros((0, 3))
+    return np.round(rgb * 255).astype(np.uint8)
+
+
+def fill_cavities(levels: np.ndarray) -> int:
+    """Raise every below-threshold region that the outside cannot reach to just above the level,
+    in place; returns how many grid points that changed. The field is free to leave any density
+    deep inside an opaque object (no ray ever sees it), and such pockets would otherwise come out
+    as inner shells: surface that is not there, and volume that is missing."""
+    from scipy import ndimage
+
+    outside = levels <= 0
+    labels, _ = ndimage.label(outside)
+    # The grid's outermost layer lies outside the box by construction: one connected region.
+    pocket = outside & (labels != labels[0, 0, 0])
+    del labels, outside
+    count = int(pocket.sum())
+    if count:
+        levels[pocket] = np.float32(0.5)
+    return count
+
+
+def surface_from_levels(levels: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes on the zero level, in world coordinates, faces oriented outward."""
+    from skimage.measure import marching_cubes
+
+    verts, faces, _, _ = marching_cubes(levels, level=0.0, spacing=(grid.voxel,) * 3, allow_degenerate=False)
+    verts = verts.astype(np.float64) + grid.origin
+    faces = faces.astype(np.int64)
+    tri = verts[faces]
+    if np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() < 0:
+        faces = faces[:, ::-1].copy()
+    return verts, faces
+
+
+def extract_mesh(run_dir: Path | str, options: MeshOptions | None = None, checkpoint: Path | None = None) -> Mesh:
+    """The run's object as a mesh (see the module docstring); RadianceError naming the run and the
+    value when there is no surface to take."""
+    from radiance.evaluation import load_run
+    from radiance.training import read_config
+
+    options = options or MeshOptions()
+    run_dir = Path(run_dir)
+    threshold = DEFAULT_THRESHOLD if options.threshold is None else float(options.threshold)
+    if not (math.isfinite(threshold) and threshold > 0):
+        raise RadianceError(f"--threshold must be a positive density (1 / world unit), got {options.threshold}")
+    if options.faces is not None and options.faces < 4:
+        raise RadianceError(f"--faces must be at least 4, got {options.faces}")
+    if options.smooth < 0:
+        raise RadianceError(f"--smooth must be 0 or more, got {options.smooth}")
+    t0 = time.perf_counter()
+    cfg = read_config(run_dir)
+    model, dataset, ckpt = load_run(run_dir, checkpoint)
+    model.eval()
+    points = _point_field(model, run_dir)
+    scene = dataset.scene
+    lo, hi, source = extraction_box(np.asarray(scene.aabb_min), np.asarray(scene.aabb_max), options,
+                                    recorded_object_box(cfg.data) if options.box is None else None)
+    grid = Grid.around(lo, hi, options.resolution)
+    occupancy = getattr(model, "grid", None)
+    skip = None if occupancy is None else (lambda p: ~occupancy.is_occupied(p))
+    t_load = time.perf_counter()
+    levels, top = log_density_grid(points.density, grid, options.chunk, skip)
+    levels = level_grid(levels, grid, threshold, options.hidden)
+    t_grid = time.perf_counter()
+    name = f"{run_dir} at threshold {threshold:g}"
+    if float(levels.max()) <= 0:
+        raise RadianceError(f"{name}: no surface, nothing in the box is above the threshold or hidden from "
+                            f"outside (highest density {top:.3g}); pass a lower --threshold")
+    inner = levels[1:-1, 1:-1, 1:-1]
+    if float(inner.min()) > 0:
+        raise RadianceError(f"{name}: no surface, the whole box is above the threshold; pass a higher --threshold")
+    filled = fill_cavities(levels)
+    verts, faces = surface_from_levels(levels, grid)
+    del levels
+    if len(faces) == 0:
+        raise RadianceError(f"{name}: the level set is empty")
+    verts, faces, pieces = _largest_component(verts, faces)
+    t_mc = time.perf_counter()
+    import trimesh
+
+    # No vertex merging: marching cubes already shares vertices, and merging two that lie closer
+    # than trimesh's tolerance makes edges with four faces.
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    if options.smooth:
+        trimesh.smoothing.filter_taubin(mesh, iterations=options.smooth)
+    if options.faces is not None and len(mesh.faces) > options.faces:
+        v, f = _simplify(np.asarray(mesh.vertices), np.asarray(mesh.faces), options.faces)
+        mesh = trimesh.Trimesh(v, f, process=False)
+    colours = vertex_colours(points.query, np.array(mesh.vertices), np.array(mesh.vertex_normals), grid.voxel,
+                             options.chunk)
+    t_end = time.perf_counter()
+    info = {
+        "run": str(run_dir),
+        "model": cfg.model,
+        "step": int(ckpt.get("step", 0)),
+        "threshold": threshold,
+        "resolution": options.resolution,
+        "grid_shape": list(grid.shape),
+        "voxel": grid.voxel,
+        "box": [lo.tolist(), hi.tolist()],
+        "box_source": source,
+        "pieces": pieces,
+        "cavity_points_filled": filled,
+        "smooth": options.smooth,
+        "watertight": bool(mesh.is_watertight),
+        "timing_s": {"load": round(t_load - t0, 3), "grid": round(t_grid - t_load, 3),
+                     "surface": round(t_mc - t_grid, 3), "finish": round(t_end - t_mc, 3),
+                     "total": round(t_end - t0, 3)},
+    }
+    log.info("mesh of %s: %d faces from %d pieces in %.1f s", run_dir, len(mesh.faces), pieces, t_end - t0)
+    return Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), colours, info)
+
+
+def write_mesh(mesh: Mesh, path: Path | str) -> str:
+    """Write `mesh` to `path` (.stl, .ply or .glb) atomically; returns the unit written ('mm' or 'm')."""
+    path = Path(path)
+    kind = FORMATS.get(path.suffix.lower())
+    if kind is None:
+        raise RadianceError(f"{path}: unknown mesh format {path.suffix!r}; use one of {', '.join(FORMATS)}")
+    tm = mesh.trimesh()
+    tm.apply_scale(UNIT_SCALE[kind])
+    if kind == "stl":
+        tm.visual = type(tm.visual)()  # STL holds no colour
+    data = tm.export(file_type=kind)
+    atomic_write_bytes(path, data if isinstance(data, bytes) else data.encode())
+    return UNIT_NAME[kind]
