@@ -84,6 +84,16 @@ if(ARCSCAN_FIRMWARE_TESTS)
     ARCSCAN_VECTORS_DIR="${ARCSCAN_ROOT}/protocol/vectors")
   gtest_discover_tests(firmware_tests DISCOVERY_TIMEOUT 30)
 
+  # The glue in the host build, against a real mosquitto: one board per process, which is
+  # what gtest_discover_tests gives (each test is its own ctest run).
+  file(GLOB GLUE_TEST_SOURCES CONFIGURE_DEPENDS ${ARCSCAN_ROOT}/tests/firmware/host/*.cpp)
+  add_executable(firmware_glue_tests ${GLUE_TEST_SOURCES})
+  target_include_directories(firmware_glue_tests PRIVATE ${ARCSCAN_ROOT}/tests/firmware/host
+                             ${MOSQUITTO_INCLUDE})
+  target_link_libraries(firmware_glue_tests PRIVATE firmware_glue_host ${MOSQUITTO_LIB}
+                        GTest::gtest GTest::gtest_main)
+  gtest_discover_tests(firmware_glue_tests DISCOVERY_TIMEOUT 30 PROPERTIES TIMEOUT 120)
+
   # "No heap after start": rigcore must not even reference an allocator, nor stdio.
   add_test(NAME Rigcore.ReferencesNoAllocatorAndNoStdio
            COMMAND sh -c "nm -u -C $<TARGET_FILE:rigcore> | grep -E 'malloc|calloc|realloc|free$|operator new|operator delete|printf|puts|fopen' && exit 1 || exit 0")

@@ -70,8 +70,9 @@ bool settings_set(Settings* s, const char* key, const char* value, const char** 
   for (size_t i = 0; i < n; ++i) {
     if (strcmp(f[i].name, key) != 0) continue;
     if (f[i].number) {
-      long v = strtol(value, nullptr, 10);
-      if (v < 1 || v > 65535) {
+      char* end = nullptr;
+      long v = strtol(value, &end, 10);
+      if (end == value || *end != '\0' || v < 1 || v > 65535) {
         *why = "broker_port must be 1-65535";
         return false;
       }
