@@ -63,7 +63,7 @@ class ModelCatalogue:
             log.error("cannot list radiance's models: %s", self._error)
         self._done.set()
 
-    def get(self, timeout: float = 120.0) -> dict[str, Any]:
+    def get(self, timeout: float = 60.0) -> dict[str, Any]:
         if not self._done.wait(timeout):
             raise HostdError("radiance's model list is not ready yet; try again in a moment")
         if self._models is None:
@@ -248,6 +248,9 @@ class StageRunner:
             event = msg.get("event")
             if event == "start":
                 result["resumed_from"] = int(msg.get("step", 0))
+                # In the record at once: where a training went on from is what a user checks
+                # after a restart.
+                self.store.stage_update(job.id, stage, {"resumed_from": result["resumed_from"]})
                 if result["resumed_from"]:
                     log.info("job %s: training resumes at step %d", job.id, result["resumed_from"])
             elif event in ("progress", "done"):

@@ -485,7 +485,7 @@ class Service:
         with self._lock:
             running = {job_id: claim.stage for job_id, claim in self._claims.items()}
         capture = next((j for j, s in running.items() if s == "capture"), None)
-        return {"running": capture, "stages": running,
+        return {"running": capture, "busy": running,
                 "jobs": [self._job_record(j) for j in self.store.list(10)], "rig": rig}
 
     def _op_list(self, request: dict[str, Any]) -> dict[str, Any]:

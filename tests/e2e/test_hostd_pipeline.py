@@ -95,8 +95,8 @@ def test_one_start_request_captures_trains_evaluates_and_exports(tmp_path):
         hostd.stop()
 
 
-def test_kill_9_during_training_resumes_from_its_checkpoint_and_pause_resume_continue(tmp_path):
-    steps = 60
+def test_pause_and_kill_9_during_training_resume_from_its_checkpoint_to_the_same_step_count(tmp_path):
+    steps = 200
     data = tmp_path / "data"
     hostd = HostdProc(data, SCAN, pipeline=TRAIN_ONLY).start()
     api = hostd.api()
@@ -104,27 +104,32 @@ def test_kill_9_during_training_resumes_from_its_checkpoint_and_pause_resume_con
         ack = api.request("start", views=8, holdout=1, train={"steps": steps})
         job, run = ack["job"], Path(ack["run_dir"])
         _wait(lambda: _checkpoint_step(run) >= 3, 180, "a training checkpoint")
-        (trainer,) = radiance_children(hostd.proc.pid)
+
+        # pause: the training writes a checkpoint and stops; resume goes on from it
+        assert api.request("pause", job=job)["state"] == "pausing"
+        paused = wait_job(api, job, ("paused",), timeout=60)
+        assert _stage(paused, "train")["state"] == "pending"
+        assert radiance_children(hostd.proc.pid) == []
+        stopped_at = _checkpoint_step(run)
+        api.request("resume", job=job)
+        resumed = _wait(lambda: _stage(api.request("status", job=job)["job"], "train")["result"]
+                        .get("resumed_from") == stopped_at and radiance_children(hostd.proc.pid),
+                        120, "the training resuming after the pause")
+
+        # kill -9 of hostd: its training child dies with it; the next start resumes it
+        _wait(lambda: _checkpoint_step(run) >= stopped_at + 3, 120, "a checkpoint after the resume")
+        (trainer,) = resumed
         api.close()
         hostd.kill9()
         _wait(lambda: not alive(trainer), 10, "the training child ending with hostd")
         killed_at = _checkpoint_step(run)
-        assert 0 < killed_at < steps
-
+        assert stopped_at < killed_at < steps
         hostd.start()
         api = hostd.api()
-        resumed = _wait(lambda: _stage(api.request("status", job=job)["job"], "train")["result"]
-                        .get("resumed_from"), 120, "the training resuming")
-        assert resumed >= killed_at  # from the checkpoint, not from step 0
-
-        assert api.request("pause", job=job)["state"] in ("pausing", "paused")
-        paused = wait_job(api, job, ("paused",), timeout=60)
-        assert _stage(paused, "train")["state"] == "pending"
-        assert radiance_children(hostd.proc.pid) == []
-        api.request("resume", job=job)
         done = wait_job(api, job, ("done", "failed"), timeout=300)
         train = _stage(done, "train")
         assert done["state"] == "done" and train["state"] == "done", done
+        assert train["result"]["resumed_from"] >= killed_at  # from the checkpoint, not step 0
         assert train["result"]["step"] == steps  # the step count of an uninterrupted run
         logged = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
         assert logged == sorted(set(logged)) and logged[-1] == steps  # no step twice
@@ -143,7 +148,20 @@ def test_second_capture_overlaps_the_first_training_cancel_ends_it_and_a_failed_
         first = api.request("start", views=6, holdout=1, train={"steps": 100000})["job"]
         watch.wait_for(lambda n, b: n == "progress" and b.get("job") == first and b["stage"] == "train"
                        and b.get("done", 0) > 0, timeout=180)
-        second = api.request("start", views=6, holdout=1, train=False)["job"]
+        # Long enough (31 views, about 3 s) for an e-stop to land in the middle.
+        second = api.request("start", views=30, holdout=1, train=False)["job"]
+        watch.wait_for(lambda n, b: n == "progress" and b.get("job") == second and b.get("done", 0) >= 2,
+                       timeout=60)
+        # An e-stop stops the capture (its frames kept), never the training beside it.
+        rig_cmd = "arcscan/v1/sim/cmd"
+        watch.client.publish(rig_cmd, json.dumps({"id": "t-estop", "op": "estop"}), qos=1)
+        stopped = wait_job(api, second, ("stopped",), timeout=60)
+        assert 2 <= stopped["done"] < stopped["total"]
+        assert _stage(api.request("status", job=first)["job"], "train")["state"] == "running"
+        watch.client.publish(rig_cmd, json.dumps({"id": "t-reset", "op": "reset"}), qos=1)
+        _wait(lambda: (api.request("status")["rig"]["state"] or {}).get("mode") not in (None, "estop"),
+              30, "the rig leaving e-stop")
+        api.request("resume", job=second)
         scanned = wait_job(api, second, ("done",), timeout=120)
         training = api.request("status", job=first)["job"]
         # The rig captured job 2 while job 1 trained: job 2 did not wait for the CPU.
@@ -151,6 +169,7 @@ def test_second_capture_overlaps_the_first_training_cancel_ends_it_and_a_failed_
         assert _stage(scanned, "capture")["started"] >= _stage(training, "capture")["ended"]
         assert _stage(scanned, "capture")["ended"] > _stage(training, "train")["started"]
 
+        assert api.request("status")["busy"] == {first: "train"}
         (trainer,) = radiance_children(hostd.proc.pid)
         t0 = time.monotonic()
         assert api.request("cancel", job=first)["state"] == "cancelling"
@@ -170,7 +189,7 @@ def test_second_capture_overlaps_the_first_training_cancel_ends_it_and_a_failed_
         error = _stage(failed, "train")["error"]
         assert error.startswith("radiance train: error:") and "transforms.json" in error, error
         assert failed["error"] == f"train: {error}"
-        assert len(list((scan_dir / "images").iterdir())) == 7  # the scan is untouched
+        assert len(list((scan_dir / "images").iterdir())) == 31  # the scan is untouched
         assert watch.violations == []
     finally:
         api.close()

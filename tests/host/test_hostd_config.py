@@ -109,3 +109,24 @@ def test_json_logs_are_one_object_per_line_with_extra_fields():
     record.frames = 24
     line = json.loads(JsonFormatter().format(record))
     assert line["msg"] == "job j1 done" and line["level"] == "info" and line["frames"] == 24
+
+
+def test_pipeline_defaults_train_everything_and_bad_values_name_the_key(tmp_path):
+    cfg = load(None, tmp_path / "data")
+    p = cfg.pipeline
+    assert (p.train, p.model, p.minutes, p.downscale, p.evaluate, p.export, p.max_trainings) == (
+        True, "fast", 3.0, 4, True, True, 1)
+    assert cfg.runs_dir == tmp_path / "data" / "runs"
+    path = tmp_path / "hostd.toml"
+    path.write_text('[pipeline]\nmodel = "tinynerf"\nminutes = 8\nexport_args = ["--fit-iterations", "50"]\n')
+    cfg = load(path, tmp_path / "data")
+    assert (cfg.pipeline.model, cfg.pipeline.minutes, cfg.pipeline.export_args) == (
+        "tinynerf", 8.0, ["--fit-iterations", "50"])
+    for text, words in (("minutes = -1", "pipeline.minutes -1.0 must be > 0"),
+                        ("max_trainings = 0", "pipeline.max_trainings 0 must be at least 1"),
+                        ("nice = 40", "pipeline.nice 40 must be 0-19"),
+                        ("export_args = [1]", "export_args: must be a list of strings"),
+                        ("warp = 1", "pipeline.warp: unknown setting")):
+        path.write_text(f"[pipeline]\n{text}\n")
+        with pytest.raises(ConfigError, match=words.replace(".", r"\.").replace("[", r"\[")):
+            load(path, tmp_path / "data")

@@ -17,6 +17,8 @@ from hostd.errors import HostdError
 
 __all__ = ["ApiClient", "END_STATES", "register", "wait_for_job"]
 
+REQUEST_TIMEOUT_S = 90.0  # start and train: longer than hostd waits for radiance's model list
+
 
 def _api(args: argparse.Namespace) -> ApiClient:
     ep = endpoint(args)
@@ -86,7 +88,8 @@ def _start(args: argparse.Namespace) -> int:
     elif training_fields(args):
         fields["train"] = training_fields(args)
     with _api(args) as api:
-        ack = api.request("start", **fields)
+        # A hostd just started may still be reading radiance's model list (a few seconds).
+        ack = api.request("start", timeout=REQUEST_TIMEOUT_S, **fields)
         stages = " -> ".join(ack.get("stages") or ["capture"])
         print(f"job {ack['job']}: {ack['total']} views ({ack.get('holdout', 0)} held out), "
               f"about {fmt_eta(ack.get('estimate_s'))} of capture, into {ack['scan_dir']}; {stages}")
@@ -99,7 +102,7 @@ def _start(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     with _api(args) as api:
-        ack = api.request("train", scan=args.job, **training_fields(args))
+        ack = api.request("train", timeout=REQUEST_TIMEOUT_S, scan=args.job, **training_fields(args))
         t = ack.get("train") or {}
         budget = f"{t['steps']} steps" if "steps" in t else f"{t.get('minutes', 0):g} min"
         print(f"job {ack['job']}: {t.get('model')} for {budget} on {ack['scan_dir']} -> {ack['run_dir']}; "
