@@ -170,9 +170,13 @@ void Board::boot() { setup(); }
 uint64_t Board::step() {
   hostsim::advance_ms(1);
   uint64_t before = hostsim::waited_us();
+  auto t0 = std::chrono::steady_clock::now();
   loop();
+  auto wall = std::chrono::duration_cast<std::chrono::microseconds>(
+                  std::chrono::steady_clock::now() - t0).count();
   uint64_t waited = hostsim::waited_us() - before;
   if (waited > worst_wait_us) worst_wait_us = waited;
+  if (static_cast<uint64_t>(wall) > worst_loop_wall_us) worst_loop_wall_us = static_cast<uint64_t>(wall);
   return waited;
 }
 

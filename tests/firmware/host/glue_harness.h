@@ -72,7 +72,8 @@ class Board {
   std::string console(const std::string& line);  // feeds a line, runs 5 ms, returns output
   std::string fs_path(const std::string& name) const { return dir_ + "/fs/" + name; }
   std::string eeprom_path() const { return dir_ + "/eeprom.bin"; }
-  uint64_t worst_wait_us = 0;
+  uint64_t worst_wait_us = 0;       // simulated time loop() spent waiting, worst call
+  uint64_t worst_loop_wall_us = 0;  // host CPU time of the slowest loop() call (information)
 
  private:
   std::string dir_;

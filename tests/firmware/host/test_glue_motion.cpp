@@ -50,10 +50,14 @@ TEST(GlueStall, LoopNeverWaitsWhileTheSocketStallsDuringAMove) {
   sub.publish("arcscan/v1/g1/cmd", R"({"id":"m1","op":"move","arc":60})");
   ASSERT_TRUE(b.run_until([&] { return mode_is(sub, "moving"); }, 2000));
   hostsim::net_set_stalled(true);
-  b.worst_wait_us = 0;
+  b.worst_wait_us = b.worst_loop_wall_us = 0;
   b.run(5000);  // 5 s: the send buffer fills within a second of 5 Hz states
   EXPECT_LE(b.worst_wait_us, kLoopWaitBoundUs);
   EXPECT_EQ(b.worst_wait_us, 0u);
+  printf("5 s stall while moving: worst loop() wait %llu us (simulated), slowest loop() on this "
+         "host %llu us\n",
+         static_cast<unsigned long long>(b.worst_wait_us),
+         static_cast<unsigned long long>(b.worst_loop_wall_us));
   hostsim::net_set_stalled(false);
   // The link was never dropped (5 s < keepalive) and the latest state goes out at once.
   ASSERT_TRUE(b.run_until([&] { return sub.has("/event", "\"arrived\""); }, 5000));
