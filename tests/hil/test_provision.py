@@ -1,8 +1,9 @@
-"""`arcscan rig provision` over a serial port: what it writes, reads back, saves, and what it
-reports when the rig is missing, silent or refuses.
+"""`arcscan rig provision`: what it reports when the rig is missing, silent, refuses a value,
+or reads back something else, and the input it refuses before opening a port.
 
-The console here is FakeConsole, a stand-in for the firmware's host build (rig-host) that
-answers the console contract on a pty; it is replaced by rig-host once that build exists.
+The consoles here are FakeConsole, a console on a pty that answers the firmware's console
+contract but misbehaves on purpose (rig-host, the real firmware, does not): the run against the
+real firmware is tests/hil/test_provision_rig_host.py.
 """
 
 from __future__ import annotations
@@ -27,15 +28,15 @@ SECRETS = {"wifi_pass": "correct horse battery", "mqtt_pass": "mqtt-Secret-42"}
 class FakeConsole:
     """The console contract on a pty, as a thread: `set`/`get`/`show`/`save`/`reboot`, every
     reply `ok ...` or `error: ...`, `show` closed by `ok`, passwords masked as `(set)`.
-    `refuse`, `drop_from_show`, `silent` and `show_in_clear` make it misbehave on purpose."""
+    `refuse`, `drop_from_show` and `show_in_clear` make it misbehave on purpose."""
 
     KEYS = ("wifi_ssid", "wifi_pass", "broker_host", "broker_port", "mqtt_user", "mqtt_pass",
             "rig_id", "ota_pass")
 
     def __init__(self, saved: Path, refuse: str = "", drop_from_show: str = "",
-                 silent: bool = False, show_in_clear: bool = False) -> None:
+                 show_in_clear: bool = False) -> None:
         self.saved_path = saved
-        self.refuse, self.drop, self.silent, self.clear = refuse, drop_from_show, silent, show_in_clear
+        self.refuse, self.drop, self.clear = refuse, drop_from_show, show_in_clear
         self.values = {k: "" for k in self.KEYS} | {"broker_port": "1883", "rig_id": "rig1"}
         self.received: list[str] = []
         self.master, slave = os.openpty()
@@ -62,7 +63,7 @@ class FakeConsole:
                 line, _, buffer = buffer.partition(b"\n")
                 text = line.decode().strip()
                 self.received.append(text)
-                if text and not self.silent:
+                if text:
                     reply = self._answer(text)
                     os.write(self.master, "".join(f"{r}\r\n" for r in reply).encode())
 
@@ -120,24 +121,13 @@ def provision_args(port: str, files: dict, *extra: str) -> list[str]:
             str(files["mqtt_pass"]), "--timeout", "1", *extra]
 
 
-def test_provision_sets_verifies_saves_and_reboots_without_printing_a_password(
-        console, secret_files, capsys):
+def test_the_fake_console_takes_a_whole_provisioning(console, secret_files, capsys):
+    # The misbehaviour tests below mean something only if the well-behaved fake passes.
     rig = console()
     assert main(provision_args(rig.path, secret_files)) == 0
     saved = json.loads(rig.saved_path.read_text())
-    assert saved | SECRETS == saved  # the passwords themselves reached the rig
-    assert {k: saved[k] for k in ("wifi_ssid", "broker_host", "broker_port", "rig_id",
-                                  "mqtt_user")} == {
-        "wifi_ssid": "workshop 2G", "broker_host": "192.168.1.10", "broker_port": "1884",
-        "rig_id": "bench-rig", "mqtt_user": "rig"}
-    assert saved["ota_pass"] == ""  # not given: left as it was
+    assert saved | SECRETS == saved and saved["rig_id"] == "bench-rig"
     assert rig.received[-3:] == ["show", "save", "reboot"]
-    out, err = capsys.readouterr()
-    assert "show: all 7 settings read back as set" in out
-    assert "rig bench-rig provisioned on" in out and "broker 192.168.1.10:1884 as rig" in out
-    assert "set wifi_pass ***: ok" in out
-    for secret in SECRETS.values():
-        assert secret not in out + err
 
 
 def test_a_refused_setting_is_named_and_nothing_is_saved(console, secret_files, capsys):
@@ -171,11 +161,17 @@ def test_a_console_that_shows_passwords_in_clear_is_refused(console, secret_file
     assert SECRETS["wifi_pass"] not in out + err
 
 
-def test_a_silent_console_is_reported_as_no_reply(console, secret_files, capsys):
-    rig = console(silent=True)
-    assert main(provision_args(rig.path, secret_files)) == 1
+def test_a_silent_console_is_reported_as_no_reply(secret_files, capsys):
+    master, slave = os.openpty()  # a port with nothing on its other end
+    try:
+        tty.setraw(slave)
+        path = os.ttyname(slave)
+        assert main(provision_args(path, secret_files)) == 1
+    finally:
+        os.close(master)
+        os.close(slave)
     err = capsys.readouterr().err
-    assert f"no reply from the rig's console on {rig.path}" in err and "baud rate" in err
+    assert f"no reply from the rig's console on {path}" in err and "baud rate" in err
 
 
 def test_a_missing_port_says_so(secret_files, tmp_path, capsys):

@@ -140,6 +140,9 @@ def _provision(args: argparse.Namespace) -> int:
         args.rig_id, args.mqtt_user, secret(args.mqtt_pass_file, "--mqtt-pass-file"),
         secret(args.ota_pass_file, "--ota-pass-file"))
     report = (lambda step: None) if args.json else (lambda step: print(step, flush=True))
+    if not args.verbose:
+        # --wait-online's broker link notes (connected, the rig's boot) repeat what it reports.
+        logging.getLogger("hostd.rig").setLevel(logging.ERROR)
     with pv.Console(args.port, args.baud, args.timeout) as console:
         pv.provision(console, settings, reboot=not args.no_reboot, report=report)
     if args.wait_online:
