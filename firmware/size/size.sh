@@ -54,6 +54,14 @@ printf '%-8s %8d\n' .text "$text" .rodata "$rodata" .data "$data" .bss "$bss"
 [ -z "$missing" ] || echo "not counted (compiler runtime the ESP8266 toolchain provides): $missing"
 echo "budget: RAM $RAM_BUDGET bytes, flash $FLASH_BUDGET bytes"
 echo "rigcore RAM: $ram bytes, flash: $flash bytes"
+# The step generator's timer tick, as the interrupt runs it (-O2, inlined): its instruction
+# count over all branches bounds the interrupt's cost (README: step-rate ceiling).
+printf '#include "stepgen.h"\nrigcore::StepGen g;\nvolatile uint8_t out;\nextern "C" void tick_probe() { out = g.tick(); }\n' \
+  > "$out/tick_probe.cpp"
+"$CXX" "${flags[@]/-Os/-O2}" -c "$out/tick_probe.cpp" -o "$out/obj/tick_probe.o"
+insns=$(xtensa-lx106-elf-objdump -d "$out/obj/tick_probe.o" |
+  awk '/<tick_probe>:/{f=1;next} f&&/^$/{exit} f&&/^ +[0-9a-f]+:/{n++} END{print n+0}')
+echo "step tick (timer interrupt): $insns instructions over all branches"
 if [ "$ram" -gt "$RAM_BUDGET" ] || [ "$flash" -gt "$FLASH_BUDGET" ]; then
   echo "firmware-size: over budget" >&2
   exit 1
