@@ -28,8 +28,10 @@ apt:
 python:
 	@tools/setup-python.sh
 
+# uv is on PATH only where pip put its scripts there; its package knows where the binary is.
 lock:
-	uv pip compile pyproject.toml --generate-hashes --python-version 3.11 --quiet -o requirements.lock
+	$$(command -v uv || python3 -c "import uv; print(uv.find_uv_bin())") pip compile pyproject.toml \
+	  --generate-hashes --python-version 3.11 --quiet -o requirements.lock
 
 # --- firmware: native core, simulator, GoogleTest (CMake) ---------------------------------
 build: firmware
