@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from radiance.atomic import atomic_torch_save
 from radiance.errors import RadianceError
-from radiance.renderers.avr import render_volume_uniform
+from radiance.renderers.volume import depth_at_opacity_packed, weights_dense, weights_packed
 from radiance.renderers.raymarcher import (
     FeatureVolume,
     PointField,
@@ -115,6 +115,16 @@ class _FastFieldPoints(nn.Module):
         near, far = torch.full((n,), scene.near), torch.full((n,), scene.far)
         return self.model.render_rays(origins, directions, near, far, background, training=False)
 
+    def render_weights(self, origins: Tensor, directions: Tensor, scene: SceneBox) -> PackedWeights:
+        """The compositing weights of the field's own renderer, without its colour: the samples'
+        densities were probed while marching (early ray termination), so no field evaluation is
+        repeated here."""
+        n = origins.shape[0]
+        near, far = torch.full((n,), scene.near), torch.full((n,), scene.far)
+        s = self.model.sample(origins, directions, near, far, training=False)
+        weights, _, _ = weights_packed(s.sigmas, s.t_starts, s.t_ends, s.ray_indices, n)
+        return PackedWeights(weights, s.t_starts, s.t_ends, s.ray_indices, n)
+
 
 class _MLPFieldPoints(nn.Module):
     """Point queries on TinyNeRF-style models whose field(points) returns (rgb, sigma)."""
@@ -153,21 +163,19 @@ def _chunked(fn, n: int, chunk: int):
 
 @torch.no_grad()
 def carved_free_space(
-    scene: SceneBox, resolution: int, origins: Tensor, directions: Tensor, depth: Tensor, opacity: Tensor,
-    chunk: int = 2048,
+    scene: SceneBox, resolution: int, origins: Tensor, directions: Tensor, teacher: "Teacher", chunk: int = 2048,
 ) -> Tensor:
-    """(R^3,) bool, vertex order z * R^2 + y * R + x: vertices some teacher ray crossed before
-    reaching its surface. Background rays (opacity < 0.05) free their whole box span, opaque rays
-    (opacity >= 0.5) the span up to one voxel in front of their expected depth; rays in between
-    (silhouettes, semi-transparent parts) decide nothing. Space carving from the field's own
-    depth: it finds the surface the field renders, whatever low density it leaves elsewhere."""
+    """(R^3,) bool, vertex order z * R^2 + y * R + x: vertices some teacher ray crossed before it
+    met matter. Each ray frees its box span up to one voxel in front of teacher.front (the whole
+    span where it never loses FRONT_OPACITY of its light). Space carving from the field's own
+    renderings: it finds the surfaces the field renders, whatever low density it leaves
+    elsewhere, and a ray that grazes a thin part stops at it rather than carving through it."""
     r = resolution
     lo, hi, _ = scene_tensors(scene)
     voxel = (hi - lo) / (r - 1)
     step = 0.5 * float(voxel.min())
     t0, t1, hit = ray_box(origins, directions, lo, hi, scene.near, scene.far)
-    end = torch.where(opacity < 0.05, t1, torch.where(opacity >= 0.5, depth - 2.0 * step, t0))
-    end = torch.where(hit, torch.minimum(end, t1), t0)
+    end = torch.where(hit, torch.minimum(teacher.front - 2.0 * step, t1), t0)
     free = torch.zeros(r**3, dtype=torch.bool)
     for s in range(0, origins.shape[0], chunk):
         a, b = t0[s:s + chunk], end[s:s + chunk]
@@ -183,15 +191,15 @@ def carved_free_space(
 @torch.no_grad()
 def build_feature_volume(
     field: PointField, scene: SceneBox, config: RaymarcherConfig, jitter: int = 4, chunk: int = 65536, seed: int = 0,
-    teacher: tuple[Tensor, Tensor, Tensor, Tensor] | None = None,
+    teacher: tuple[Tensor, Tensor, "Teacher"] | None = None,
 ) -> FeatureVolume:
     """Distil the field into the cheap grid: per vertex the max density over `jitter` points of its
     cell (so thin parts are not missed), its log, and a signed distance to the surface.
 
     Without `teacher` the surface is where the density absorbs config.occupancy_alpha of the light
-    within a voxel. With `teacher` = (origins, directions, depth, opacity) of rays the field has
+    within a voxel. With `teacher` = (origins, directions, Teacher) of rays the field has
     rendered, it is the boundary of the space those rays carved (carved_free_space), and the
-    distance is to the nearest of their surface points (origin + depth * direction), so it is
+    distance is to the nearest of their surface points (origin + median depth * direction), so it is
     finer than a voxel; the sign is + in carved space, - elsewhere. A field that leaves low density
     all over the box defeats any density threshold, but not its own depth maps."""
     from scipy.ndimage import distance_transform_edt
@@ -212,10 +220,10 @@ def build_feature_volume(
     spacing = (float(voxel[2]), float(voxel[1]), float(voxel[0]))  # array axes are z, y, x
     surface = None
     if teacher is not None:
-        origins, directions, depth, opacity = teacher
-        occ = (~carved_free_space(scene, r, origins, directions, depth, opacity)).reshape(r, r, r).numpy()
-        opaque = opacity >= 0.5
-        surface = (origins[opaque] + depth[opaque].unsqueeze(-1) * directions[opaque]).numpy()
+        origins, directions, seen = teacher
+        occ = (~carved_free_space(scene, r, origins, directions, seen)).reshape(r, r, r).numpy()
+        opaque = seen.opacity >= 0.5
+        surface = (origins[opaque] + seen.depth[opaque].unsqueeze(-1) * directions[opaque]).numpy()
         what = f"not carved by {int(origins.shape[0])} teacher rays"
     else:
         sigma_threshold = -math.log(1.0 - config.occupancy_alpha) / float(voxel.min())
@@ -234,33 +242,109 @@ def build_feature_volume(
     else:
         sdf = distance_transform_edt(~occ, sampling=spacing) - distance_transform_edt(occ, sampling=spacing)
     log.info("feature volume %d^3: %.1f%% occupied (%s)", r, 100.0 * occ.mean(), what)
+    clearance = None
+    if config.bounded:
+        clearance = torch.from_numpy(np.ascontiguousarray(occupied_clearance(occ, spacing), dtype=np.float32)).reshape(-1)
     return FeatureVolume(
         scene, r, torch.log1p(sigma), torch.from_numpy(np.ascontiguousarray(sdf, dtype=np.float32)).reshape(-1),
-        learned=config.learned,
+        learned=config.learned, clearance=clearance,
     )
+
+
+def occupied_clearance(occ: np.ndarray, spacing: tuple[float, float, float]) -> np.ndarray:
+    """Per vertex, a lower bound on the distance to the nearest occupied vertex, valid anywhere
+    the trilinear interpolation reads it: the exact distance less half a cell diagonal (how much
+    interpolating a 1-Lipschitz distance can overstate it), 0 in and next to occupied space."""
+    from scipy.ndimage import distance_transform_edt
+
+    if not occ.any():
+        return np.full(occ.shape, float(np.linalg.norm(np.array(spacing) * np.array(occ.shape))), dtype=np.float32)
+    dist = distance_transform_edt(~occ, sampling=spacing)
+    return np.maximum(dist - 0.5 * float(np.linalg.norm(spacing)), 0.0).astype(np.float32)
+
+
+@dataclass
+class PackedWeights:
+    """Compositing weights of packed samples along n_rays rays (sorted by ray, increasing t)."""
+
+    weights: Tensor
+    t_starts: Tensor
+    t_ends: Tensor
+    ray_indices: Tensor
+    n_rays: int
+
+
+@dataclass
+class Teacher:
+    """What the frozen field renders along each fit ray, all (M,).
+
+    depth: the median depth, where the ray's accumulated opacity reaches half of its own; it lies
+    on a surface the ray renders. The expected depth does not: behind a thin part it falls in the
+    empty space between the part and the wall behind it, and inside a cup between rim and floor;
+    a march trained to it, and space carved up to it, pass through the thin part.
+    front: where the accumulated opacity first reaches FRONT_OPACITY (far where it never does):
+    space in front of it is free. opacity: the ray's total."""
+
+    depth: Tensor
+    front: Tensor
+    opacity: Tensor
+
+    def __getitem__(self, index: Tensor) -> "Teacher":
+        return Teacher(self.depth[index], self.front[index], self.opacity[index])
+
+
+# Light a ray may lose before it counts as having met matter (carving stops there): low enough that
+# a thin part the ray grazes stops it, high enough that the fog a field leaves does not.
+FRONT_OPACITY = 0.05
+
+
+def uniform_weights(field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int) -> PackedWeights:
+    """The uniform baseline's compositing weights, as packed samples."""
+    lo, hi, _ = scene_tensors(scene)
+    t0, t1, _ = ray_box(origins, directions, lo, hi, scene.near, scene.far)
+    n = origins.shape[0]
+    edges = torch.linspace(0.0, 1.0, samples + 1, dtype=origins.dtype)
+    t_edges = t0.unsqueeze(-1) + (t1 - t0).clamp(min=0.0).unsqueeze(-1) * edges
+    t_starts, t_ends = t_edges[:, :-1], t_edges[:, 1:]
+    mid = 0.5 * (t_starts + t_ends)
+    points = origins.unsqueeze(1) + mid.unsqueeze(-1) * directions.unsqueeze(1)
+    sigma = field.density(points.reshape(-1, 3)).reshape(n, samples)
+    weights, _, _ = weights_dense(sigma, t_starts, t_ends)
+    rays = torch.arange(n).repeat_interleave(samples)
+    return PackedWeights(weights.reshape(-1), t_starts.reshape(-1), t_ends.reshape(-1), rays, n)
+
+
+def teacher_from_weights(w: PackedWeights, far: float) -> Teacher:
+    """Median depth, front and opacity of each ray from its compositing weights."""
+    opacity = torch.zeros(w.n_rays, dtype=w.weights.dtype).index_add(0, w.ray_indices, w.weights)
+    far_t = torch.full((w.n_rays,), float(far), dtype=w.weights.dtype)
+    args = (w.weights, w.t_starts, w.t_ends, w.ray_indices, w.n_rays)
+    depth = depth_at_opacity_packed(*args, level=0.5 * opacity, default=far_t)
+    front = depth_at_opacity_packed(*args, level=torch.full_like(opacity, FRONT_OPACITY), default=far_t)
+    depth = torch.where(opacity > 0, depth, far_t)
+    return Teacher(depth, front, opacity)
 
 
 @torch.no_grad()
 def teacher_targets(
     field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int, background: Tensor,
-    chunk: int = 4096,
-) -> tuple[Tensor, Tensor]:
-    """Depth and opacity for each ray: what the march is supervised with and the feature volume is
-    carved by. From the field's own renderer when it has one (`render`: the same weights as the
+    chunk: int = 8192,
+) -> Teacher:
+    """The Teacher of each ray: what the march is supervised with and the feature volume is carved
+    by. From the field's own renderer when it has one (`render_weights`: the same weights as the
     uniform baseline's at a fraction of the cost, so the fit can afford every training ray), else
     from the uniform baseline with `samples`."""
-    own = getattr(field, "render", None)
+    own = getattr(field, "render_weights", None)
     own = own if callable(own) else None
     t_start = time.monotonic()
-    depth, opacity = [], []
+    parts = []
     for s in range(0, origins.shape[0], chunk):
         o, d = origins[s : s + chunk], directions[s : s + chunk]
-        out = own(o, d, scene, background) if own else render_volume_uniform(field, scene, o, d, samples, background)
-        depth.append(out["depth"])
-        opacity.append(out["opacity"])
+        w = own(o, d, scene) if own else uniform_weights(field, scene, o, d, samples)
+        parts.append(teacher_from_weights(w, scene.far))
     source = "the field's own renderer" if own else f"{samples} uniform samples"
     log.info("teacher depth/opacity for %d rays (%s) in %.1fs", origins.shape[0], source, time.monotonic() - t_start)
-    return torch.cat(depth), torch.cat(opacity)
+    return Teacher(*(torch.cat([getattr(p, k) for p in parts]) for k in ("depth", "front", "opacity")))
 
 
 def preview_loss(
@@ -290,10 +374,12 @@ def fit_raymarcher(
     marcher_config: RaymarcherConfig = RaymarcherConfig(),
     fit: FitConfig = FitConfig(),
     progress: Any = None,
+    seen: "Teacher | None" = None,
 ) -> tuple[Raymarcher, dict[str, float]]:
     """Fit a Raymarcher on training rays (origins, directions, rgb: (M, 3)). The field's parameters
     are frozen for the duration (gradients still flow through its inputs, so the image loss moves
-    the final point). `progress(step, total, parts)` is called every log_every steps."""
+    the final point). `progress(step, total, parts)` is called every log_every steps. `seen`: the
+    rays' Teacher when the caller has it already (teacher_targets on the same rays)."""
     torch.manual_seed(fit.seed)
     params = list(field.parameters()) if isinstance(field, nn.Module) else []
     was = [p.requires_grad for p in params]
@@ -305,9 +391,12 @@ def fit_raymarcher(
         if m > fit.pool:
             keep = torch.randperm(m, generator=gen)[: fit.pool]
             origins, directions, rgb = origins[keep], directions[keep], rgb[keep]
+            seen = seen[keep] if seen is not None else None
             m = fit.pool
-        depth_t, opacity_t = teacher_targets(field, scene, origins, directions, fit.teacher_samples, background)
-        teacher = (origins, directions, depth_t, opacity_t) if fit.surface == "carved" else None
+        if seen is None:
+            seen = teacher_targets(field, scene, origins, directions, fit.teacher_samples, background)
+        depth_t, opacity_t = seen.depth, seen.opacity
+        teacher = (origins, directions, seen) if fit.surface == "carved" else None
         volume = build_feature_volume(field, scene, marcher_config, seed=fit.seed, teacher=teacher)
         colour = None
         if fit.colour == "copy":
@@ -435,7 +524,8 @@ def load_raymarcher(path: Path, field: PointField | None = None) -> tuple[Raymar
         config = RaymarcherConfig(**ckpt["config"])
         scene = SceneBox.from_dict(ckpt["scene"])
         r = config.grid
-        volume = FeatureVolume(scene, r, torch.zeros(r**3), torch.zeros(r**3), learned=config.learned)
+        volume = FeatureVolume(scene, r, torch.zeros(r**3), torch.zeros(r**3), learned=config.learned,
+                               clearance=torch.zeros(r**3) if config.bounded else None)
         colour = None
         if ckpt.get("colour_copy"):
             if field is None:

@@ -137,8 +137,7 @@ def test_carved_free_space_clears_what_rays_cross_and_keeps_the_sphere(sphere_fi
     r = 24
     o, d, _ = orbit_rays(8, 24, 18)
     bg = torch.ones(3)
-    depth, opacity = teacher_targets(sphere_field, SCENE, o, d, 128, bg)
-    free = carved_free_space(SCENE, r, o, d, depth, opacity)
+    free = carved_free_space(SCENE, r, o, d, teacher_targets(sphere_field, SCENE, o, d, 128, bg))
     grid = torch.linspace(-1.0, 1.0, r)
     zz, yy, xx = torch.meshgrid(grid, grid, grid, indexing="ij")
     radius = torch.sqrt(xx**2 + yy**2 + zz**2).reshape(-1)
@@ -154,14 +153,15 @@ def test_carved_distance_is_finer_than_a_voxel(sphere_field):
 
     cfg = small_marcher_config()
     o, d, _ = orbit_rays(12, 64, 48)  # dense enough that the surface points are closer than a voxel
-    depth, opacity = teacher_targets(sphere_field, SCENE, o, d, 128, torch.ones(3))
-    vol = build_feature_volume(sphere_field, SCENE, cfg, teacher=(o, d, depth, opacity))
+    seen = teacher_targets(sphere_field, SCENE, o, d, 128, torch.ones(3))
+    depth, opacity = seen.depth, seen.opacity
+    vol = build_feature_volume(sphere_field, SCENE, cfg, teacher=(o, d, seen))
     r = cfg.grid
     grid = torch.linspace(-1.0, 1.0, r)
     zz, yy, xx = torch.meshgrid(grid, grid, grid, indexing="ij")
     radius = torch.sqrt(xx**2 + yy**2 + zz**2).reshape(-1)
     sdf = vol.fixed[:, 1]
-    # The surface the teacher renders: its expected depth lies where the soft edge turns opaque,
+    # The surface the teacher renders: its median depth lies where the soft edge turns opaque,
     # a little outside RADIUS.
     opaque = opacity > 0.5
     surface_r = float(torch.linalg.norm(o[opaque] + depth[opaque, None] * d[opaque], dim=-1).median())
@@ -252,3 +252,81 @@ def test_colour_polish_lowers_the_image_loss_and_moves_only_the_colour_copy(sphe
         assert torch.equal(v, field_before[k]), k
     # Nothing to polish without a copy, or with no steps.
     assert polish_colour(marcher, o, d, target, bg, FitConfig(colour_iterations=0)) == {}
+
+
+class _PlateBeforeWall(torch.nn.Module):
+    """A half-transparent plate (x in [0.27, 0.33], about half the light) in front of an opaque wall
+    (x < -0.4): what a thin part in front of a surface, or a cup's rim before its floor, is to a ray."""
+
+    def density(self, points: torch.Tensor) -> torch.Tensor:
+        x = points[:, 0]
+        plate = ((x - 0.3).abs() < 0.03).float() * 12.0
+        wall = (x < -0.4).float() * 200.0
+        return plate + wall
+
+    def query(self, points: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.density(points), torch.full_like(points, 0.5)
+
+
+def _rays_along_minus_x(n: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    yz = (torch.rand(n, 2, generator=g) - 0.5) * 1.2
+    o = torch.cat([torch.full((n, 1), 3.0), yz], dim=-1)
+    d = torch.tensor([[-1.0, 0.0, 0.0]]).expand(n, 3).contiguous()
+    return o, d
+
+
+def test_teacher_depth_lies_on_a_surface_where_the_expected_depth_falls_between_two():
+    from radiance.distill import teacher_targets
+
+    field, (o, d) = _PlateBeforeWall(), _rays_along_minus_x()
+    seen = teacher_targets(field, SCENE, o, d, 512, torch.ones(3))
+    x_depth = o[:, 0] - seen.depth
+    x_front = o[:, 0] - seen.front
+    x_expected = o[:, 0] - render_volume_uniform(field, SCENE, o, d, 512, torch.ones(3))["depth"]
+    assert bool(((x_expected > -0.35) & (x_expected < 0.2)).all())  # the expected depth: empty space
+    on_plate = (x_depth - 0.3).abs() < 0.04
+    on_wall = (x_depth < -0.39) & (x_depth > -0.45)
+    assert bool((on_plate | on_wall).all()), x_depth
+    assert bool(((x_front - 0.33).abs() < 0.02).all())  # the first matter the ray meets
+    assert bool((seen.opacity > 0.99).all())
+
+
+def test_carving_stops_at_a_thin_part_instead_of_clearing_it():
+    from radiance.distill import carved_free_space, teacher_targets
+
+    r = 24
+    field = _PlateBeforeWall()
+    o, d = _rays_along_minus_x(4096)
+    free = carved_free_space(SCENE, r, o, d, teacher_targets(field, SCENE, o, d, 512, torch.ones(3)))
+    grid = torch.linspace(-1.0, 1.0, r)
+    zz, yy, xx = torch.meshgrid(grid, grid, grid, indexing="ij")
+    x, inside = xx.reshape(-1), ((yy.abs() < 0.5) & (zz.abs() < 0.5)).reshape(-1)
+    assert float(free[inside & (x > 0.5)].float().mean()) > 0.9  # in front of the plate: carved
+    assert not bool(free[inside & ((x - 0.3).abs() < 0.03)].any())  # the plate itself: kept
+    assert not bool(free[inside & (x < 0.2)].any())  # nothing behind it is cleared by these rays
+
+
+def test_a_bounded_march_cannot_step_past_a_thin_part_however_hard_it_is_pushed():
+    """Sphere tracing over-relaxed by a gain of 2 leaps past the plate on its first step (and on
+    into the wall, from where it bounces back to the box entry); bounded, the same march stops
+    at the plate."""
+    from dataclasses import replace
+
+    from radiance.distill import teacher_targets
+
+    field = _PlateBeforeWall()
+    o, d = _rays_along_minus_x(4096)
+    seen = teacher_targets(field, SCENE, o, d, 512, torch.ones(3))
+    centre = (o[:, 1:].abs() < 0.4).all(dim=-1)  # rays well inside the carved column
+    probe_o, probe_d = o[centre][:256], d[centre][:256]
+    ends = {}
+    for bounded in (False, True):
+        cfg = replace(small_marcher_config(), bounded=bounded)
+        marcher = Raymarcher(SCENE, build_feature_volume(field, SCENE, cfg, teacher=(o, d, seen)), cfg)
+        with torch.no_grad():
+            marcher.gain.fill_(2.0)
+            ends[bounded] = probe_o[:, 0] - marcher.march(probe_o, probe_d)["t"]  # x where the march ends
+    at_plate = {k: (v - 0.3).abs() < 0.12 for k, v in ends.items()}
+    assert float(at_plate[False].float().mean()) < 0.5, ends[False]
+    assert bool(at_plate[True].all()), ends[True]

@@ -36,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avr-delta", type=float, default=AVRConfig.delta,
                    help="AVR half-window in normalised units (the scene box's longest side = 1)")
     p.add_argument("--grid", type=int, help=f"feature-volume resolution (default {RaymarcherConfig.grid})")
+    p.add_argument("--bounded", action=argparse.BooleanOptionalAction, default=None,
+                   help="march steps never pass an occupied cell of the feature volume "
+                        f"(default {'on' if RaymarcherConfig.bounded else 'off'})")
     p.add_argument("--only", default=",".join(RENDERERS), help="comma-separated renderers to export (default all)")
     p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
     p.add_argument("--json", action="store_true", help="print {renderer: path} as one JSON line (for services)")
@@ -62,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
         marcher = replace(marcher, steps=args.steps)
     if args.grid is not None:
         marcher = replace(marcher, grid=args.grid)
+    if args.bounded is not None:
+        marcher = replace(marcher, bounded=args.bounded)
     paths = export_run(args.run, refit=args.refit, fit=fit, marcher_config=marcher,
                        avr=AVRConfig(args.avr_samples, args.avr_delta), volume_samples=args.volume_samples,
                        renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()))

@@ -74,25 +74,31 @@ def trilinear(table: Tensor, resolution: int, x01: Tensor) -> Tensor:
 
 class FeatureVolume(nn.Module):
     """The cheap representation the march reads: a dense R^3 grid over the scene box with channels
-    (log density, signed distance to occupied space in world units, `learned` trainable channels)."""
+    (log density, signed distance to the surface in world units, [clearance], `learned` trainable
+    channels). `clearance`, when given, is a lower bound on the distance to occupied space (world
+    units, 0 inside it): how far a step may go without passing anything the field holds."""
 
-    def __init__(self, scene: SceneBox, resolution: int, log_density: Tensor, sdf: Tensor, learned: int = 2) -> None:
+    def __init__(self, scene: SceneBox, resolution: int, log_density: Tensor, sdf: Tensor, learned: int = 2,
+                 clearance: Tensor | None = None) -> None:
         super().__init__()
-        if log_density.shape != (resolution**3,) or sdf.shape != (resolution**3,):
-            raise ValueError(f"feature volume channels must be flat ({resolution}^3,), got {tuple(log_density.shape)}")
+        fixed = [log_density, sdf] + ([] if clearance is None else [clearance])
+        if any(c.shape != (resolution**3,) for c in fixed):
+            raise ValueError(f"feature volume channels must be flat ({resolution}^3,), got {[tuple(c.shape) for c in fixed]}")
         lo, hi, _ = scene_tensors(scene)
         self.resolution = resolution
+        self.has_clearance = clearance is not None
         self.register_buffer("aabb_min", lo)
         self.register_buffer("inv_size", 1.0 / (hi - lo))
-        self.register_buffer("fixed", torch.stack([log_density, sdf], dim=-1).float())
+        self.register_buffer("fixed", torch.stack(fixed, dim=-1).float())
         self.learned = nn.Parameter(torch.zeros(resolution**3, learned))
 
     @property
     def channels(self) -> int:
-        return 2 + self.learned.shape[1]
+        return self.fixed.shape[1] + self.learned.shape[1]
 
     def forward(self, points: Tensor) -> Tensor:
-        """points (N, 3) world -> (N, channels); channel 1 is the signed distance (world units)."""
+        """points (N, 3) world -> (N, channels); channel 1 is the signed distance, channel 2 the
+        clearance when the volume has one (world units)."""
         table = torch.cat([self.fixed, self.learned], dim=-1)
         return trilinear(table, self.resolution, (points - self.aabb_min) * self.inv_size)
 
@@ -132,7 +138,11 @@ class RaymarcherConfig:
     voxel length of its density would absorb this fraction of the light. skip_below: when rendering
     with skip_empty, rays whose march opacity is below this skip the full field and render as the
     background (the Raymarcher's colour moves by at most this fraction of |colour - background|);
-    on a scan of an object against a backdrop that is most rays."""
+    on a scan of an object against a backdrop that is most rays.
+    bounded: every step forward is at most the volume's clearance at its point plus
+    overshoot (normalised units): the march cannot step past an occupied cell, whatever the
+    sphere-tracing gain and the LSTM's correction ask for (a thin part, a cup's rim).
+    Needs a volume with a clearance channel."""
 
     hidden: int = 8
     steps: int = 10
@@ -141,6 +151,8 @@ class RaymarcherConfig:
     step_scale: float = 0.05
     occupancy_alpha: float = 0.1
     skip_below: float = 1.0 / 255.0
+    bounded: bool = False
+    overshoot: float = 0.01
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -175,8 +187,12 @@ class Raymarcher(nn.Module):
         # box span is left (a miss runs out at the exit).
         self.opacity_head = nn.Linear(config.hidden + volume.channels + 2, 1)
         # Network inputs in normalised units: log density / 10, distance / box side; learned as is.
+        if config.bounded and not volume.has_clearance:
+            raise ValueError("a bounded march needs a feature volume with a clearance channel")
         scale = torch.ones(volume.channels)
         scale[0], scale[1] = 0.1, 1.0 / unit
+        if volume.has_clearance:
+            scale[2] = 1.0 / unit
         self.register_buffer("feat_scale", scale)
         # Sphere-tracing gain per step, learned: > 1 over-relaxes where the distance field is loose.
         self.gain = nn.Parameter(torch.ones(config.steps))
@@ -215,6 +231,8 @@ class Raymarcher(nn.Module):
             x_gates = torch.cat([feats, progress], dim=-1) @ w_step.t() + dir_gates
             h, c = self.cell.update(x_gates, h, c)
             step = self.gain[k] * distance[:, 0] + self.config.step_scale * self.unit * torch.tanh(self.step_head(h)[:, 0])
+            if self.config.bounded:
+                step = torch.minimum(step, feats[:, 2] + self.config.overshoot * self.unit)
             t_raw = t + step
             t = torch.minimum(torch.maximum(t_raw, t0), t1)
         scaled = self.volume(origins + t.unsqueeze(-1) * directions) * self.feat_scale

@@ -65,6 +65,30 @@ def weights_packed(
     return transmittance * alphas, transmittance, alphas
 
 
+def depth_at_opacity_packed(
+    weights: Tensor, t_starts: Tensor, t_ends: Tensor, ray_indices: Tensor, n_rays: int, level: Tensor,
+    default: Tensor,
+) -> Tensor:
+    """Per ray, the distance at which its accumulated opacity first reaches `level` (N_rays,),
+    interpolated within the sample that crosses it; `default` (N_rays,) where it never does.
+
+    A level of half the ray's opacity gives the median depth; a small absolute level, where the
+    ray first meets matter. Unlike the expected depth, either lies on a surface the ray renders,
+    never in the empty space between two (a thin part in front of a wall, a cup's rim and floor).
+    """
+    if weights.numel() == 0:
+        return default.clone()
+    before = _exclusive_sum_per_ray(weights, ray_indices, n_rays).to(weights.dtype)
+    target = level[ray_indices]
+    crossing = (before < target) & (before + weights >= target)
+    frac = ((target - before) / weights.clamp(min=1e-12)).clamp(0.0, 1.0)
+    t = t_starts + frac * (t_ends - t_starts)
+    out = default.clone()
+    # At most one sample per ray crosses its level (the accumulation only grows).
+    out[ray_indices[crossing]] = t[crossing]
+    return out
+
+
 def distortion_packed(
     weights: Tensor, t_starts: Tensor, t_ends: Tensor, ray_indices: Tensor, n_rays: int
 ) -> Tensor:

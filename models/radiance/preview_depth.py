@@ -1,0 +1,69 @@
+"""How well the Raymarcher's depth agrees with the volume baseline's on held-out rays: the figures
+that say whether a preview's error is a wrong colour or a wrong surface.
+
+Pure measurement over a frozen field and a fitted marcher; it never fits or changes either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+from radiance.distill import Teacher, teacher_from_weights, uniform_weights
+from radiance.renderers.raymarcher import PointField, Raymarcher
+from radiance.scene import SceneBox
+
+
+@dataclass(frozen=True)
+class DepthAgreement:
+    """Over the rays the baseline renders opaque (opacity > 0.5), in box sides (the scene box's
+    longest side = 1): the march's distance from the baseline's median depth (median, p90, p99),
+    the fraction of those rays whose first surface (where the baseline first loses 5 % of the
+    light) lies outside the AVR window around the march's depth, and the fraction the march
+    ends behind that first surface by more than one AVR half-window (passed through a thin part
+    or into a concavity's far wall)."""
+
+    opaque_rays: int
+    median: float
+    p90: float
+    p99: float
+    first_surface_outside_window: float
+    behind_first_surface: float
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+@torch.no_grad()
+def baseline_teacher(field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int,
+                     chunk: int = 4096) -> Teacher:
+    """The volume baseline's median depth, first surface and opacity along each ray."""
+    parts = [teacher_from_weights(uniform_weights(field, scene, origins[s:s + chunk], directions[s:s + chunk], samples),
+                                  scene.far)
+             for s in range(0, origins.shape[0], chunk)]
+    return Teacher(*(torch.cat([getattr(p, k) for p in parts]) for k in ("depth", "front", "opacity")))
+
+
+@torch.no_grad()
+def depth_agreement(field: PointField, marcher: Raymarcher, origins: Tensor, directions: Tensor, samples: int,
+                    avr_delta: float, chunk: int = 4096) -> DepthAgreement:
+    """The DepthAgreement of `marcher` with the `samples`-sample baseline on these rays."""
+    scene, unit = marcher.scene, marcher.unit
+    base = baseline_teacher(field, scene, origins, directions, samples, chunk)
+    t = torch.cat([marcher.march(origins[s:s + chunk], directions[s:s + chunk])["t"]
+                   for s in range(0, origins.shape[0], chunk)])
+    opaque = base.opacity > 0.5
+    n = int(opaque.sum())
+    if n == 0:
+        nan = float("nan")
+        return DepthAgreement(0, nan, nan, nan, nan, nan)
+    err = (t - base.depth).abs()[opaque] / unit
+    q = torch.quantile(err, torch.tensor([0.5, 0.9, 0.99]))
+    gap = (t - base.front)[opaque] / unit
+    return DepthAgreement(
+        opaque_rays=n, median=float(q[0]), p90=float(q[1]), p99=float(q[2]),
+        first_surface_outside_window=float((gap.abs() > avr_delta).float().mean()),
+        behind_first_surface=float((gap > avr_delta).float().mean()),
+    )
