@@ -157,11 +157,12 @@ def extraction_box(scene_min: np.ndarray, scene_max: np.ndarray, options: MeshOp
 
 @dataclass(frozen=True)
 class Grid:
-    """Grid points origin + index * voxel, shape (nx, ny, nz), one voxel beyond the box on every
-    side, so that the level set is closed (those points are outside by construction)."""
+    """Cell-centred grid points: n[a] cells across the box on axis a, each voxel[a] wide, their
+    centres origin + index * voxel, plus one layer of points half a voxel outside every face.
+    The box's faces lie exactly halfway between two grid points (see level_grid)."""
 
     origin: np.ndarray
-    voxel: float
+    voxel: np.ndarray
     shape: tuple[int, int, int]
     box_min: np.ndarray
     box_max: np.ndarray
@@ -170,22 +171,22 @@ class Grid:
     def around(cls, lo: np.ndarray, hi: np.ndarray, resolution: int) -> "Grid":
         if not 8 <= resolution <= 1024:
             raise RadianceError(f"--resolution must be in 8..1024, got {resolution}")
-        voxel = float(np.max(hi - lo)) / (resolution - 1)
-        n = np.ceil((hi - lo) / voxel - 1e-9).astype(int) + 1
-        # Centre the grid on the box so the slack of the rounding is shared by both sides.
-        origin = 0.5 * (lo + hi) - 0.5 * (n - 1) * voxel - voxel
-        return cls(origin, voxel, tuple(int(v) + 2 for v in n), lo, hi)  # type: ignore[arg-type]
+        extent = hi - lo
+        n = np.maximum(1, np.round(extent / (float(extent.max()) / resolution))).astype(int)
+        # Per axis, so the cells fit the box exactly; they differ from cubes by under 1 / n.
+        voxel = extent / n
+        return cls(lo - 0.5 * voxel, voxel, tuple(int(v) + 2 for v in n), lo, hi)  # type: ignore[arg-type]
+
+    @property
+    def cell(self) -> float:
+        """The largest side of a voxel (what tolerances are stated in)."""
+        return float(self.voxel.max())
 
     def points(self, k0: int, k1: int) -> np.ndarray:
-        """World points of z-slices k0..k1-1, x fastest... in (nx, ny, k) order, flattened (N, 3)."""
+        """World points of z-layers k0..k1-1, flattened (N, 3) in (nx, ny, k) order."""
         nx, ny, _ = self.shape
         i, j, k = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(k0, k1), indexing="ij")
         return self.origin + self.voxel * np.stack([i, j, k], -1).reshape(-1, 3).astype(np.float64)
-
-
-def _box_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Distance to the nearest face of the box, positive inside; exact (linear) near each face."""
-    return np.minimum(points - lo, hi - points).min(axis=1)
 
 
 def _point_field(model: Any, run_dir: Path) -> Any:
@@ -201,62 +202,88 @@ def _point_field(model: Any, run_dir: Path) -> Any:
 
 @torch.no_grad()
 def log_density_grid(density: Callable[[Tensor], Tensor], grid: Grid, chunk: int,
-                     skip: Callable[[Tensor], Tensor] | None = None) -> tuple[np.ndarray, float]:
-    """float32 (nx, ny, nz) log density at the grid points inside the box, _LOG_FLOOR outside it
-    (what lies outside is cut away, the turntable below its top plane among it). Evaluated in
-    z-slabs of at most `chunk` points; `skip(points) -> bool` marks points known empty (an
-    occupancy grid), which are not evaluated at all. Also returns the highest density met."""
+                     skip: Callable[[Tensor], Tensor] | None = None) -> tuple[np.ndarray, float, float]:
+    """float32 (nx, ny, nz) log density at the grid points inside the box, _LOG_FLOOR on the layer
+    outside it. Evaluated in z-slabs of at most `chunk` points; `skip(points) -> bool` marks
+    points known empty (an occupancy grid), which are not evaluated at all. Also returns the
+    highest and the lowest density met (skipped points: 0)."""
     nx, ny, nz = grid.shape
     out = np.full((nx, ny, nz), _LOG_FLOOR, dtype=np.float32)
+    inner = np.zeros((nx, ny), dtype=bool)
+    inner[1:-1, 1:-1] = True
+    inner = inner.reshape(-1)
     per_slab = max(1, chunk // (nx * ny))
-    top = _LOG_FLOOR
-    for k0 in range(0, nz, per_slab):
-        k1 = min(nz, k0 + per_slab)
+    top, low = _LOG_FLOOR, -_LOG_FLOOR
+    for k0 in range(1, nz - 1, per_slab):
+        k1 = min(nz - 1, k0 + per_slab)
         pts = grid.points(k0, k1)
-        live = _box_distance(pts, grid.box_min, grid.box_max) >= 0
-        pts_t = torch.from_numpy(pts[live]).float()
-        if skip is not None and len(pts_t):
-            empty = skip(pts_t).numpy()
-            live[np.flatnonzero(live)[empty]] = False
-            pts_t = pts_t[torch.from_numpy(~empty)]
-        if len(pts_t):
-            value = np.full(len(pts), _LOG_FLOOR, dtype=np.float32)
-            value[live] = torch.log(density(pts_t).float().clamp(min=1e-30)).numpy()
-            top = max(top, float(value[live].max()))
-            out[:, :, k0:k1] = value.reshape(nx, ny, k1 - k0)
-    return out, math.exp(top) if top > _LOG_FLOOR else 0.0
+        live = np.tile(inner.reshape(nx, ny, 1), (1, 1, k1 - k0)).reshape(-1)
+        if skip is not None:
+            idx = np.flatnonzero(live)
+            empty = skip(torch.from_numpy(pts[idx]).float()).numpy()
+            if empty.any():
+                low = _LOG_FLOOR
+            live[idx[empty]] = False
+        if live.any():
+            got = torch.log(density(torch.from_numpy(pts[live]).float()).float().clamp(min=1e-30)).numpy()
+            flat = np.full(len(pts), _LOG_FLOOR, dtype=np.float32)
+            flat[live] = got
+            out[:, :, k0:k1] = flat.reshape(nx, ny, k1 - k0)
+            top, low = max(top, float(got.max())), min(low, float(got.min()))
+    return out, (math.exp(top) if top > _LOG_FLOOR else 0.0), (math.exp(low) if low > _LOG_FLOOR else 0.0)
 
 
-def hidden_depth(log_sigma: np.ndarray, voxel: float) -> np.ndarray:
-    """float32 (nx, ny, nz): the optical depth between each grid point and the outside along the
-    least obstructed of five axis directions (from above, and from either side along x and y;
-    from below is the turntable). Large where no light reaches: inside the object."""
+def hidden_depth(log_sigma: np.ndarray, grid: Grid) -> np.ndarray:
+    """float32 (nx, ny, nz): the optical depth between each grid point and the outside, along the
+    least obstructed of five axis directions: from above, and from either side along x and y
+    (from below is the turntable). Small outside the object, large deep inside it. Only the box
+    absorbs (its outer layer holds _LOG_FLOOR): what lies outside it is cut away.
+
+    Every density counts, the soft edge below the threshold included: the fast field makes its
+    surface opaque with a few millimetres of such density (README, Meshes)."""
     nx, ny, nz = log_sigma.shape
+    vx, vy, vz = (float(v) for v in grid.voxel)
     best = np.empty_like(log_sigma)
+    def inward(t: np.ndarray, axis: int, forward: bool) -> np.ndarray:
+        # Midpoint rule: a point's own cell counts half, so the depth is not biased by a voxel.
+        c = np.cumsum(t, axis) if forward else np.flip(np.cumsum(np.flip(t, axis), axis), axis)
+        return c - 0.5 * t
+
     # Per z-slab for x and y (independent rows), per y-slab for z, so the temporaries stay small.
     for k in range(nz):
-        tau = np.exp(log_sigma[:, :, k]) * voxel
-        d = np.minimum(np.cumsum(tau, 0), np.cumsum(tau[::-1], 0)[::-1])
-        d = np.minimum(d, np.minimum(np.cumsum(tau, 1), np.cumsum(tau[:, ::-1], 1)[:, ::-1]))
-        best[:, :, k] = d
+        sigma = np.exp(log_sigma[:, :, k])
+        tx, ty = sigma * vx, sigma * vy
+        d = np.minimum(inward(tx, 0, True), inward(tx, 0, False))
+        best[:, :, k] = np.minimum(d, np.minimum(inward(ty, 1, True), inward(ty, 1, False)))
     for j in range(ny):
-        tau = np.exp(log_sigma[:, j, :]) * voxel
-        np.minimum(best[:, j, :], np.cumsum(tau[:, ::-1], 1)[:, ::-1], out=best[:, j, :])
+        tz = np.exp(log_sigma[:, j, :]) * vz
+        np.minimum(best[:, j, :], inward(tz, 1, False), out=best[:, j, :])
     return best
 
 
 def level_grid(log_sigma: np.ndarray, grid: Grid, threshold: float, hidden: float) -> np.ndarray:
     """In place, float32: positive inside the object, zero on its surface. Inside is where the
     density is above `threshold`, or where less than e^-hidden of the light from outside arrives
-    (see hidden_depth); capped by the distance in voxels to the box's faces, so the box cuts the
-    object with flat, exact faces (the turntable's top plane among them)."""
-    od = hidden_depth(log_sigma, grid.voxel)
+    (see hidden_depth): pockets of low density behind the surface, and a soft surface whose
+    light is absorbed before its density reaches the threshold.
+
+    The layer outside the box gets minus the magnitude of its inner neighbour: where the object
+    reaches a face, the two values are opposite, and marching cubes puts the cut exactly on the
+    face, halfway between them (the turntable's top plane among them); elsewhere both are
+    negative, and the surface is closed."""
+    od = hidden_depth(log_sigma, grid)
     log_t, log_h = math.log(threshold), math.log(hidden)
-    nx, ny, nz = grid.shape
-    for k in range(nz):
-        cap = _box_distance(grid.points(k, k + 1), grid.box_min, grid.box_max).reshape(nx, ny) / grid.voxel
+    for k in range(log_sigma.shape[2]):
         hid = np.log(np.maximum(od[:, :, k], 1e-30)) - log_h
-        log_sigma[:, :, k] = np.minimum(np.maximum(log_sigma[:, :, k] - log_t, hid), cap)
+        np.maximum(log_sigma[:, :, k] - log_t, hid, out=log_sigma[:, :, k])
+    del od
+    for axis in range(3):
+        for outer, inner in ((0, 1), (-1, -2)):
+            face = np.take(log_sigma, inner, axis=axis)
+            mirrored = -np.maximum(np.abs(face), 1e-6)
+            index = [slice(None)] * 3
+            index[axis] = outer
+            log_sigma[tuple(index)] = mirrored
     return log_sigma
 
 
@@ -329,7 +356,7 @@ def surface_from_levels(levels: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.
     """Marching cubes on the zero level, in world coordinates, faces oriented outward."""
     from skimage.measure import marching_cubes
 
-    verts, faces, _, _ = marching_cubes(levels, level=0.0, spacing=(grid.voxel,) * 3, allow_degenerate=False)
+    verts, faces, _, _ = marching_cubes(levels, level=0.0, spacing=tuple(float(v) for v in grid.voxel), allow_degenerate=False)
     verts = verts.astype(np.float64) + grid.origin
     faces = faces.astype(np.int64)
     tri = verts[faces]
@@ -346,35 +373,57 @@ def extract_mesh(run_dir: Path | str, options: MeshOptions | None = None, checkp
 
     options = options or MeshOptions()
     run_dir = Path(run_dir)
-    threshold = DEFAULT_THRESHOLD if options.threshold is None else float(options.threshold)
-    if not (math.isfinite(threshold) and threshold > 0):
-        raise RadianceError(f"--threshold must be a positive density (1 / world unit), got {options.threshold}")
-    if options.faces is not None and options.faces < 4:
-        raise RadianceError(f"--faces must be at least 4, got {options.faces}")
-    if options.smooth < 0:
-        raise RadianceError(f"--smooth must be 0 or more, got {options.smooth}")
+    _check(options)
     t0 = time.perf_counter()
     cfg = read_config(run_dir)
     model, dataset, ckpt = load_run(run_dir, checkpoint)
     model.eval()
     points = _point_field(model, run_dir)
-    scene = dataset.scene
-    lo, hi, source = extraction_box(np.asarray(scene.aabb_min), np.asarray(scene.aabb_max), options,
-                                    recorded_object_box(cfg.data) if options.box is None else None)
-    grid = Grid.around(lo, hi, options.resolution)
     occupancy = getattr(model, "grid", None)
     skip = None if occupancy is None else (lambda p: ~occupancy.is_occupied(p))
-    t_load = time.perf_counter()
-    levels, top = log_density_grid(points.density, grid, options.chunk, skip)
+    recorded = recorded_object_box(cfg.data) if options.box is None else None
+    mesh = mesh_from_field(points, dataset.scene, options, recorded, skip, name=str(run_dir))
+    mesh.info = {"run": str(run_dir), "model": cfg.model, "step": int(ckpt.get("step", 0)), **mesh.info}
+    mesh.info["timing_s"] = {"load": round(time.perf_counter() - t0 - mesh.info["timing_s"]["total"], 3),
+                             **mesh.info["timing_s"]}
+    mesh.info["timing_s"]["total"] = round(time.perf_counter() - t0, 3)
+    log.info("mesh of %s: %d faces from %d pieces in %.1f s", run_dir, len(mesh.faces), mesh.info["pieces"],
+             mesh.info["timing_s"]["total"])
+    return mesh
+
+
+def _check(options: MeshOptions) -> None:
+    t = options.threshold
+    if t is not None and not (math.isfinite(t) and t > 0):
+        raise RadianceError(f"--threshold must be a positive density (1 / world unit), got {t}")
+    if not (math.isfinite(options.hidden) and options.hidden > 0):
+        raise RadianceError(f"--hidden must be a positive optical depth, got {options.hidden}")
+    if options.faces is not None and options.faces < 4:
+        raise RadianceError(f"--faces must be at least 4, got {options.faces}")
+    if options.smooth < 0:
+        raise RadianceError(f"--smooth must be 0 or more, got {options.smooth}")
+
+
+def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
+                    recorded: tuple[np.ndarray, np.ndarray] | None = None,
+                    skip: Callable[[Tensor], Tensor] | None = None, name: str = "field") -> Mesh:
+    """The mesh of any point field (density(points), query(points, directions)) inside `scene`'s
+    box: the work of extract_mesh once a run is loaded. `name` heads the errors."""
+    _check(options)
+    t0 = time.perf_counter()
+    threshold = DEFAULT_THRESHOLD if options.threshold is None else float(options.threshold)
+    lo, hi, source = extraction_box(np.asarray(scene.aabb_min), np.asarray(scene.aabb_max), options, recorded)
+    grid = Grid.around(lo, hi, options.resolution)
+    levels, top, low = log_density_grid(field_.density, grid, options.chunk, skip)
+    name = f"{name} at threshold {threshold:g}"
+    if low > threshold:
+        raise RadianceError(f"{name}: no surface, the density is above the threshold all over the box "
+                            f"(lowest {low:.3g}); pass a higher --threshold")
     levels = level_grid(levels, grid, threshold, options.hidden)
     t_grid = time.perf_counter()
-    name = f"{run_dir} at threshold {threshold:g}"
     if float(levels.max()) <= 0:
         raise RadianceError(f"{name}: no surface, nothing in the box is above the threshold or hidden from "
                             f"outside (highest density {top:.3g}); pass a lower --threshold")
-    inner = levels[1:-1, 1:-1, 1:-1]
-    if float(inner.min()) > 0:
-        raise RadianceError(f"{name}: no surface, the whole box is above the threshold; pass a higher --threshold")
     filled = fill_cavities(levels)
     verts, faces = surface_from_levels(levels, grid)
     del levels
@@ -392,28 +441,24 @@ def extract_mesh(run_dir: Path | str, options: MeshOptions | None = None, checkp
     if options.faces is not None and len(mesh.faces) > options.faces:
         v, f = _simplify(np.asarray(mesh.vertices), np.asarray(mesh.faces), options.faces)
         mesh = trimesh.Trimesh(v, f, process=False)
-    colours = vertex_colours(points.query, np.array(mesh.vertices), np.array(mesh.vertex_normals), grid.voxel,
+    colours = vertex_colours(field_.query, np.array(mesh.vertices), np.array(mesh.vertex_normals), grid.cell,
                              options.chunk)
     t_end = time.perf_counter()
     info = {
-        "run": str(run_dir),
-        "model": cfg.model,
-        "step": int(ckpt.get("step", 0)),
         "threshold": threshold,
+        "hidden": options.hidden,
         "resolution": options.resolution,
         "grid_shape": list(grid.shape),
-        "voxel": grid.voxel,
+        "voxel": grid.cell,
         "box": [lo.tolist(), hi.tolist()],
         "box_source": source,
         "pieces": pieces,
         "cavity_points_filled": filled,
         "smooth": options.smooth,
         "watertight": bool(mesh.is_watertight),
-        "timing_s": {"load": round(t_load - t0, 3), "grid": round(t_grid - t_load, 3),
-                     "surface": round(t_mc - t_grid, 3), "finish": round(t_end - t_mc, 3),
-                     "total": round(t_end - t0, 3)},
+        "timing_s": {"grid": round(t_grid - t0, 3), "surface": round(t_mc - t_grid, 3),
+                     "finish": round(t_end - t_mc, 3), "total": round(t_end - t0, 3)},
     }
-    log.info("mesh of %s: %d faces from %d pieces in %.1f s", run_dir, len(mesh.faces), pieces, t_end - t0)
     return Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), colours, info)
 
 
