@@ -261,30 +261,54 @@ def hidden_depth(log_sigma: np.ndarray, grid: Grid) -> np.ndarray:
     return best
 
 
-def level_grid(log_sigma: np.ndarray, grid: Grid, threshold: float, hidden: float) -> np.ndarray:
+def inside_levels(log_sigma: np.ndarray, grid: Grid, threshold: float, hidden: float) -> np.ndarray:
     """In place, float32: positive inside the object, zero on its surface. Inside is where the
     density is above `threshold`, or where less than e^-hidden of the light from outside arrives
     (see hidden_depth): pockets of low density behind the surface, and a soft surface whose
-    light is absorbed before its density reaches the threshold.
-
-    The layer outside the box gets minus the magnitude of its inner neighbour: where the object
-    reaches a face, the two values are opposite, and marching cubes puts the cut exactly on the
-    face, halfway between them (the turntable's top plane among them); elsewhere both are
-    negative, and the surface is closed."""
+    light is absorbed before its density reaches the threshold."""
     od = hidden_depth(log_sigma, grid)
     log_t, log_h = math.log(threshold), math.log(hidden)
     for k in range(log_sigma.shape[2]):
         hid = np.log(np.maximum(od[:, :, k], 1e-30)) - log_h
         np.maximum(log_sigma[:, :, k] - log_t, hid, out=log_sigma[:, :, k])
-    del od
+    return log_sigma
+
+
+def settle_base(levels: np.ndarray, grid: Grid, recorded: tuple[np.ndarray, np.ndarray]) -> int:
+    """Remove the turntable's blur above its top plane: in place, the lowest layers take the
+    cross-section of the first layer above the blur (min with it). Returns how many layers.
+
+    The field's turntable is soft too, so a thin skirt of it rises above the plane, and it joins
+    the object all round. Its height is read off the margin around the recorded object box
+    (nothing but turntable lies there): the most layers that are inside in any of those columns."""
+    nx, ny, nz = levels.shape
+    axes = [grid.origin[a] + grid.voxel[a] * np.arange(n) for a, n in enumerate(levels.shape)]
+    beyond = [(x < recorded[0][a] - grid.voxel[a]) | (x > recorded[1][a] + grid.voxel[a])
+              for a, x in enumerate(axes[:2])]
+    strip = beyond[0][:, None] | beyond[1][None, :]
+    strip[[0, -1], :] = strip[:, [0, -1]] = False
+    if not strip.any():
+        return 0
+    inside = levels[strip][:, 1:-1] > 0  # (columns, inner layers), from the plane up
+    skirt = np.argmin(np.concatenate([inside, np.zeros((len(inside), 1), bool)], 1), axis=1)
+    layers = int(skirt.max())
+    if layers == 0 or layers + 1 >= nz - 1:
+        return 0
+    np.minimum(levels[:, :, 1:layers + 1], levels[:, :, layers + 1:layers + 2], out=levels[:, :, 1:layers + 1])
+    return layers
+
+
+def close_box(levels: np.ndarray) -> np.ndarray:
+    """In place: the layer outside the box gets minus the magnitude of its inner neighbour. Where
+    the object reaches a face the two values are opposite, and marching cubes puts the cut exactly
+    on the face, halfway between them (the turntable's top plane among them); elsewhere both are
+    negative, and the surface is closed."""
     for axis in range(3):
         for outer, inner in ((0, 1), (-1, -2)):
-            face = np.take(log_sigma, inner, axis=axis)
-            mirrored = -np.maximum(np.abs(face), 1e-6)
             index = [slice(None)] * 3
             index[axis] = outer
-            log_sigma[tuple(index)] = mirrored
-    return log_sigma
+            levels[tuple(index)] = -np.maximum(np.abs(np.take(levels, inner, axis=axis)), 1e-6)
+    return levels
 
 
 # -- the surface ----------------------------------------------------------------------------------
@@ -419,7 +443,9 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
     if low > threshold:
         raise RadianceError(f"{name}: no surface, the density is above the threshold all over the box "
                             f"(lowest {low:.3g}); pass a higher --threshold")
-    levels = level_grid(levels, grid, threshold, options.hidden)
+    levels = inside_levels(levels, grid, threshold, options.hidden)
+    base = settle_base(levels, grid, recorded) if options.box is None and recorded is not None else 0
+    levels = close_box(levels)
     t_grid = time.perf_counter()
     if float(levels.max()) <= 0:
         raise RadianceError(f"{name}: no surface, nothing in the box is above the threshold or hidden from "
@@ -454,6 +480,7 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         "box_source": source,
         "pieces": pieces,
         "cavity_points_filled": filled,
+        "base_layers_settled": base,
         "smooth": options.smooth,
         "watertight": bool(mesh.is_watertight),
         "timing_s": {"grid": round(t_grid - t0, 3), "surface": round(t_mc - t_grid, 3),

@@ -84,6 +84,31 @@ def test_the_recorded_object_box_cuts_at_the_table_plane_exactly():
     assert m.trimesh().volume == pytest.approx(2 / 3 * math.pi * 0.5**3, rel=0.03)
 
 
+class BallOnTable(nn.Module):
+    """A ball of radius 0.3 resting on a soft turntable: density 200 below z = 0, its edge 0.02
+    wide, so a skirt of it rises above the plane."""
+
+    def density(self, points: Tensor) -> Tensor:
+        ball = 200.0 * torch.sigmoid(
+            (0.3 - torch.linalg.norm(points - torch.tensor([0.0, 0.0, 0.3]), dim=-1)) * 60.0)
+        table = 200.0 * torch.sigmoid(-points[:, 2] / 0.02)
+        return torch.maximum(ball, table)
+
+    def query(self, points: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
+        return self.density(points), torch.tensor(RED).expand(points.shape[0], 3)
+
+
+def test_the_turntables_blur_above_its_plane_does_not_join_the_object():
+    recorded = (np.array([-0.3, -0.3, 0.0]), np.array([0.3, 0.3, 0.6]))
+    m = _mesh(BallOnTable(), recorded=recorded, margin=0.05, resolution=64, hidden=MeshOptions.hidden)
+    assert m.info["base_layers_settled"] >= 1 and m.info["watertight"]
+    # Without the skirt the part is no wider than the ball; with it, it would reach the margin
+    # (0.35). (Rays along x and y cross more of the blur toward the box's diagonals, where a
+    # little of the skirt is left.)
+    assert np.abs(m.vertices[:, :2]).max() < 0.3 + m.info["voxel"]
+    assert m.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+
+
 def test_an_explicit_box_wins_and_is_clipped_to_the_scene():
     m = _mesh(BallField(), box=((-2.0, -2.0, -0.25), (2.0, 2.0, 2.0)))
     assert m.info["box"][0] == [-1.0, -1.0, -0.25] and m.info["box_source"] == "--box"
