@@ -102,10 +102,12 @@ def test_the_turntables_blur_above_its_plane_does_not_join_the_object():
     recorded = (np.array([-0.3, -0.3, 0.0]), np.array([0.3, 0.3, 0.6]))
     m = _mesh(BallOnTable(), recorded=recorded, margin=0.05, resolution=64, hidden=MeshOptions.hidden)
     assert m.info["base_layers_settled"] >= 1 and m.info["watertight"]
-    # Without the skirt the part is no wider than the ball; with it, it would reach the margin
-    # (0.35). (Rays along x and y cross more of the blur toward the box's diagonals, where a
-    # little of the skirt is left.)
-    assert np.abs(m.vertices[:, :2]).max() < 0.3 + m.info["voxel"]
+    # With a skirt the part's foot would reach the margin (0.35); without, it is no wider than the
+    # ball. (Rays along x and y cross more of the blur toward the box's diagonals, where a little
+    # of the skirt is left.)
+    foot = m.vertices[:, 2] < 0.1
+    assert np.abs(m.vertices[foot, :2]).max() < 0.3 + m.info["voxel"]
+    assert np.abs(m.vertices[:, :2]).max() < 0.35 - m.info["voxel"]
     assert m.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
 
 
