@@ -1,8 +1,10 @@
-"""hostd's job API, once: topics, ops and their fields, request validation, the client and
-`wait_for_job`, shared by the service, the CLI, the demo and the tests.
+"""hostd's job API, once: topics, ops and their fields, request validation, the ops as hostd
+carries them out (JobApi), the client and `wait_for_job`, shared by the service, the CLI, the
+demo and the tests.
 
-Validation here is pure (it reads the request, the pipeline defaults and the model catalogue,
-and returns what to queue or raises ApiError); it never touches the job store or the rig.
+Validation is pure (it reads the request, the pipeline defaults and the model catalogue, and
+returns what to queue or raises ApiError); JobApi changes jobs only through the job store and
+never moves the rig or starts a process.
 
 Topics (JSON payloads; protocol/asyncapi.yaml and protocol/schemas/hostd-*.json specify them):
   arcscan/v1/hostd/cmd        {"id": "...", "op": "start"|"train"|"pause"|"resume"|"cancel"|"status"|"list", ...}
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import math
 import secrets
 import sys
@@ -26,6 +29,10 @@ from typing import Any, Callable, Mapping
 import paho.mqtt.client as mqtt
 
 from hostd.errors import HostdError
+from hostd.jobs import FINAL, Job, JobError, new_job_id
+from hostd.planner import PlanError, estimate_seconds, plan_scan
+
+_log = logging.getLogger("hostd")
 
 API_ROOT = "arcscan/v1/hostd"
 TOPICS = ("cmd", "ack", "progress", "job/+", "status")
@@ -201,6 +208,164 @@ def validate_message(name: str, body: Any) -> None:
         if schema is None:
             raise ProtocolError("E_MESSAGE", f"{API_ROOT}/{name} is not a hostd topic")
     validate(schema, body)
+
+
+# ---------------------------------------------------------------- the ops, as hostd carries them out
+
+
+class JobApi:
+    """Carries out the ops: checks a request in full, then queues or changes jobs through the
+    job store. `claims` (job id -> what a worker runs, with its JobControl) and `lock` are the
+    service's; the callables give radiance's model list, the rig's limits and summary, a job's
+    record, and wake the workers."""
+
+    def __init__(self, store: Any, config: Any, models: Callable[[], Mapping[str, Any]],
+                 limits: Callable[[], Any], rig_summary: Callable[[], dict[str, Any]],
+                 record: Callable[[Any], dict[str, Any]], claims: dict[str, Any],
+                 lock: threading.Lock, wake: Callable[[], None]) -> None:
+        self.store, self.config = store, config
+        self.models, self.limits, self.rig_summary, self.record = models, limits, rig_summary, record
+        self.claims, self.lock, self.wake = claims, lock, wake
+
+    def handle(self, request: Any) -> dict[str, Any]:
+        """Validate and carry out one request; raises ApiError and then changes nothing."""
+        op = check_envelope(request)
+        return getattr(self, f"_op_{op}")(request)
+
+    def _job_arg(self, request: dict[str, Any], required: bool = True, field_name: str = "job"
+                 ) -> Job | None:
+        job_id = request.get(field_name)
+        if job_id is None:
+            if required:
+                raise ApiError("E_FIELD", f"{request['op']} needs {field_name} (a job id)")
+            return None
+        if not isinstance(job_id, str):
+            raise ApiError("E_FIELD", f"{field_name} must be a job id string")
+        try:
+            return self.store.get(job_id)
+        except JobError as exc:
+            raise ApiError("E_JOB", str(exc)) from None
+
+    def _training(self, value: Any, where: str) -> dict[str, Any] | None:
+        if value is False or (value is None and not self.config.pipeline.train):
+            return None
+        return resolve_training(value, self.config.pipeline, self.models(), where)
+
+    def _op_start(self, request: dict[str, Any]) -> dict[str, Any]:
+        plan_keys = {"views", "arc", "table", "plan"} & set(request)
+        if not plan_keys:
+            raise ApiError("E_FIELD", "start needs views (N views spread evenly), arc/table "
+                           "ranges [min, max, step], or plan \"grid\" (the default 30-degree grid)")
+        if "plan" in request and request["plan"] not in ("grid", "even"):
+            raise ApiError("E_FIELD", f"plan must be \"grid\" or \"even\", got {request['plan']!r}")
+        name = check_name(request.get("name"))
+        plan_req = {k: v for k, v in request.items() if k in ("views", "holdout", "arc", "table")}
+        if request.get("plan") == "even" and "views" not in plan_req:
+            raise ApiError("E_FIELD", "plan \"even\" needs views")
+        training = self._training(request.get("train"), "train")
+        limits = self.limits()
+        try:
+            plan = plan_scan(plan_req, limits, self.config.scan.arc_step, self.config.scan.table_step)
+        except PlanError as exc:
+            raise ApiError("E_PLAN", str(exc)) from None
+        job_id = new_job_id()
+        scan_dir = self.config.scans_dir / (name or job_id)
+        if scan_dir.exists() and any(scan_dir.iterdir()):
+            raise ApiError("E_EXISTS", f"scan folder {scan_dir} already exists; pick another name")
+        stored = plan_req | ({"name": name} if name else {}) | {"train": training}
+        with self.lock:
+            job = self.store.create("scan", stored, scan_dir, plan.poses, job_id=job_id,
+                                    stages=stages_for(training),
+                                    run_dir=self.config.runs_dir / job_id if training else None)
+        estimate = estimate_seconds(plan.poses, limits, (limits.arc_min, 0.0), 0.05,
+                                    self.config.rig.time_scale)
+        _log.info("job %s queued: %d views (%d held out), about %.0fs%s", job.id, plan.train_count,
+                 plan.holdout_count, estimate,
+                 f", then {training['model']} training" if training else "")
+        self.wake()
+        return {"job": job.id, "total": job.total, "holdout": plan.holdout_count,
+                "estimate_s": round(estimate, 1), "scan_dir": str(scan_dir),
+                "run_dir": str(job.run_dir) if job.run_dir else None,
+                "stages": [s.name for s in job.stages if s.state != "skipped"], "train": training}
+
+    def _op_train(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Train (evaluate, export) the scan of an earlier job again, with other settings."""
+        source = self._job_arg(request, field_name="scan")
+        assert source is not None
+        capture = source.stage("capture")
+        if capture is None or capture.state != "done" or not (source.scan_dir / "transforms.json").is_file():
+            raise ApiError("E_STATE", f"job {source.id} has no finished scan to train on "
+                           f"(capture {capture.state if capture else 'absent'})")
+        settings = {k: v for k, v in request.items() if k not in ("id", "op", "scan")}
+        training = resolve_training(settings, self.config.pipeline, self.models(), "train")
+        assert training is not None
+        job_id = new_job_id()
+        with self.lock:
+            job = self.store.create("train", {"scan": source.id, "train": training}, source.scan_dir,
+                                    [], job_id=job_id, stages=stages_for(training, capture=False),
+                                    run_dir=self.config.runs_dir / job_id)
+        _log.info("job %s queued: %s training on the scan of %s", job.id, training["model"], source.id)
+        self.wake()
+        return {"job": job.id, "total": 0, "scan_dir": str(job.scan_dir), "run_dir": str(job.run_dir),
+                "stages": [s.name for s in job.stages if s.state != "skipped"], "train": training}
+
+    def _op_pause(self, request: dict[str, Any]) -> dict[str, Any]:
+        job = self._job_arg(request)
+        assert job is not None
+        with self.lock:
+            claim = self.claims.get(job.id)
+            if claim is not None:
+                claim.control.pause.set()
+                return {"job": job.id, "state": "pausing", "stage": claim.stage}
+            job = self.store.get(job.id)
+            if job.state not in ("queued", "running"):
+                raise ApiError("E_STATE", f"job {job.id} is {job.state}; only a queued or "
+                               "running job can be paused")
+            job = self.store.set_state(job.id, "paused", "paused on request")
+        return {"job": job.id, "state": job.state}
+
+    def _op_resume(self, request: dict[str, Any]) -> dict[str, Any]:
+        job = self._job_arg(request)
+        assert job is not None
+        with self.lock:
+            job = self.store.get(job.id)
+            if job.state not in ("paused", "stopped", "failed") or job.id in self.claims:
+                raise ApiError("E_STATE", f"job {job.id} is {job.state}; only a paused, stopped "
+                               "or failed job can be resumed")
+            job = self.store.resume(job.id)
+        self.wake()
+        return {"job": job.id, "state": job.state}
+
+    def _op_cancel(self, request: dict[str, Any]) -> dict[str, Any]:
+        job = self._job_arg(request)
+        assert job is not None
+        with self.lock:
+            claim = self.claims.get(job.id)
+            if claim is not None:
+                claim.control.cancel.set()
+                return {"job": job.id, "state": "cancelling", "stage": claim.stage}
+            job = self.store.get(job.id)
+            if job.state in FINAL:
+                raise ApiError("E_STATE", f"job {job.id} is already {job.state}")
+            job = self.store.cancel(job.id)
+        return {"job": job.id, "state": job.state}
+
+    def _op_status(self, request: dict[str, Any]) -> dict[str, Any]:
+        job = self._job_arg(request, required=False)
+        rig = self.rig_summary()
+        if job is not None:
+            return {"job": self.record(job), "rig": rig}
+        with self.lock:
+            running = {job_id: claim.stage for job_id, claim in self.claims.items()}
+        capture = next((j for j, s in running.items() if s == "capture"), None)
+        return {"running": capture, "busy": running,
+                "jobs": [self.record(j) for j in self.store.list(10)], "rig": rig}
+
+    def _op_list(self, request: dict[str, Any]) -> dict[str, Any]:
+        limit = request.get("limit", 50)
+        if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= 1000:
+            raise ApiError("E_FIELD", f"limit must be an integer in [1, 1000], got {limit!r}")
+        return {"jobs": [self.record(j) for j in self.store.list(limit)]}
 
 
 # ---------------------------------------------------------------- client

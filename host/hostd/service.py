@@ -25,15 +25,15 @@ from typing import Any, Sequence
 import paho.mqtt.client as mqtt
 
 from hostd import config as cfgmod
-from hostd.api import API_ROOT, ApiError, api_topic, check_envelope, check_name, resolve_training, stages_for
+from hostd.api import API_ROOT, ApiError, JobApi, api_topic
 from hostd.atomic import atomic_write_text
 from hostd.broker import EmbeddedBroker, port_accepts
 from hostd.cameras import make_camera
 from hostd.config import Config
 from hostd.errors import HostdError
-from hostd.jobs import FINAL, Job, JobError, JobStore, new_job_id
+from hostd.jobs import Job, JobStore
 from hostd.pipeline import CPU_STAGES, ModelCatalogue, StageRunner
-from hostd.planner import PlanError, RigLimits, estimate_seconds, plan_scan
+from hostd.planner import RigLimits
 from hostd.rig import RigClient, RigError, RigSim
 from hostd import __version__
 from hostd.sequencer import JobControl, ScanSink, Sequencer
@@ -98,6 +98,7 @@ class Service:
         self.sequencer: Sequencer | None = None
         self.stages: StageRunner | None = None
         self.models: ModelCatalogue | None = None
+        self.jobs: JobApi | None = None
         self.stop_event = threading.Event()
         self._wake = threading.Condition()
         self._lock = threading.Lock()  # claims and job state changes: API vs workers
@@ -151,6 +152,8 @@ class Service:
                                    cfg.rig, progress=self._publish_progress)
         self.stages = StageRunner(cfg.pipeline, self.store, self.data_dir / "logs",
                                   progress=self._publish_progress)
+        self.jobs = JobApi(self.store, cfg, self._models, self._current_limits, self._rig_summary,
+                           self._job_record, self._claims, self._lock, self._wake_runner)
         self._start_api(host, port, cfg.broker.username, password)
         for job in self.store.active():
             stage = job.next_stage()
@@ -339,89 +342,8 @@ class Service:
 
     def handle(self, request: Any) -> dict[str, Any]:
         """Validate and carry out one API request; raises ApiError and then changes nothing."""
-        op = check_envelope(request)
-        return getattr(self, f"_op_{op}")(request)
-
-    def _job_arg(self, request: dict[str, Any], required: bool = True, field_name: str = "job"
-                 ) -> Job | None:
-        assert self.store is not None
-        job_id = request.get(field_name)
-        if job_id is None:
-            if required:
-                raise ApiError("E_FIELD", f"{request['op']} needs {field_name} (a job id)")
-            return None
-        if not isinstance(job_id, str):
-            raise ApiError("E_FIELD", f"{field_name} must be a job id string")
-        try:
-            return self.store.get(job_id)
-        except JobError as exc:
-            raise ApiError("E_JOB", str(exc)) from None
-
-    def _training(self, value: Any, where: str) -> dict[str, Any] | None:
-        if value is False or (value is None and not self.config.pipeline.train):
-            return None
-        assert self.models is not None
-        return resolve_training(value, self.config.pipeline, self.models.get(), where)
-
-    def _op_start(self, request: dict[str, Any]) -> dict[str, Any]:
-        assert self.store is not None
-        plan_keys = {"views", "arc", "table", "plan"} & set(request)
-        if not plan_keys:
-            raise ApiError("E_FIELD", "start needs views (N views spread evenly), arc/table "
-                           "ranges [min, max, step], or plan \"grid\" (the default 30-degree grid)")
-        if "plan" in request and request["plan"] not in ("grid", "even"):
-            raise ApiError("E_FIELD", f"plan must be \"grid\" or \"even\", got {request['plan']!r}")
-        name = check_name(request.get("name"))
-        plan_req = {k: v for k, v in request.items() if k in ("views", "holdout", "arc", "table")}
-        if request.get("plan") == "even" and "views" not in plan_req:
-            raise ApiError("E_FIELD", "plan \"even\" needs views")
-        training = self._training(request.get("train"), "train")
-        limits = self._current_limits()
-        try:
-            plan = plan_scan(plan_req, limits, self.config.scan.arc_step, self.config.scan.table_step)
-        except PlanError as exc:
-            raise ApiError("E_PLAN", str(exc)) from None
-        job_id = new_job_id()
-        scan_dir = self.config.scans_dir / (name or job_id)
-        if scan_dir.exists() and any(scan_dir.iterdir()):
-            raise ApiError("E_EXISTS", f"scan folder {scan_dir} already exists; pick another name")
-        stored = plan_req | ({"name": name} if name else {}) | {"train": training}
-        with self._lock:
-            job = self.store.create("scan", stored, scan_dir, plan.poses, job_id=job_id,
-                                    stages=stages_for(training),
-                                    run_dir=self.config.runs_dir / job_id if training else None)
-        estimate = estimate_seconds(plan.poses, limits, (limits.arc_min, 0.0), 0.05,
-                                    self.config.rig.time_scale)
-        log.info("job %s queued: %d views (%d held out), about %.0fs%s", job.id, plan.train_count,
-                 plan.holdout_count, estimate,
-                 f", then {training['model']} training" if training else "")
-        self._wake_runner()
-        return {"job": job.id, "total": job.total, "holdout": plan.holdout_count,
-                "estimate_s": round(estimate, 1), "scan_dir": str(scan_dir),
-                "run_dir": str(job.run_dir) if job.run_dir else None,
-                "stages": [s.name for s in job.stages if s.state != "skipped"], "train": training}
-
-    def _op_train(self, request: dict[str, Any]) -> dict[str, Any]:
-        """Train (evaluate, export) the scan of an earlier job again, with other settings."""
-        assert self.store is not None
-        source = self._job_arg(request, field_name="scan")
-        assert source is not None
-        capture = source.stage("capture")
-        if capture is None or capture.state != "done" or not (source.scan_dir / "transforms.json").is_file():
-            raise ApiError("E_STATE", f"job {source.id} has no finished scan to train on "
-                           f"(capture {capture.state if capture else 'absent'})")
-        settings = {k: v for k, v in request.items() if k not in ("id", "op", "scan")}
-        training = resolve_training(settings, self.config.pipeline, self._models(), "train")
-        assert training is not None
-        job_id = new_job_id()
-        with self._lock:
-            job = self.store.create("train", {"scan": source.id, "train": training}, source.scan_dir,
-                                    [], job_id=job_id, stages=stages_for(training, capture=False),
-                                    run_dir=self.config.runs_dir / job_id)
-        log.info("job %s queued: %s training on the scan of %s", job.id, training["model"], source.id)
-        self._wake_runner()
-        return {"job": job.id, "total": 0, "scan_dir": str(job.scan_dir), "run_dir": str(job.run_dir),
-                "stages": [s.name for s in job.stages if s.state != "skipped"], "train": training}
+        assert self.jobs is not None
+        return self.jobs.handle(request)
 
     def _models(self) -> dict[str, Any]:
         assert self.models is not None
@@ -434,66 +356,6 @@ class Service:
             except (RigError, ValueError) as exc:
                 log.info("using the last known rig limits (%s)", exc)
         return self.limits
-
-    def _op_pause(self, request: dict[str, Any]) -> dict[str, Any]:
-        job = self._job_arg(request)
-        assert job is not None and self.store is not None
-        with self._lock:
-            claim = self._claims.get(job.id)
-            if claim is not None:
-                claim.control.pause.set()
-                return {"job": job.id, "state": "pausing", "stage": claim.stage}
-            job = self.store.get(job.id)
-            if job.state not in ("queued", "running"):
-                raise ApiError("E_STATE", f"job {job.id} is {job.state}; only a queued or "
-                               "running job can be paused")
-            job = self.store.set_state(job.id, "paused", "paused on request")
-        return {"job": job.id, "state": job.state}
-
-    def _op_resume(self, request: dict[str, Any]) -> dict[str, Any]:
-        job = self._job_arg(request)
-        assert job is not None and self.store is not None
-        with self._lock:
-            job = self.store.get(job.id)
-            if job.state not in ("paused", "stopped", "failed") or job.id in self._claims:
-                raise ApiError("E_STATE", f"job {job.id} is {job.state}; only a paused, stopped "
-                               "or failed job can be resumed")
-            job = self.store.resume(job.id)
-        self._wake_runner()
-        return {"job": job.id, "state": job.state}
-
-    def _op_cancel(self, request: dict[str, Any]) -> dict[str, Any]:
-        job = self._job_arg(request)
-        assert job is not None and self.store is not None
-        with self._lock:
-            claim = self._claims.get(job.id)
-            if claim is not None:
-                claim.control.cancel.set()
-                return {"job": job.id, "state": "cancelling", "stage": claim.stage}
-            job = self.store.get(job.id)
-            if job.state in FINAL:
-                raise ApiError("E_STATE", f"job {job.id} is already {job.state}")
-            job = self.store.cancel(job.id)
-        return {"job": job.id, "state": job.state}
-
-    def _op_status(self, request: dict[str, Any]) -> dict[str, Any]:
-        job = self._job_arg(request, required=False)
-        rig = self._rig_summary()
-        if job is not None:
-            return {"job": self._job_record(job), "rig": rig}
-        assert self.store is not None
-        with self._lock:
-            running = {job_id: claim.stage for job_id, claim in self._claims.items()}
-        capture = next((j for j, s in running.items() if s == "capture"), None)
-        return {"running": capture, "busy": running,
-                "jobs": [self._job_record(j) for j in self.store.list(10)], "rig": rig}
-
-    def _op_list(self, request: dict[str, Any]) -> dict[str, Any]:
-        limit = request.get("limit", 50)
-        if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= 1000:
-            raise ApiError("E_FIELD", f"limit must be an integer in [1, 1000], got {limit!r}")
-        assert self.store is not None
-        return {"jobs": [self._job_record(j) for j in self.store.list(limit)]}
 
     def _rig_summary(self) -> dict[str, Any]:
         assert self.rig is not None

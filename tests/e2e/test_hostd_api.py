@@ -12,7 +12,7 @@ import pytest
 from hostd.errors import HostdError
 from hostd.jobs import JobStore
 
-from hostd_proc import HostdProc
+from hostd_proc import HostdProc, HostdWatch
 
 
 @pytest.fixture
@@ -47,7 +47,8 @@ BAD = [
 ]
 
 
-def test_bad_job_requests_get_a_clear_error_and_change_nothing(hostd_no_rig, mqtt_probe):
+def test_bad_job_requests_get_a_clear_error_and_change_nothing(hostd_no_rig, mosquitto_broker, mqtt_probe):
+    watch = HostdWatch(mosquitto_broker.address, cmd=False)  # the requests are bad on purpose
     probe = mqtt_probe("watch").subscribe("arcscan/v1/hostd/ack")
     scans = hostd_no_rig.data_dir / "scans"
     before = sorted(p.name for p in scans.iterdir())
@@ -63,6 +64,8 @@ def test_bad_job_requests_get_a_clear_error_and_change_nothing(hostd_no_rig, mqt
     store = JobStore(hostd_no_rig.data_dir / "jobs.sqlite")
     assert store.list() == []
     assert sorted(p.name for p in scans.iterdir()) == before
+    watch.close()
+    assert watch.violations == [] and sum(n == "ack" for n, _ in watch.messages) == len(BAD)
 
 
 def test_malformed_payload_is_refused_with_a_null_id(hostd_no_rig, mqtt_probe):
@@ -74,6 +77,7 @@ def test_malformed_payload_is_refused_with_a_null_id(hostd_no_rig, mqtt_probe):
 
 
 def test_one_mosquitto_pub_queues_a_scan_and_cancel_ends_it(hostd_no_rig, mosquitto_broker, mqtt_probe):
+    watch = HostdWatch(mosquitto_broker.address)
     probe = mqtt_probe("watch").subscribe("arcscan/v1/hostd/#")
     subprocess.run(["mosquitto_pub", "-h", mosquitto_broker.host, "-p", str(mosquitto_broker.port),
                     "-q", "1", "-t", "arcscan/v1/hostd/cmd",
@@ -93,8 +97,12 @@ def test_one_mosquitto_pub_queues_a_scan_and_cancel_ends_it(hostd_no_rig, mosqui
                 time.sleep(0.1)
         listed = api.request("list")["jobs"]
         assert [j["job"] for j in listed] == [job] and listed[0]["state"] == "cancelled"
+        capture, *rest = listed[0]["stages"]
+        assert capture["state"] in ("failed", "skipped") and [s["state"] for s in rest] == ["skipped"] * 3
     finally:
         api.close()
+        watch.close()
+    assert watch.violations == []
 
 
 def test_sigterm_stops_hostd_cleanly_and_says_offline(hostd_no_rig, mqtt_probe):

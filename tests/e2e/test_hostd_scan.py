@@ -119,7 +119,7 @@ def test_kill_9_of_hostd_mid_scan_then_restart_completes_with_every_frame_once(e
     rec = _wait(hostd, job_id, timeout=120)
     assert rec["state"] == "done", rec
     _assert_every_frame_once(hostd.data_dir, job_id, 16)
-    assert f"job {job_id} will resume ({at_kill.written} of 16" in hostd.log_text()
+    assert f"job {job_id} will resume at capture ({at_kill.written} of 16" in hostd.log_text()
 
 
 def _restart_rig_sim(hostd, sim, broker) -> None:
