@@ -86,6 +86,10 @@ def test_one_start_request_captures_trains_evaluates_and_exports(tmp_path):
         for words in ("capture   done", "train     done", "evaluate  done", "export    done",
                       "held-out PSNR", str(run / "onnx" / "avr.onnx")):
             assert words in show.stdout, (words, show.stdout)
+        sheet = tmp_path / "sheet.png"
+        preview = subprocess.run([ARCSCAN, "preview", job_id, "--orbit", "2", "--size", "40x30", "--out", str(sheet),
+                                  "--threads", "1", "--data-dir", str(data)], capture_output=True, text=True, timeout=120)
+        assert preview.returncode == 0 and sheet.stat().st_size > 0, preview.stderr  # a job id, not a folder
         progress = [b for n, b in watch.messages if n == "progress" and b["stage"] == "train"]
         assert any("psnr" in b and "eta_s" in b for b in progress)
         assert {b["stage"] for n, b in watch.messages if n == "progress"} == set(STAGES)
