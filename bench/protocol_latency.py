@@ -19,10 +19,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import paho.mqtt.client as mqtt
 
 from hostd import protocol as p
 from hostd.broker import EmbeddedBroker
+from hostd.mqttclient import new_client
 from hostd.rig.sim import RigSim
 
 RIG_ID = "bench"
@@ -47,11 +47,13 @@ class Link:
 
     def __init__(self, broker: EmbeddedBroker) -> None:
         self.inbox: queue.Queue = queue.Queue()
-        self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
+        self.client = new_client()
         self.client.on_message = lambda c, u, m: self.inbox.put(
             (time.perf_counter(), m.topic.rsplit("/", 1)[-1], m.payload))
         self.client.connect(broker.host, broker.port)
-        self.client.subscribe(f"arcscan/v1/{RIG_ID}/+", qos=1)
+        # The rig's four topics, not `+`: that would bring our own cmd publishes back too.
+        for name in ("status", "ack", "event", "state"):
+            self.client.subscribe(p.topic(RIG_ID, name), qos=1)
         self.client.loop_start()
 
     def send(self, op: str, cid: str, **fields) -> float:

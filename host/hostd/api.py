@@ -26,10 +26,10 @@ import threading
 import time
 from typing import Any, Callable, Mapping
 
-import paho.mqtt.client as mqtt
 
 from hostd.errors import HostdError
 from hostd.jobs import FINAL, Job, JobError, new_job_id
+from hostd.mqttclient import new_client
 from hostd.planner import PlanError, estimate_seconds, plan_scan
 
 _log = logging.getLogger("hostd")
@@ -386,8 +386,7 @@ class ApiClient:
         self.on_progress: Callable[[dict[str, Any]], None] | None = None
         self.on_job: Callable[[dict[str, Any]], None] | None = None
         self.on_message: Callable[[str, Any], None] | None = None
-        self._client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2,
-                                   client_id=f"arcscan-cli-{self._prefix}")
+        self._client = new_client(f"arcscan-cli-{self._prefix}")
         if username:
             self._client.username_pw_set(username, password)
         self._client.on_connect = self._on_connect

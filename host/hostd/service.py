@@ -32,6 +32,7 @@ from hostd.cameras import make_camera
 from hostd.config import Config
 from hostd.errors import HostdError
 from hostd.jobs import Job, JobStore
+from hostd.mqttclient import new_client
 from hostd.pipeline import CPU_STAGES, ModelCatalogue, StageRunner
 from hostd.planner import RigLimits
 from hostd.rig import RigClient, RigError, RigSim
@@ -282,8 +283,7 @@ class Service:
     # ------------------------------------------------------------ API
 
     def _start_api(self, host: str, port: int, username: str | None, password: str | None) -> None:
-        client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2,
-                             client_id=f"hostd-api-{secrets.token_hex(3)}")
+        client = new_client(f"hostd-api-{secrets.token_hex(3)}")
         if username:
             client.username_pw_set(username, password)
         client.will_set(api_topic("status"), b"offline", qos=1, retain=True)

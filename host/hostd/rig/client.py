@@ -19,9 +19,9 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
-import paho.mqtt.client as mqtt
 
 from hostd import protocol
+from hostd.mqttclient import new_client
 from hostd.protocol import Ack, Event, ProtocolError, State
 from hostd.rig.errors import (
     RigError,
@@ -77,10 +77,7 @@ class RigClient:
         self._connected = False
         self._refused: str | None = None
         self._listeners: list[Callable[[str, Any], None]] = []
-        self._client = mqtt.Client(
-            mqtt.CallbackAPIVersion.VERSION2,
-            client_id=client_id or f"hostd-{rig_id}-{secrets.token_hex(3)}",
-        )
+        self._client = new_client(client_id or f"hostd-{rig_id}-{secrets.token_hex(3)}")
         if username:
             self._client.username_pw_set(username, password)
         self._client.on_connect = self._on_connect
