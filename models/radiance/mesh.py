@@ -36,15 +36,17 @@ UNIT_NAME = {"stl": "mm", "ply": "mm", "glb": "m"}
 _LOG_FLOOR = -30.0
 
 
-# Optical depth from outside beyond which a point counts as inside whatever its density: e^-3 is
-# 5 % of the light. The field is free to leave any density deep inside an opaque object (no ray
-# sees it), and such pockets would otherwise come out as inner shells.
-DEFAULT_HIDDEN = 0.5
+# Optical depth from outside past which a point counts as inside whatever its density (e^-0.3:
+# 74 % of the light still arrives). The field is free to leave any density deep inside an opaque
+# object (no ray sees it), and its surface is soft: the light is absorbed over a few millimetres
+# of density that never reaches a threshold a fog would stay under. Chosen on the demo's field
+# (README, Meshes): 0.3 and 0.5 are within 0.03 mm of Chamfer distance, 1.0 is 0.28 mm worse.
+DEFAULT_HIDDEN = 0.3
 
-# The fast field leaves low density all over its box and renders through its occupancy grid, so a
-# threshold must sit far above that fog and still below the surface's density. 1000 / m makes a
-# surface of 1 mm depth 63 % opaque (1 - e^-1): the scale the camera resolves. Measured on the
-# demo's field (README, Meshes): the Chamfer distance is flat from 300 to 3000 / m.
+# Surface density, 1 / world unit (metres for a scan). The fast field renders through its
+# occupancy grid and leaves low density elsewhere in its box; on the demo's field the density at
+# the gear's true surface has a median of 160 / m, ~10 / m 3 mm outside and ~750 / m 3 mm inside
+# (README, Meshes). 150 / m gave the lowest Chamfer distance of 100, 150 and 300.
 DEFAULT_THRESHOLD = 150.0
 
 
