@@ -161,7 +161,7 @@ def extraction_box(scene_min: np.ndarray, scene_max: np.ndarray, options: MeshOp
 class Grid:
     """Cell-centred grid points: n[a] cells across the box on axis a, each voxel[a] wide, their
     centres origin + index * voxel, plus one layer of points half a voxel outside every face.
-    The box's faces lie exactly halfway between two grid points (see level_grid)."""
+    The box's faces lie exactly halfway between two grid points (see close_box)."""
 
     origin: np.ndarray
     voxel: np.ndarray

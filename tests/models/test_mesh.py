@@ -267,3 +267,39 @@ def test_a_run_whose_model_has_no_density_field_is_refused_by_name(tiny_run, tmp
     assert main(["mesh", str(run), "--out", str(tmp_path / "x.stl")]) == 2
     err = capsys.readouterr().err
     assert f"{run}: its model (NoDensityModel) has no density field to mesh" in err
+
+
+def test_bench_scores_a_mesh_of_a_tiny_synth_scan_against_the_gear(tmp_path, capsys):
+    """bench/mesh.py end to end on a real `arcscan synth` scan (the gear it records) and a few
+    training steps: every column of the table, the picture, and a clear error for a run that is
+    not of the simulated gear."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    scan = tmp_path / "scan"
+    subprocess.run([str(Path(sys.executable).with_name("arcscan")), "synth", "--views", "6", "--holdout", "1",
+                    "--size", "32x24", "--out", str(scan)], check=True, capture_output=True, timeout=300)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(scan), "--out", str(run), "--steps", "5", "--threads", "1", "--progress",
+                 "none", "--set", "levels=4", "--set", "log2_table_size=12", "--set", "occupancy_resolution=16"]) == 0
+    path = Path(__file__).resolve().parents[2] / "bench" / "mesh.py"
+    spec = importlib.util.spec_from_file_location("bench_mesh", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    capsys.readouterr()
+    # Five steps leave no surface at the default threshold; a low one meshes the fog the run has.
+    assert bench.main([str(run), "--resolution", "16", "--samples", "2000", "--threads", "1",
+                       "--thresholds", "1e-3", "--image-width", "64"]) == 0
+    out = capsys.readouterr().out
+    assert "| Chamfer mean mm |" in out and "F@1mm" in out and "watertight" in out
+    result = json.loads((run / "bench" / "mesh.json").read_text())
+    row = result["rows"][0]
+    assert {"chamfer_mean_mm", "chamfer_p95_mm", "normal_consistency", "fscore_0.5mm", "fscore_1mm",
+            "volume_error_pct", "bbox_error_pct", "watertight"} <= set(row)
+    assert (run / "bench" / "mesh.png").stat().st_size > 0
+    meta = json.loads((scan / "transforms.json").read_text())
+    del meta["arcscan"]["source"]
+    (scan / "transforms.json").write_text(json.dumps(meta))
+    assert bench.main([str(run), "--resolution", "16"]) == 2
+    assert "no arcscan.source.gear" in capsys.readouterr().err
