@@ -33,9 +33,10 @@ constexpr uint32_t kSerialBaud = 115200;
 // plus headroom.
 constexpr uint16_t kMqttBuffer = 1024;
 constexpr uint16_t kMqttKeepaliveS = 10;
-// Socket waits. A write never waits (the link writes only what the send buffer takes whole),
-// so these bound only connect(): the TCP handshake and the broker's CONNACK, both tried only
-// while no axis moves. PubSubClient counts its timeout in whole seconds.
+// Socket waits. A write never waits (the link writes only what the send buffer takes whole,
+// with the socket's timeout at 0 once connected), so these bound only connect(): DNS and the
+// TCP handshake, then the broker's CONNACK, both tried only while no axis moves. PubSubClient
+// counts its timeout in whole seconds.
 constexpr uint32_t kTcpTimeoutMs = 250;
 constexpr uint16_t kMqttSocketTimeoutS = 1;
 constexpr uint32_t kBackoffFirstMs = 1000;

@@ -23,7 +23,7 @@ namespace {
 
 Settings g_settings;
 WiFiClient g_tcp;
-WholePacketClient g_link(g_tcp);
+WholePacketClient g_link(g_tcp, board::kTcpTimeoutMs);
 PubSubClient g_mqtt(g_link);
 
 char g_topic_cmd[64], g_topic_ack[64], g_topic_event[64], g_topic_state[64], g_topic_status[64];
@@ -82,13 +82,27 @@ rigcore::Config g_saved_config;
 bool g_ota_running = false;
 
 // The timer interrupt (the core's waveform NMI, which the Servo library shares): one tick of
-// the step generator, then the pins. Everything it runs is inline, so it all lands in IRAM.
+// the step generator, then the pins. Everything it runs is inline or in IRAM (digitalWrite).
+// The core calls it on every timer1 interrupt, the servo's pulse edges included, not only when
+// the cycles it returned have passed: each tick is due on the cycle counter, on a fixed grid.
+constexpr uint32_t kTickCycles = microsecondsToClockCycles(rigcore::kStepTickUs);
+constexpr int32_t kTickEarlyCycles = microsecondsToClockCycles(1) / 2;  // counts as on time
+uint32_t g_tick_due_ccy = 0;
+
 IRAM_ATTR uint32_t step_isr() {
+  int32_t wait = static_cast<int32_t>(g_tick_due_ccy - esp_get_cycle_count());
+  if (wait > kTickEarlyCycles) return static_cast<uint32_t>(wait);  // another waveform's edge
   uint8_t out = g_steps.tick();
   if (out & rigcore::kStepFall) digitalWrite(board::kPinStep, LOW);
   if (out & rigcore::kDirChange) digitalWrite(board::kPinDir, g_steps.forward() ? HIGH : LOW);
   if (out & rigcore::kStepRise) digitalWrite(board::kPinStep, HIGH);
-  return microsecondsToClockCycles(rigcore::kStepTickUs);
+  g_tick_due_ccy += kTickCycles;
+  wait = static_cast<int32_t>(g_tick_due_ccy - esp_get_cycle_count());
+  if (wait <= 0) {  // a whole tick late: carry on from now rather than catch up in a burst
+    g_tick_due_ccy = esp_get_cycle_count() + kTickCycles;
+    wait = static_cast<int32_t>(kTickCycles);
+  }
+  return static_cast<uint32_t>(wait);
 }
 static_assert(rigcore::kStepTickUs >= board::kDriverMinPulseUs, "step pulse too short");
 
@@ -234,15 +248,16 @@ void setup() {
                     static_cast<uint16_t>(rigcore::kConfigKeys[rigcore::kServoMaxUs].max),
                     rigcore::servo_pulse_us(cfg, g_table.position()));
   g_rig.begin(cfg, millis());
+  g_tick_due_ccy = esp_get_cycle_count() + kTickCycles;
   setTimer1Callback(step_isr);
 
   WiFi.mode(WIFI_STA);
   WiFi.setAutoReconnect(false);  // we reconnect ourselves, with backoff
   WiFi.persistent(false);        // credentials live in our settings file only
   // Small acks must leave at once: with Nagle's algorithm each one waits for the broker's
-  // delayed TCP ACK (~40 ms), which is most of a command's round trip.
-  g_tcp.setNoDelay(true);
-  g_tcp.setTimeout(board::kTcpTimeoutMs);
+  // delayed TCP ACK (~40 ms), which is most of a command's round trip. WiFiClient::setNoDelay()
+  // only acts on an open connection, and connect() applies this default to each new one.
+  WiFiClient::setDefaultNoDelay(true);
   g_mqtt.setBufferSize(board::kMqttBuffer);
   g_mqtt.setKeepAlive(board::kMqttKeepaliveS);
   g_mqtt.setSocketTimeout(board::kMqttSocketTimeoutS);

@@ -26,6 +26,8 @@ typedef uint8_t byte;
 constexpr uint8_t D0 = 16, D1 = 5, D2 = 4, D3 = 0, D4 = 2, D5 = 14, D6 = 12, D7 = 13, D8 = 15;
 
 unsigned long millis();
+// core_esp8266_features.h: the CPU cycle counter (F_CPU cycles per us, wraps at 2^32).
+uint32_t esp_get_cycle_count();
 unsigned long micros();
 void delay(unsigned long ms);
 void yield();

@@ -1,6 +1,7 @@
 // Stand-in for ESP8266WiFi (core 3.1.2): the station interface and WiFiClient. WiFiClient is a
 // real TCP socket behind an lwIP-sized send buffer; it waits the way the core does (a write
-// that does not fit waits up to the Stream timeout for the peer's acks, in simulated time).
+// that does not fit, in bytes or in queued segments, waits up to the Stream timeout for the
+// peer's acks, in simulated time; stop() and flush() wait for the acks too).
 #pragma once
 
 #include "Arduino.h"
@@ -40,9 +41,11 @@ extern ESP8266WiFiClass WiFi;
 
 class WiFiClient : public Client {
  public:
-  // lwIP's "lower memory" build: TCP_MSS 536, TCP_SND_BUF 2 * TCP_MSS.
+  // lwIP's "lower memory" build: TCP_MSS 536, TCP_SND_BUF 2 * TCP_MSS, TCP_WND 4 * TCP_MSS,
+  // TCP_SND_QUEUELEN 8 (segments queued until acked: each write() is one at least).
   static constexpr size_t kSendBuffer = 1072;
   static constexpr size_t kRecvWindow = 2144;
+  static constexpr size_t kSendQueue = 8;
 
   WiFiClient() = default;
   ~WiFiClient() override;
@@ -57,13 +60,22 @@ class WiFiClient : public Client {
   int read() override;
   int read(uint8_t* buf, size_t size) override;
   int peek() override;
+  // The core copies from the first received pbuf (TCP segment) only; here from all of rx_.
   size_t peekBytes(uint8_t* buf, size_t size);
   int availableForWrite();
-  void flush() override {}
-  void stop() override;
+  // As the core: wait for the peer's acks until nothing moved for max_wait_ms (0: 300 ms);
+  // flush() and stop() are flush(0) and stop(0).
+  bool flush(unsigned int max_wait_ms);
+  bool stop(unsigned int max_wait_ms);
+  void flush() override { flush(0); }
+  void stop() override { stop(0); }
   uint8_t connected() override;
   operator bool() override { return connected(); }
-  void setNoDelay(bool on) { nodelay_ = on; }
+  // As the core: acts on an open connection only; connect() applies the default to each new one.
+  void setNoDelay(bool on);
+  bool getNoDelay() const { return fd_ >= 0 && nodelay_; }
+  static void setDefaultNoDelay(bool on) { default_nodelay_ = on; }
+  static bool getDefaultNoDelay() { return default_nodelay_; }
   uint8_t status();
 
   // The host network pumps every open client (hostsim::net_drop and the clock use this).
@@ -71,11 +83,14 @@ class WiFiClient : public Client {
   void kill();
 
  private:
+  void close_socket();
+  static bool default_nodelay_;
   int fd_ = -1;
   bool open_ = false;        // ESTABLISHED as far as the firmware knows
   bool nodelay_ = false;
   uint8_t tx_[kSendBuffer];
   size_t tx_len_ = 0;
+  size_t tx_segs_ = 0;       // writes queued in tx_ (all of them until tx_ drains)
   uint8_t rx_[kRecvWindow];
   size_t rx_len_ = 0;
 };

@@ -12,7 +12,7 @@ class Servo {
     return attach(pin, min_us, max_us, DEFAULT_NEUTRAL_PULSE_WIDTH);
   }
   uint8_t attach(int pin, uint16_t min_us, uint16_t max_us, int value);
-  void detach() { attached_ = false; }
+  void detach();
   void writeMicroseconds(int us);
   int readMicroseconds() const { return us_; }
   bool attached() const { return attached_; }

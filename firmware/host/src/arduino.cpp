@@ -22,6 +22,28 @@ uint64_t g_timer_due_us = 0;
 uint64_t g_timer_rem_cycles = 0;  // cycles short of a whole microsecond, carried on
 
 constexpr int kPins = 17;
+
+// Waveforms on timer1 besides the callback (the Servo's pulses).
+struct Wave {
+  uint64_t start_us;
+  uint32_t high_us, period_us;  // period_us 0: none
+};
+Wave g_waves[kPins] = {};
+
+// The first edge of any waveform strictly after t, or UINT64_MAX.
+uint64_t next_wave_edge(uint64_t t) {
+  uint64_t best = UINT64_MAX;
+  for (const Wave& w : g_waves) {
+    if (!w.period_us) continue;
+    uint64_t e = w.start_us;
+    if (t >= w.start_us) {
+      uint64_t rise = w.start_us + (t - w.start_us) / w.period_us * w.period_us;
+      e = rise + w.high_us > t ? rise + w.high_us : rise + w.period_us;
+    }
+    if (e < best) best = e;
+  }
+  return best;
+}
 int g_level[kPins] = {};
 int g_drive[kPins];  // an external level on an input, -1: floating
 int g_mode[kPins];
@@ -69,15 +91,35 @@ uint64_t now_us() { return g_now_us; }
 
 void advance_us(uint64_t us) {
   uint64_t end = g_now_us + us;
-  while (g_timer_cb && g_timer_due_us <= end) {
-    g_now_us = g_timer_due_us;
-    uint64_t cycles = g_timer_cb() + g_timer_rem_cycles;
+  while (g_timer_cb) {
+    // The core's NMI runs the callback at its own due time and at every other waveform edge,
+    // and then re-arms the timer for the cycles the callback returned, counted from then.
+    uint64_t edge = next_wave_edge(g_now_us);
+    bool by_wave = edge < g_timer_due_us;
+    uint64_t at = by_wave ? edge : g_timer_due_us;
+    if (at > end) break;
+    g_now_us = at;
+    uint64_t cycles = g_timer_cb() + (by_wave ? 0 : g_timer_rem_cycles);
     constexpr uint64_t kPerUs = F_CPU / 1000000L;
     uint64_t step = cycles / kPerUs;
     g_timer_rem_cycles = cycles % kPerUs;
-    g_timer_due_us += step ? step : 1;
+    g_timer_due_us = g_now_us + (step ? step : 1);
   }
   g_now_us = end;
+}
+
+void timer_waveform(uint8_t pin, uint32_t high_us, uint32_t period_us) {
+  if (pin >= kPins) return;
+  Wave& w = g_waves[pin];
+  if (!period_us) {
+    w = {};
+    return;
+  }
+  // A new waveform rises 1 us after it is started (as startWaveform does); a change keeps its
+  // phase.
+  if (!w.period_us) w.start_us = g_now_us + 1;
+  w.high_us = high_us < period_us ? high_us : period_us - 1;
+  w.period_us = period_us;
 }
 
 void wait_us(uint64_t us) {
@@ -146,6 +188,7 @@ extern "C" void setTimer1Callback(uint32_t (*fn)()) {
 }
 
 unsigned long millis() { return static_cast<unsigned long>(g_now_us / 1000); }
+uint32_t esp_get_cycle_count() { return static_cast<uint32_t>(g_now_us * (F_CPU / 1000000L)); }
 unsigned long micros() { return static_cast<unsigned long>(g_now_us); }
 void delay(unsigned long ms) {
   for (unsigned long i = 0; i < ms; ++i) hostsim::wait_io_ms();

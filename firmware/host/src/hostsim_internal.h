@@ -11,5 +11,8 @@ void wait_us(uint64_t us);
 // live, unstalled connection may deliver), then moves the clock 1 ms.
 void wait_io_ms();
 int serial_in_fd();
+// A waveform the core's timer interrupt makes on `pin` (the Servo): high for high_us every
+// period_us from now on (period_us 0: none). The timer callback also runs at its edges.
+void timer_waveform(uint8_t pin, uint32_t high_us, uint32_t period_us);
 
 }  // namespace hostsim

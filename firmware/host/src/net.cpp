@@ -121,8 +121,10 @@ bool ESP8266WiFiClass::disconnect(bool) {
 
 int32_t ESP8266WiFiClass::RSSI() { return status() == WL_CONNECTED ? -55 : 31; }
 
+bool WiFiClient::default_nodelay_ = false;
+
 WiFiClient::~WiFiClient() {
-  stop();
+  close_socket();  // the core drops its reference: lwIP closes, nobody waits
   untrack(this);
 }
 
@@ -151,15 +153,21 @@ int WiFiClient::connect(const char* host, uint16_t port) {
     if (fd >= 0) close(fd);
     return 0;
   }
-  int one = 1;
-  if (nodelay_) setsockopt(fd, IPPROTO_TCP, TCP_NODELAY, &one, sizeof(one));
   fcntl(fd, F_SETFL, fcntl(fd, F_GETFL) | O_NONBLOCK);
   fd_ = fd;
   open_ = true;
-  tx_len_ = rx_len_ = 0;
+  tx_len_ = rx_len_ = tx_segs_ = 0;
+  setNoDelay(default_nodelay_);  // the core: setNoDelay(defaultNoDelay) on each connect
   ++g_connects;
   track(this);
   return 1;
+}
+
+void WiFiClient::setNoDelay(bool on) {
+  if (fd_ < 0) return;  // the core: no connection, nothing to set
+  nodelay_ = on;
+  int v = on ? 1 : 0;
+  setsockopt(fd_, IPPROTO_TCP, TCP_NODELAY, &v, sizeof(v));
 }
 
 void WiFiClient::pump() {
@@ -172,6 +180,7 @@ void WiFiClient::pump() {
     }
     memmove(tx_, tx_ + n, tx_len_ - static_cast<size_t>(n));
     tx_len_ -= static_cast<size_t>(n);
+    if (tx_len_ == 0) tx_segs_ = 0;
   }
   while (rx_len_ < kRecvWindow) {
     ssize_t n = recv(fd_, rx_ + rx_len_, kRecvWindow - rx_len_, 0);
@@ -190,11 +199,13 @@ size_t WiFiClient::write(const uint8_t* buf, size_t size) {
   size_t done = 0;
   uint64_t waited = 0;
   for (;;) {
-    size_t room = kSendBuffer - tx_len_;
+    // lwIP refuses the chunk (ERR_MEM) once TCP_SND_QUEUELEN segments wait for acks.
+    size_t room = tx_segs_ < kSendQueue ? kSendBuffer - tx_len_ : 0;
     size_t n = size - done < room ? size - done : room;
     memcpy(tx_ + tx_len_, buf + done, n);
     tx_len_ += n;
     done += n;
+    if (n) ++tx_segs_;
     pump();
     if (done == size || !open_ || waited >= timeout_) break;
     // The core waits in 1 ms steps for the peer's acks, up to the Stream timeout.
@@ -230,7 +241,7 @@ int WiFiClient::peek() {
 
 size_t WiFiClient::peekBytes(uint8_t* buf, size_t size) {
   pump();
-  // The core waits up to the timeout for `size` bytes; callers ask for what is there.
+  // The core waits up to the timeout for `size` bytes, then copies from the first pbuf only.
   size_t n = size < rx_len_ ? size : rx_len_;
   memcpy(buf, rx_, n);
   return n;
@@ -241,11 +252,30 @@ int WiFiClient::availableForWrite() {
   return open_ ? static_cast<int>(kSendBuffer - tx_len_) : 0;
 }
 
-void WiFiClient::stop() {
+bool WiFiClient::flush(unsigned int max_wait_ms) {
+  if (max_wait_ms == 0) max_wait_ms = 300;  // WIFICLIENT_MAX_FLUSH_WAIT_MS
+  pump();
+  unsigned int idle = 0;
+  while (open_ && tx_len_ > 0 && idle < max_wait_ms) {
+    size_t before = tx_len_;
+    hostsim::wait_io_ms();
+    pump();
+    idle = tx_len_ == before ? idle + 1 : 0;
+  }
+  return !open_ || tx_len_ == 0;
+}
+
+bool WiFiClient::stop(unsigned int max_wait_ms) {
+  bool acked = flush(max_wait_ms);
+  close_socket();
+  return acked;
+}
+
+void WiFiClient::close_socket() {
   if (fd_ >= 0) close(fd_);
   fd_ = -1;
   open_ = false;
-  tx_len_ = rx_len_ = 0;
+  tx_len_ = rx_len_ = tx_segs_ = 0;
 }
 
 void WiFiClient::kill() {
@@ -253,7 +283,7 @@ void WiFiClient::kill() {
     linger l = {1, 0};  // close with RST: the broker sees the connection vanish
     setsockopt(fd_, SOL_SOCKET, SO_LINGER, &l, sizeof(l));
   }
-  stop();
+  close_socket();
 }
 
 uint8_t WiFiClient::connected() {
