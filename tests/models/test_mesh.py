@@ -228,6 +228,17 @@ def test_mesh_command_writes_a_watertight_part_cut_at_the_recorded_table_plane(t
     assert ply.visual.vertex_colors.shape == (len(ply.vertices), 4)
 
 
+def test_mesh_command_json_is_one_line_a_service_reads(tiny_run, tmp_path, capsys):
+    out = tmp_path / "mesh" / "part.stl"
+    assert main(["mesh", str(tiny_run), "--out", str(out), "--resolution", "16", "--threads", "1", "--json"]) == 0
+    (line,) = capsys.readouterr().out.strip().splitlines()
+    info = json.loads(line)
+    stl = trimesh.load(out)
+    assert info["mesh"] == str(out) and (info["format"], info["unit"], info["resolution"]) == ("stl", "mm", 16)
+    assert info["faces"] == len(stl.faces) > 0 and info["watertight"] is stl.is_watertight
+    assert info["size"] == pytest.approx(list(stl.extents), abs=1e-3)
+
+
 def test_mesh_command_errors_are_one_line_naming_the_run_and_the_value(tiny_run, tmp_path, capsys):
     out = tmp_path / "part.stl"
     assert main(["mesh", str(tiny_run), "--out", str(out), "--resolution", "16", "--threshold", "1e12",

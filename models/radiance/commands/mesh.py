@@ -6,6 +6,7 @@ Parses options only; the extraction is in radiance.mesh.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import torch
@@ -40,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--faces", type=int, help="decimate to about this many triangles")
     p.add_argument("--checkpoint", type=Path, help="mesh this checkpoint instead of the run's latest")
     p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    p.add_argument("--json", action="store_true",
+                   help="print the mesh's path, format, unit, faces, watertightness and size as one JSON line "
+                        "(for services)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,6 +56,14 @@ def run(args: argparse.Namespace) -> int:
     scale = 1000.0 if unit == "mm" else 1.0
     size = " x ".join(f"{scale * e:.4g}" for e in mesh.vertices.max(0) - mesh.vertices.min(0))
     info = mesh.info
+    if args.json:
+        print(json.dumps({"mesh": str(args.out), "format": args.out.suffix.lower()[1:], "unit": unit,
+                          "faces": len(mesh.faces), "vertices": len(mesh.vertices),
+                          "watertight": bool(info["watertight"]),
+                          "size": [round(scale * float(e), 4) for e in mesh.vertices.max(0) - mesh.vertices.min(0)],
+                          "threshold": info["threshold"], "resolution": info["resolution"],
+                          "pieces": info["pieces"], "mesh_s": info["timing_s"]["total"]}))
+        return 0
     print(f"{len(mesh.faces)} faces, {'watertight' if info['watertight'] else 'not watertight'}, {size} {unit} "
           f"(threshold {info['threshold']:g}, {info['resolution']} points across {info['box_source']}) "
           f"in {info['timing_s']['total']:.1f} s -> {args.out}")
