@@ -101,7 +101,7 @@ channels:
       list: {$ref: '#/components/messages/hostd_cmd_list'}
   hostdAck:
     address: arcscan/v1/hostd/ack
-    description: hostd -> clients, exactly one per request, QoS 1 (id null when it could not be read).
+    description: hostd -> clients, exactly one per request, QoS 1 (id null when it could not be read); a repeated id of start, train, pause, resume or cancel gets the first ack again and is not carried out twice.
     messages:
       ack: {$ref: '#/components/messages/hostd_ack'}
   hostdProgress:

@@ -27,8 +27,8 @@ import time
 from typing import Any, Callable, Mapping
 
 
-from hostd.errors import HostdError
-from hostd.jobs import FINAL, Job, JobError, new_job_id
+from hostd.errors import HostdError, shown
+from hostd.jobs import FINAL, MAY_WRITE, Job, JobError, new_job_id
 from hostd.mqttclient import new_client
 from hostd.planner import PlanError, estimate_seconds, plan_scan
 
@@ -38,7 +38,15 @@ API_ROOT = "arcscan/v1/hostd"
 TOPICS = ("cmd", "ack", "progress", "job/+", "status")
 OPS = ("start", "train", "pause", "resume", "cancel", "status", "list")
 ERRORS = ("E_PARSE", "E_ID", "E_OP", "E_FIELD", "E_PLAN", "E_JOB", "E_STATE", "E_EXISTS",
-          "E_FAILED", "E_INTERNAL")
+          "E_FAILED", "E_DISK", "E_INTERNAL")
+# A request is a few hundred bytes; anything far larger is refused before it is parsed, so no
+# request can cost much to read or be echoed back whole.
+MAX_REQUEST_BYTES = 16384
+MAX_ID_CHARS = 64
+# Ops that change jobs: a repeated id of one gets its first ack again and is not carried out
+# twice (QoS 1 redelivers). Reads are answered afresh.
+CHANGING_OPS = ("start", "train", "pause", "resume", "cancel")
+REMEMBERED_ACKS = 512
 # The training settings a request may give (the `train` object of start, the top level of train).
 TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export")
 # Fields each op may carry besides id and op.
@@ -71,21 +79,39 @@ class ApiError(HostdError):
 # ---------------------------------------------------------------- validation
 
 
+def decode_request(payload: bytes) -> Any:
+    """The JSON of one request, or ApiError(E_PARSE) for one too large, too deep or not JSON."""
+    if len(payload) > MAX_REQUEST_BYTES:
+        raise ApiError("E_PARSE", f"request is {len(payload)} bytes; at most {MAX_REQUEST_BYTES}")
+    try:
+        return json.loads(payload)
+    except RecursionError:
+        raise ApiError("E_PARSE", "request is nested too deeply") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ApiError("E_PARSE", f"request is not JSON: {exc}") from None
+
+
+def request_id(request: Any) -> str | None:
+    """The request's id when it is a valid one (a string of 1-64 characters), else None."""
+    rid = request.get("id") if isinstance(request, dict) else None
+    return rid if isinstance(rid, str) and 1 <= len(rid) <= MAX_ID_CHARS else None
+
+
 def check_envelope(request: Any) -> str:
     """The op of a request whose fields are all known for it; ApiError otherwise."""
     if not isinstance(request, dict):
         raise ApiError("E_PARSE", "request must be a JSON object")
     rid = request.get("id")
-    if rid is not None and (isinstance(rid, bool) or not isinstance(rid, (str, int))):
-        raise ApiError("E_ID", "id must be a string or a number")
+    if rid is not None and request_id(request) is None:
+        raise ApiError("E_ID", f"id must be a string of 1-{MAX_ID_CHARS} characters, got {shown(rid)}")
     if "op" not in request:
         raise ApiError("E_FIELD", f"op missing; one of {', '.join(OPS)}")
     op = request["op"]
     if op not in OPS:
-        raise ApiError("E_OP", f"unknown op {str(op)[:32]!r}; one of {', '.join(OPS)}")
+        raise ApiError("E_OP", f"unknown op {shown(op, 32)}; one of {', '.join(OPS)}")
     extra = set(request) - {"id", "op"} - FIELDS[op]
     if extra:
-        raise ApiError("E_FIELD", f"unknown field {sorted(extra)[0]!r} for {op} "
+        raise ApiError("E_FIELD", f"unknown field {shown(sorted(extra)[0])} for {op} "
                        f"(allowed: {', '.join(sorted(FIELDS[op])) or 'none'})")
     return op
 
@@ -94,18 +120,20 @@ def check_name(name: Any) -> str | None:
     """A scan folder name: letters, digits, - _ . only, never hidden; None when not given."""
     if name is None:
         return None
-    if (not isinstance(name, str) or not name or len(name) > 64 or name.startswith(".")
-            or not all(ch.isalnum() or ch in "-_." for ch in name)):
-        raise ApiError("E_FIELD", f"name {name!r} must be letters, digits, - _ . only")
+    if not isinstance(name, str) or not 1 <= len(name) <= 64:
+        raise ApiError("E_FIELD", f"name {shown(name)} must be a string of 1-64 characters")
+    if name.startswith(".") or not all(ch.isascii() and (ch.isalnum() or ch in "-_.") for ch in name):
+        raise ApiError("E_FIELD", f"name {shown(name)} must be letters, digits, - _ . only, not "
+                       "starting with a dot")
     return name
 
 
 def _number(where: str, value: Any, integer: bool = False) -> float | int:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (
             isinstance(value, float) and not math.isfinite(value)):
-        raise ApiError("E_FIELD", f"{where} must be a {'whole ' if integer else ''}number, got {value!r}")
+        raise ApiError("E_FIELD", f"{where} must be a {'whole ' if integer else ''}number, got {shown(value)}")
     if integer and not float(value).is_integer():
-        raise ApiError("E_FIELD", f"{where} must be a whole number, got {value!r}")
+        raise ApiError("E_FIELD", f"{where} must be a whole number, got {shown(value)}")
     return int(value) if integer else value
 
 
@@ -135,14 +163,14 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
         value = {}
     if not isinstance(value, dict):
         raise ApiError("E_FIELD", f"{where} must be true, false or an object of "
-                       f"{', '.join(TRAIN_KEYS)}, got {value!r}")
+                       f"{', '.join(TRAIN_KEYS)}, got {shown(value)}")
     extra = set(value) - set(TRAIN_KEYS)
     if extra:
-        raise ApiError("E_FIELD", f"unknown field {sorted(extra)[0]!r} in {where} "
+        raise ApiError("E_FIELD", f"unknown field {shown(sorted(extra)[0])} in {where} "
                        f"(allowed: {', '.join(TRAIN_KEYS)})")
     model = value.get("model", defaults.model)
     if not isinstance(model, str) or model not in catalogue:
-        raise ApiError("E_FIELD", f"{where}.model {model!r} is not a model; one of "
+        raise ApiError("E_FIELD", f"{where}.model {shown(model)} is not a model; one of "
                        f"{', '.join(catalogue)}")
     if "minutes" in value and "steps" in value:
         raise ApiError("E_FIELD", f"{where}: give minutes or steps, not both")
@@ -163,20 +191,20 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
     out["downscale"] = downscale
     options = value.get("set", {})
     if not isinstance(options, dict):
-        raise ApiError("E_FIELD", f"{where}.set must be an object of model options, got {options!r}")
+        raise ApiError("E_FIELD", f"{where}.set must be an object of model options, got {shown(options)}")
     known = catalogue[model].get("options", {})
     for key, option in options.items():
         if key not in known:
-            raise ApiError("E_FIELD", f"{where}.set: model {model!r} has no option {key!r}; known: "
+            raise ApiError("E_FIELD", f"{where}.set: model {shown(model)} has no option {shown(key)}; known: "
                            f"{', '.join(sorted(known))}")
         if not _option_matches(known[key], option):
-            raise ApiError("E_FIELD", f"{where}.set.{key} must be like its default {known[key]!r}, "
-                           f"got {option!r}")
+            raise ApiError("E_FIELD", f"{where}.set.{key} must be like its default {shown(known[key])}, "
+                           f"got {shown(option)}")
     out["set"] = dict(options)
     for flag in ("evaluate", "export"):
         chosen = value.get(flag, getattr(defaults, flag))
         if not isinstance(chosen, bool):
-            raise ApiError("E_FIELD", f"{where}.{flag} must be true or false, got {chosen!r}")
+            raise ApiError("E_FIELD", f"{where}.{flag} must be true or false, got {shown(chosen)}")
         out[flag] = chosen
     return out
 
@@ -257,7 +285,7 @@ class JobApi:
             raise ApiError("E_FIELD", "start needs views (N views spread evenly), arc/table "
                            "ranges [min, max, step], or plan \"grid\" (the default 30-degree grid)")
         if "plan" in request and request["plan"] not in ("grid", "even"):
-            raise ApiError("E_FIELD", f"plan must be \"grid\" or \"even\", got {request['plan']!r}")
+            raise ApiError("E_FIELD", f"plan must be \"grid\" or \"even\", got {shown(request['plan'])}")
         name = check_name(request.get("name"))
         plan_req = {k: v for k, v in request.items() if k in ("views", "holdout", "arc", "table")}
         if request.get("plan") == "even" and "views" not in plan_req:
@@ -270,10 +298,16 @@ class JobApi:
             raise ApiError("E_PLAN", str(exc)) from None
         job_id = new_job_id()
         scan_dir = self.config.scans_dir / (name or job_id)
-        if scan_dir.exists() and any(scan_dir.iterdir()):
-            raise ApiError("E_EXISTS", f"scan folder {scan_dir} already exists; pick another name")
         stored = plan_req | ({"name": name} if name else {}) | {"train": training}
         with self.lock:
+            # A queued, running or resumable job writes there too, though the folder may not
+            # exist yet: two jobs in one folder overwrite each other's frames.
+            writers = self.store.scan_jobs_into(scan_dir, MAY_WRITE)
+            if writers:
+                raise ApiError("E_EXISTS", f"job {writers[0]} writes into scan folder {scan_dir}; "
+                               "pick another name")
+            if scan_dir.exists() and any(scan_dir.iterdir()):
+                raise ApiError("E_EXISTS", f"scan folder {scan_dir} already exists; pick another name")
             job = self.store.create("scan", stored, scan_dir, plan.poses, job_id=job_id,
                                     stages=stages_for(training),
                                     run_dir=self.config.runs_dir / job_id if training else None)
@@ -364,7 +398,7 @@ class JobApi:
     def _op_list(self, request: dict[str, Any]) -> dict[str, Any]:
         limit = request.get("limit", 50)
         if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= 1000:
-            raise ApiError("E_FIELD", f"limit must be an integer in [1, 1000], got {limit!r}")
+            raise ApiError("E_FIELD", f"limit must be an integer in [1, 1000], got {shown(limit)}")
         return {"jobs": [self.record(j) for j in self.store.list(limit)]}
 
 

@@ -9,6 +9,7 @@ rig ``sim`` (hostd starts rig-sim), camera ``sim`` (renders the simulated gear).
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import tomllib
@@ -17,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from hostd.errors import HostdError
+
+_log = logging.getLogger("hostd")
 
 RUNTIME_FILE = "hostd.json"
 CONFIG_FILE = "hostd.toml"
@@ -62,9 +65,14 @@ class BrokerConfig:
             return None
         path = Path(self.password_file).expanduser()
         try:
-            return path.read_text().strip()
+            mode = path.stat().st_mode
+            text = path.read_text().strip()
         except OSError as exc:
             raise ConfigError(f"broker.password_file {path}: {exc.strerror}") from None
+        if mode & 0o077:
+            _log.warning("password file %s can be read by other users (mode %o); "
+                         "`chmod 600 %s`", path, mode & 0o777, path)
+        return text
 
 
 @dataclass
@@ -326,8 +334,12 @@ def resolve_endpoint(broker: str | None = None, data_dir: Path | str | None = No
         host, port = config.broker.host_port()
         source = "config"
     else:
-        host, port = "127.0.0.1", 1883
-        source = "default"
+        # An embedded broker's port is only known from a running hostd's file: guessing
+        # 1883 would reach some other broker, or none, with a confusing error later.
+        raise ConfigError(f"no hostd is running on data dir {config.data_dir} (no "
+                          f"{config.data_dir / RUNTIME_FILE}): start `hostd run"
+                          f"{'' if data_dir is None else f' --data-dir {config.data_dir}'}`, pass "
+                          "the --data-dir it uses, or --broker HOST:PORT")
     user = username or config.broker.username or os.environ.get("ARCSCAN_MQTT_USERNAME")
     if password_file:
         password = BrokerConfig(password_file=password_file).password()

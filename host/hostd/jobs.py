@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import secrets
 import sqlite3
 import threading
@@ -27,6 +28,8 @@ SCHEMA_VERSION = 2
 ACTIVE = ("queued", "running")
 STATES = ("queued", "running", "paused", "done", "failed", "cancelled", "stopped")
 FINAL = ("done", "failed", "cancelled")
+# A scan job in one of these may still write frames into its folder (a failed one can resume).
+MAY_WRITE = ("queued", "running", "paused", "stopped", "failed")
 STAGES = ("capture", "train", "evaluate", "export")
 STAGE_STATES = ("pending", "running", "done", "failed", "skipped")
 # How a stage run ends, as the runner reports it: done and failed end the stage; paused,
@@ -162,6 +165,15 @@ class JobStore:
         # Called with the job after every change of a job's or a stage's state (the service
         # publishes the record); a failing listener never undoes the change.
         self.listeners: list[Callable[[Job], None]] = []
+        # Owner only: the store holds every request, and SQLite gives its -wal and -shm files
+        # the database's own mode.
+        try:
+            os.close(os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600))
+            for path in (self.path, Path(f"{self.path}-wal"), Path(f"{self.path}-shm")):
+                if path.exists() and path.stat().st_mode & 0o077:
+                    os.chmod(path, 0o600)  # a store made by an older hostd
+        except OSError as exc:
+            raise JobError(f"job store {self.path} cannot be created: {exc.strerror}") from None
         try:
             self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=10.0,
                                        isolation_level=None)
@@ -285,6 +297,12 @@ class JobStore:
         rows = self._query(f"{self._JOB_COLUMNS} {where} ORDER BY j.created DESC, j.id DESC LIMIT ?",
                            (*args, limit))
         return [self._job(r) for r in rows]
+
+    def scan_jobs_into(self, scan_dir: Path, states: Sequence[str]) -> list[str]:
+        """Ids of the scan jobs in `states` that write into `scan_dir`."""
+        rows = self._query(f"SELECT id FROM jobs WHERE kind = 'scan' AND scan_dir = ? AND state IN "
+                           f"({','.join('?' * len(states))}) ORDER BY created", (str(scan_dir), *states))
+        return [r[0] for r in rows]
 
     def active(self) -> list[Job]:
         """Jobs to run: queued or (after a crash) still marked running, oldest first."""

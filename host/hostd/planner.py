@@ -15,11 +15,15 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
-from hostd.errors import HostdError
+from hostd.errors import HostdError, shown
 from hostd.protocol import Limits
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 MAX_VIEWS = 5000
+# Every plan is bounded before it is built: at most this many grid points (before duplicates
+# are dropped) or lattice points looked at, so no request costs more than about a second.
+MAX_GRID_POINTS = 4 * MAX_VIEWS
+MAX_LATTICE_POINTS = 20 * MAX_VIEWS
 # Two poses closer than this (degrees on the sphere) count as the same view.
 SAME_VIEW_DEG = 1.0
 
@@ -72,14 +76,14 @@ def _number(request: Mapping[str, Any], key: str, default: float | None = None) 
     if value is None:
         raise PlanError(f"{key} is missing")
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise PlanError(f"{key} must be a finite number, got {value!r}")
+        raise PlanError(f"{key} must be a finite number, got {shown(value)}")
     return float(value)
 
 
 def _count(request: Mapping[str, Any], key: str, default: int = 0) -> int:
     value = request.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int):
-        raise PlanError(f"{key} must be an integer, got {value!r}")
+        raise PlanError(f"{key} must be an integer, got {shown(value)}")
     if not 0 <= value <= MAX_VIEWS:
         raise PlanError(f"{key} {value} outside [0, {MAX_VIEWS}]")
     return value
@@ -93,7 +97,7 @@ def _range(request: Mapping[str, Any], axis: str, lo: float, hi: float, step: fl
         a, b, s = lo, hi, step
     else:
         if not isinstance(spec, (list, tuple)) or len(spec) not in (2, 3):
-            raise PlanError(f"{axis} must be [min, max] or [min, max, step], got {spec!r}")
+            raise PlanError(f"{axis} must be [min, max] or [min, max, step], got {shown(spec)}")
         values = dict(zip(("min", "max", "step"), spec))
         a = _number(values, "min")
         b = _number(values, "max")
@@ -112,7 +116,10 @@ def _range(request: Mapping[str, Any], axis: str, lo: float, hi: float, step: fl
             n = int(math.floor(min(-lo, hi) / s + 1e-9))
             return [k * s for k in range(-n, n + 1)]
         b = a + math.floor((b - a) / s + 1e-9) * s
-    count = int(math.floor((b - a) / s + 1e-9)) + 1
+    count = math.floor((b - a) / s + 1e-9) + 1
+    if count > MAX_GRID_POINTS:
+        raise PlanError(f"{axis} range [{a:g}, {b:g}] at step {s:g} is {count} values; at most "
+                        f"{MAX_GRID_POINTS}: use a larger step")
     return [round(a + k * s, 6) for k in range(count)]
 
 
@@ -133,6 +140,9 @@ def plan_scan(request: Mapping[str, Any], limits: RigLimits | None = None,
         return even_plan(views, limits, holdout)
     arcs = _range(request, "arc", limits.arc_min, limits.arc_max, arc_step)
     tables = _range(request, "table", limits.table_min, limits.table_max, table_step)
+    if len(arcs) * len(tables) > MAX_GRID_POINTS:
+        raise PlanError(f"a grid of {len(arcs)} arc x {len(tables)} table values is "
+                        f"{len(arcs) * len(tables)} poses; at most {MAX_GRID_POINTS}: use larger steps")
     return grid_plan(arcs, tables, limits, holdout)
 
 
@@ -175,6 +185,28 @@ def _angle_between(a: tuple[float, float, float], b: tuple[float, float, float])
     return math.degrees(math.acos(dot))
 
 
+class _Directions:
+    """Unit vectors in cells of a 3-D grid, so "is any within `degrees` of this one" looks at
+    the 27 cells around it instead of every vector: a plan stays linear in its size."""
+
+    def __init__(self, degrees: float) -> None:
+        self.degrees = degrees
+        self.cell = max(2.0 * math.sin(math.radians(degrees) / 2.0), 1e-9)  # the chord
+        self._cells: dict[tuple[int, int, int], list[tuple[float, float, float]]] = {}
+
+    def _key(self, d: tuple[float, float, float]) -> tuple[int, int, int]:
+        return (math.floor(d[0] / self.cell), math.floor(d[1] / self.cell), math.floor(d[2] / self.cell))
+
+    def near(self, d: tuple[float, float, float]) -> bool:
+        kx, ky, kz = self._key(d)
+        return any(_angle_between(d, o) < self.degrees
+                   for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+                   for o in self._cells.get((kx + dx, ky + dy, kz + dz), ()))
+
+    def add(self, d: tuple[float, float, float]) -> None:
+        self._cells.setdefault(self._key(d), []).append(d)
+
+
 def _cap_lattice(count: int, max_polar: float, offset: float) -> list[tuple[float, float]]:
     """``count`` (polar, azimuth) degrees evenly spread on the cap polar <= max_polar."""
     z_min = math.cos(math.radians(max_polar))
@@ -195,6 +227,8 @@ def _reachable_lattice(want: int, limits: RigLimits, offset: float) -> list[tupl
     # until exactly `want` of its points are reachable.
     total = want
     for _ in range(64):
+        if total > MAX_LATTICE_POINTS:
+            break
         kept = [a for a in (rig_angles(p, z, limits) for p, z in _cap_lattice(total, max_polar, offset))
                 if a is not None]
         if len(kept) >= want:
@@ -211,16 +245,18 @@ def _holdouts(count: int, train: Sequence[tuple[float, float]], limits: RigLimit
     """``count`` reachable poses, each at least SAME_VIEW_DEG away from every training pose."""
     if count == 0:
         return []
-    taken = [direction(a, t) for a, t in train]
     out: list[tuple[float, float]] = []
     # An irrational offset of the lattice lands between the training poses of either plan kind.
     for attempt in range(40):
+        taken = _Directions(SAME_VIEW_DEG)
+        for a, t in train:
+            taken.add(direction(a, t))
         out = []
         for arc, table in _reachable_lattice(count + attempt, limits, 0.5 + 0.37 * (attempt + 1)):
             d = direction(arc, table)
-            if all(_angle_between(d, o) >= SAME_VIEW_DEG for o in taken):
+            if not taken.near(d):
                 out.append((arc, table))
-                taken.append(d)
+                taken.add(d)
             if len(out) == count:
                 return out
     raise PlanError(f"cannot place {count} held-out views apart from the training views")
@@ -262,15 +298,15 @@ def _number_poses(train: Sequence[tuple[float, float]], holdout: Sequence[tuple[
 def grid_plan(arcs: Sequence[float], tables: Sequence[float], limits: RigLimits | None = None,
               holdout: int = 0) -> Plan:
     limits = limits or RigLimits()
-    seen: list[tuple[float, float, float]] = []
+    seen = _Directions(1e-3)
     train: list[tuple[float, float]] = []
     for arc in arcs:
         for table in tables:
             d = direction(arc, table)
             # At arc 0 every table angle is the same view, and (a, 180) is (-a, 0): one is enough.
-            if any(_angle_between(d, o) < 1e-3 for o in seen):
+            if seen.near(d):
                 continue
-            seen.append(d)
+            seen.add(d)
             train.append((arc, table))
     if len(train) + holdout > MAX_VIEWS:
         raise PlanError(f"{len(train) + holdout} views is over the maximum of {MAX_VIEWS}")

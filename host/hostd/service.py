@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -25,12 +26,13 @@ from typing import Any, Sequence
 import paho.mqtt.client as mqtt
 
 from hostd import config as cfgmod
-from hostd.api import API_ROOT, ApiError, JobApi, api_topic
+from hostd.api import (API_ROOT, CHANGING_OPS, REMEMBERED_ACKS, ApiError, JobApi, api_topic,
+                       decode_request, request_id)
 from hostd.atomic import atomic_write_text
 from hostd.broker import EmbeddedBroker, port_accepts
 from hostd.cameras import make_camera
 from hostd.config import Config
-from hostd.errors import HostdError
+from hostd.errors import HostdError, disk_full, shown
 from hostd.jobs import Job, JobStore
 from hostd.mqttclient import new_client
 from hostd.pipeline import CPU_STAGES, ModelCatalogue, StageRunner
@@ -106,6 +108,7 @@ class Service:
         self._claims: dict[str, _Claim] = {}
         self._workers: list[threading.Thread] = []
         self._last_progress: dict[str, dict[str, Any]] = {}
+        self._answered: OrderedDict[str, str] = OrderedDict()  # request id -> its ack, sent
         self.limits = RigLimits()
 
     # ------------------------------------------------------------ life cycle
@@ -267,9 +270,14 @@ class Service:
                     self.sequencer.run(job.id, claim.control)
                 else:
                     self.stages.run(job.id, claim.stage, claim.control)
-            except Exception:
-                log.exception("job %s crashed in %s", job.id, claim.stage)
-                self.store.stage_end(job.id, claim.stage, "failed", "internal error; see the hostd log")
+            except Exception as exc:
+                disk = disk_full(exc)
+                if disk:
+                    log.error("job %s failed in %s: %s", job.id, claim.stage, disk)
+                else:
+                    log.exception("job %s crashed in %s", job.id, claim.stage)
+                self.store.stage_end(job.id, claim.stage, "failed",
+                                     disk or "internal error; see the hostd log")
             finally:
                 with self._lock:
                     self._claims.pop(job.id, None)
@@ -314,31 +322,42 @@ class Service:
             raise HostdError(f"broker {host}:{port} refused hostd: {refused[0]}; check "
                              "broker.username and broker.password_file in the config")
 
-    def _ack(self, rid: Any, body: dict[str, Any]) -> None:
-        assert self.api is not None
-        self.api.publish(api_topic("ack"), json.dumps({"id": rid, **body}), qos=1)
-
     def _on_api_message(self, client, userdata, msg) -> None:
-        rid = None
+        rid, op = None, None
         try:
-            try:
-                request = json.loads(msg.payload)
-            except (ValueError, UnicodeDecodeError) as exc:
-                raise ApiError("E_PARSE", f"request is not JSON: {exc}") from None
-            if isinstance(request, dict) and isinstance(request.get("id"), (str, int)) \
-                    and not isinstance(request.get("id"), bool):
-                rid = request["id"]
-            result = self.handle(request)
-            self._ack(rid, {"ok": True, **result})
+            request = decode_request(msg.payload)
+            rid = request_id(request)
+            op = request.get("op") if isinstance(request, dict) else None
+            if rid is not None and op in CHANGING_OPS and rid in self._answered:
+                # A redelivery (or a client's retry): the first answer again, nothing redone.
+                log.info("request %s (%s) seen before; acking it again", rid, op)
+                self._send_ack(self._answered[rid])
+                return
+            body = {"ok": True, **self.handle(request)}
         except ApiError as exc:
             log.warning("refused API request %r: %s", msg.payload[:200], exc)
-            self._ack(rid, {"ok": False, "err": exc.code, "msg": exc.msg})
+            body = {"ok": False, "err": exc.code, "msg": exc.msg}
         except HostdError as exc:
             log.warning("API request failed: %s", exc)
-            self._ack(rid, {"ok": False, "err": "E_FAILED", "msg": str(exc)})
+            body = {"ok": False, "err": "E_FAILED", "msg": str(exc)}
         except Exception as exc:
-            log.exception("API request crashed")
-            self._ack(rid, {"ok": False, "err": "E_INTERNAL", "msg": f"{type(exc).__name__}: {exc}"})
+            disk = disk_full(exc)
+            if disk:
+                log.error("API request failed: %s", disk)
+                body = {"ok": False, "err": "E_DISK", "msg": disk}
+            else:
+                log.exception("API request crashed")
+                body = {"ok": False, "err": "E_INTERNAL", "msg": shown(f"{type(exc).__name__}: {exc}", 300)}
+        payload = json.dumps({"id": rid, **body})
+        if rid is not None and op in CHANGING_OPS:
+            self._answered[rid] = payload
+            while len(self._answered) > REMEMBERED_ACKS:
+                self._answered.popitem(last=False)
+        self._send_ack(payload)
+
+    def _send_ack(self, payload: str) -> None:
+        assert self.api is not None
+        self.api.publish(api_topic("ack"), payload, qos=1)
 
     def handle(self, request: Any) -> dict[str, Any]:
         """Validate and carry out one API request; raises ApiError and then changes nothing."""

@@ -12,7 +12,7 @@ import pytest
 from hostd.errors import HostdError
 from hostd.jobs import JobStore
 
-from hostd_proc import HostdProc, HostdWatch
+from hostd_proc import HostdProc, HostdWatch, wait_job
 
 
 @pytest.fixture
@@ -112,3 +112,80 @@ def test_sigterm_stops_hostd_cleanly_and_says_offline(hostd_no_rig, mqtt_probe):
     probe.wait_for("arcscan/v1/hostd/status", lambda m: m.payload == b"offline", timeout=10)
     assert not (hostd_no_rig.data_dir / "hostd.json").exists()
     assert "hostd stopped" in hostd_no_rig.log_text()
+
+
+def _ask(probe, payload, rid=None, timeout=10.0):
+    """Publish one raw request; the first ack with id `rid` (None: the next ack)."""
+    probe.client.publish("arcscan/v1/hostd/cmd", payload, qos=1)
+    msg = probe.wait_for("arcscan/v1/hostd/ack", lambda m: json.loads(m.payload)["id"] == rid,
+                         timeout=timeout)
+    probe.messages.remove(msg)  # so the next ask with the same id waits for a new ack
+    return json.loads(msg.payload)
+
+
+def test_a_name_a_queued_job_writes_into_is_refused_with_e_exists(hostd_no_rig, mqtt_probe):
+    probe = mqtt_probe("watch").subscribe("arcscan/v1/hostd/ack")
+    first = _ask(probe, json.dumps({"id": "d1", "op": "start", "views": 6, "name": "dup"}), "d1")
+    assert first["ok"], first
+    # The folder is still empty (the rig is absent): only the job store knows it is taken.
+    second = _ask(probe, json.dumps({"id": "d2", "op": "start", "views": 4, "name": "dup"}), "d2")
+    assert (second["ok"], second["err"]) == (False, "E_EXISTS"), second
+    assert first["job"] in second["msg"] and "dup" in second["msg"]
+    api = hostd_no_rig.api()
+    try:
+        assert [j["job"] for j in api.request("list")["jobs"]] == [first["job"]]
+        api.request("cancel", job=first["job"])
+        wait_job(api, first["job"], states=("cancelled",), timeout=20)
+        # Once that job can no longer write, the name is free again.
+        third = _ask(probe, json.dumps({"id": "d3", "op": "start", "views": 4, "name": "dup"}), "d3")
+        assert third["ok"], third
+    finally:
+        api.close()
+
+
+def test_a_repeated_request_id_is_acked_again_and_not_rerun(hostd_no_rig, mosquitto_broker, mqtt_probe):
+    watch = HostdWatch(mosquitto_broker.address, cmd=False)  # bad ids on purpose; acks checked
+    probe = mqtt_probe("watch").subscribe("arcscan/v1/hostd/ack")
+    request_ = json.dumps({"id": "again", "op": "start", "views": 3})
+    first = _ask(probe, request_, "again")
+    assert first["ok"], first
+    assert _ask(probe, request_, "again") == first
+    store = JobStore(hostd_no_rig.data_dir / "jobs.sqlite")
+    assert [j.id for j in store.list()] == [first["job"]]
+    # Only string ids (1-64 characters) are ids; the ack of anything else has id null.
+    for bad in (7, 7.5, True, [1], "", "x" * 65):
+        ack = _ask(probe, json.dumps({"id": bad, "op": "start", "views": 3}))
+        assert (ack["id"], ack["ok"], ack["err"]) == (None, False, "E_ID"), (bad, ack)
+        assert "id must be a string of 1-64 characters" in ack["msg"] and len(ack["msg"]) < 120
+    assert [j.id for j in store.list()] == [first["job"]]
+    watch.close()
+    assert watch.violations == []
+
+
+def test_huge_deep_and_costly_requests_are_refused_at_once_naming_the_fault(hostd_no_rig, mqtt_probe):
+    probe = mqtt_probe("watch").subscribe("arcscan/v1/hostd/ack")
+    cases = [
+        # A grid of 19001 x 7 poses: refused from its size, before any pose is planned.
+        ({"id": "c1", "op": "start", "arc": [-95, 95, 0.01]}, "E_PLAN", "at most 20000"),
+        ({"id": "c2", "op": "start", "arc": [-95, 95, 1e-12]}, "E_PLAN", "use a larger step"),
+        ({"id": "c3", "op": "start", "views": 3, "name": "n" * 300}, "E_FIELD", "1-64 characters"),
+        ({"id": "c4", "op": "start", "views": 3, "name": "ünï"}, "E_FIELD", "letters, digits"),
+        ({"id": "c5", "op": "start", "views": 3, "name": "n" * 10_000_000}, "E_PARSE", "at most 16384"),
+    ]
+    started = time.monotonic()
+    for request_, code, words in cases:
+        ack = _ask(probe, json.dumps(request_), request_["id"] if code != "E_PARSE" else None)
+        assert (ack["ok"], ack["err"]) == (False, code), (str(request_)[:80], ack)
+        assert words in ack["msg"] and len(ack["msg"]) < 200, ack["msg"][:300]
+    deep = _ask(probe, b'{"id":"c6","op":"start","views":' + b"[" * 100_000 + b"]" * 100_000 + b"}")
+    assert (deep["err"], deep["id"]) == ("E_PARSE", None)
+    nested = _ask(probe, b'{"id":"c7","views":' + b"[" * 5000 + b"]" * 5000 + b"}")
+    assert (nested["err"], nested["msg"]) == ("E_PARSE", "request is nested too deeply")
+    assert time.monotonic() - started < 10
+    # hostd answers the next request as usual, and nothing was queued.
+    api = hostd_no_rig.api()
+    try:
+        assert api.request("list", timeout=5)["jobs"] == []
+    finally:
+        api.close()
+    assert "n" * 1000 not in hostd_no_rig.log_text()

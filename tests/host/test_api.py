@@ -62,7 +62,8 @@ def test_every_bad_training_field_is_refused_with_e_field_naming_it(value, words
 
 @pytest.mark.parametrize("request_, code, words", [
     ([], "E_PARSE", "must be a JSON object"),
-    ({"id": True, "op": "list"}, "E_ID", "id must be a string or a number"),
+    ({"id": True, "op": "list"}, "E_ID", "id must be a string of 1-64 characters, got True"),
+    ({"id": 7, "op": "list"}, "E_ID", "id must be a string of 1-64 characters, got 7"),
     ({"id": "a"}, "E_FIELD", "op missing"),
     ({"op": "fly"}, "E_OP", "unknown op 'fly'"),
     ({"op": "train", "scan": "j", "views": 3}, "E_FIELD", "unknown field 'views' for train"),

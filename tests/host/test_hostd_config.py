@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from hostd.config import ConfigError, load, resolve_endpoint, write_runtime
+from hostd.config import BrokerConfig, ConfigError, load, resolve_endpoint, write_runtime
 
 
 def test_defaults_are_embedded_broker_sim_rig_sim_camera_in_the_xdg_data_dir(tmp_path, monkeypatch):
@@ -130,3 +130,24 @@ def test_pipeline_defaults_train_everything_and_bad_values_name_the_key(tmp_path
         path.write_text(f"[pipeline]\n{text}\n")
         with pytest.raises(ConfigError, match=words.replace(".", r"\.").replace("[", r"\[")):
             load(path, tmp_path / "data")
+
+
+def test_a_wrong_data_dir_is_a_clear_error_not_a_guess_at_port_1883(tmp_path, monkeypatch):
+    monkeypatch.delenv("ARCSCAN_MQTT_PASSWORD", raising=False)
+    with pytest.raises(ConfigError) as err:
+        resolve_endpoint(data_dir=tmp_path / "typo")
+    assert "no hostd is running on data dir" in str(err.value) and "typo" in str(err.value)
+    assert "--broker HOST:PORT" in str(err.value)
+
+
+def test_a_password_file_other_users_can_read_is_warned_about(tmp_path, caplog):
+    secret = tmp_path / "pw"
+    secret.write_text("s3cret\n")
+    secret.chmod(0o600)
+    with caplog.at_level("WARNING", logger="hostd"):
+        assert BrokerConfig(password_file=str(secret)).password() == "s3cret"
+    assert caplog.records == []
+    secret.chmod(0o644)
+    with caplog.at_level("WARNING", logger="hostd"):
+        assert BrokerConfig(password_file=str(secret)).password() == "s3cret"
+    assert "can be read by other users (mode 644)" in caplog.text and "chmod 600" in caplog.text

@@ -160,3 +160,32 @@ def test_a_version_1_store_is_upgraded_with_a_capture_stage_per_job(tmp_path):
     assert [s.state for s in store.get("old").stages] == ["done"]
     assert store.get("half").next_stage().name == "capture" and store.get("half").run_dir is None
     assert store._query("PRAGMA user_version")[0][0] == 2
+
+
+def test_the_job_store_and_its_wal_are_readable_by_the_owner_only(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        store = JobStore(tmp_path / "jobs.sqlite")
+        store.create("scan", {"views": 1}, tmp_path / "scan", plan_scan({"views": 1}).poses)
+        files = [tmp_path / n for n in ("jobs.sqlite", "jobs.sqlite-wal", "jobs.sqlite-shm")]
+        assert all(f.exists() for f in files)
+        assert {f.name: f.stat().st_mode & 0o777 for f in files} == {f.name: 0o600 for f in files}
+        store.close()
+        # A store an older hostd left readable to all is closed up when opened.
+        (tmp_path / "jobs.sqlite").chmod(0o644)
+        JobStore(tmp_path / "jobs.sqlite").close()
+        assert (tmp_path / "jobs.sqlite").stat().st_mode & 0o777 == 0o600
+    finally:
+        os.umask(old)
+
+
+def test_scan_jobs_into_a_folder_are_found_by_state(tmp_path):
+    store = JobStore(tmp_path / "jobs.sqlite")
+    poses = plan_scan({"views": 1}).poses
+    a = store.create("scan", {}, tmp_path / "dup", poses)
+    store.create("train", {}, tmp_path / "dup", [])
+    assert store.scan_jobs_into(tmp_path / "dup", ("queued",)) == [a.id]
+    store.cancel(a.id)
+    assert store.scan_jobs_into(tmp_path / "dup", ("queued", "running")) == []

@@ -115,3 +115,22 @@ def test_estimate_adds_settle_per_pose_scales_with_time_and_adds_overhead():
 
 def test_serpentine_of_nothing_is_nothing():
     assert serpentine([], 10) == []
+
+
+@pytest.mark.parametrize("request_, words", [
+    ({"arc": [-95, 95, 0.01]}, "19001 arc x 7 table values is 133007 poses; at most 20000"),
+    ({"arc": [-95, 95, 1e-12]}, "is 190000000000001 values; at most 20000: use a larger step"),
+    ({"table": [0, 180, 1e-9]}, "use a larger step"),
+])
+def test_a_grid_too_large_is_refused_from_its_size_before_it_is_built(request_, words):
+    with pytest.raises(PlanError) as err:
+        plan_scan(request_)
+    assert words in str(err.value)
+
+
+def test_the_largest_plans_are_built_with_every_view_apart():
+    # Held-out views are kept apart through a grid of cells, not by comparing every pair.
+    plan = plan_scan({"views": 2500, "holdout": 2500})
+    assert (plan.train_count, plan.holdout_count) == (2500, 2500)
+    # All table angles at arc 0 are one view, kept once.
+    assert len(plan_scan({"arc": [0, 0], "table": [0, 180, 0.01]}).poses) == 1
