@@ -114,6 +114,9 @@ class EmbeddedBroker:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             preexec_fn=self._preexec,
+            # Its own process group: a Ctrl-C at hostd's terminal is hostd's to handle (it
+            # stops the broker last, after saying offline), not the broker's.
+            start_new_session=True,
         )
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

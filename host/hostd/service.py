@@ -107,6 +107,8 @@ class Service:
         self._lock = threading.Lock()  # claims and job state changes: API vs workers
         self._claims: dict[str, _Claim] = {}
         self._workers: list[threading.Thread] = []
+        self._supervisor: threading.Thread | None = None
+        self._children_done = threading.Event()  # set once close() has stopped the children
         self._last_progress: dict[str, dict[str, Any]] = {}
         self._answered: OrderedDict[str, str] = OrderedDict()  # request id -> its ack, sent
         self.limits = RigLimits()
@@ -138,12 +140,11 @@ class Service:
                                   log_path=self.data_dir / "rig-sim.log").start()
         # Recorded as soon as the children exist, so a hostd killed from here on can be
         # cleaned up after, and the CLI finds the broker.
-        cfgmod.write_runtime(self.data_dir, {
-            "pid": os.getpid(), "broker": f"{host}:{port}", "embedded": cfg.broker.embedded,
-            "rig_id": cfg.rig.id, "api": API_ROOT, "version": __version__,
-            "children": [p for p in (self._broker_pid(), self._sim_pid()) if p],
-            "started": time.time(),
-        })
+        self._started_at = time.time()
+        self._write_runtime()
+        if self.broker or self.rig_sim:
+            self._supervisor = threading.Thread(target=self._supervise, name="supervisor", daemon=True)
+            self._supervisor.start()
         password = cfg.broker.password()
         self.rig = RigClient(host, port, cfg.rig.id, username=cfg.broker.username,
                              password=password, ack_timeout=cfg.rig.ack_timeout,
@@ -181,6 +182,71 @@ class Service:
         from hostd.geometry import RigGeometry
 
         return RigGeometry.from_dict(self.config.geometry)
+
+    def _write_runtime(self) -> None:
+        cfgmod.write_runtime(self.data_dir, {
+            "pid": os.getpid(), "broker": f"{self.broker_host}:{self.broker_port}",
+            "embedded": self.config.broker.embedded, "rig_id": self.config.rig.id, "api": API_ROOT,
+            "version": __version__, "children": [p for p in (self._broker_pid(), self._sim_pid()) if p],
+            "started": self._started_at,
+        })
+
+    def _supervise(self) -> None:
+        """Restart the embedded broker or rig-sim when either exits, with backoff (0.5 s,
+        doubling to 30 s while it keeps failing): without the broker hostd has no API, and a
+        scan would wait `offline_wait` for a rig-sim that is gone. This thread starts the new
+        child, so it lives until close() has stopped them (their parent-death signal is tied
+        to the thread that started them)."""
+        children = {"broker": self.broker, "rig-sim": self.rig_sim}
+        delay = {name: 0.5 for name in children}
+        next_try = {name: 0.0 for name in children}
+        up_since = {name: time.monotonic() for name in children}
+        while not self._children_done.wait(0.2):
+            if self.stop_event.is_set():
+                continue
+            for name, child in children.items():
+                if child is None:
+                    continue
+                now = time.monotonic()
+                if child.running:
+                    if now - up_since[name] > 60:
+                        delay[name] = 0.5  # it stayed up: a later exit starts the backoff anew
+                    continue
+                if now < next_try[name]:
+                    continue
+                code = child.proc.returncode if child.proc is not None else None
+                log.warning("%s exited (code %s); restarting it", name, code,
+                            extra={"child": name, "exit": code})
+                try:
+                    if name == "broker":
+                        child.stop()  # reaps it and waits for the port to be free
+                    child.start()
+                except HostdError as exc:
+                    log.error("cannot restart %s: %s; next try in %gs", name, exc, delay[name])
+                else:
+                    log.info("%s restarted (pid %d)", name, child.proc.pid)
+                    up_since[name] = now
+                    self._write_runtime()
+                    self._record_restart(name, code)
+                next_try[name] = now + delay[name]
+                delay[name] = min(delay[name] * 2, 30.0)
+
+    def _record_restart(self, child: str, code: int | None) -> None:
+        """Note the restart in the result of every stage that was running through it."""
+        assert self.store is not None
+        with self._lock:
+            running = [(job_id, claim.stage) for job_id, claim in self._claims.items()]
+        for job_id, stage in running:
+            try:
+                job = self.store.get(job_id)
+                found = job.stage(stage)
+                before = list(found.result.get("restarts", [])) if found else []
+                self.store.stage_update(job_id, stage, {"restarts": before + [
+                    {"child": child, "at": round(time.time(), 3), "exit": code}]})
+                log.info("job %s: %s restarted during %s", job_id, child, stage,
+                         extra={"job": job_id, "stage": stage, "child": child})
+            except Exception:
+                log.exception("could not record the %s restart in job %s", child, job_id)
 
     def _broker_pid(self) -> int | None:
         return self.broker.proc.pid if self.broker and self.broker.proc else None
@@ -224,18 +290,25 @@ class Service:
             self.rig.close()
         for thread in self._workers:
             thread.join(timeout=60)
+        # Each step on its own: a broker that is already gone (or any one failure) must not
+        # keep the rest from being cleaned up.
         if self.api:
-            self.api.publish(api_topic("status"), b"offline", qos=1, retain=True).wait_for_publish(2)
-            self.api.disconnect()
-            self.api.loop_stop()
+            api = self.api
+            _step("saying offline", lambda: api.publish(api_topic("status"), b"offline", qos=1,
+                                                       retain=True).wait_for_publish(2))
+            _step("disconnecting the API", api.disconnect)
+            _step("stopping the API client", api.loop_stop)
         if getattr(self, "camera", None):
-            self.camera.close()
+            _step("closing the camera", self.camera.close)
         if self.rig_sim:
-            self.rig_sim.stop()
+            _step("stopping rig-sim", self.rig_sim.stop)
         if self.broker:
-            self.broker.stop()
+            _step("stopping the broker", self.broker.stop)
+        self._children_done.set()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout=10)
         if self.store:
-            self.store.close()
+            _step("closing the job store", self.store.close)
         info = cfgmod.read_runtime(self.data_dir)
         if info and info.get("pid") == os.getpid():
             (self.data_dir / cfgmod.RUNTIME_FILE).unlink(missing_ok=True)
@@ -404,6 +477,13 @@ class Service:
                      info.get("total"), info.get("eta_s"),
                      extra={"job": info["job"], "stage": info.get("stage"), "done": info.get("done"),
                             "total": info.get("total"), "eta_s": info.get("eta_s")})
+
+
+def _step(what: str, fn) -> None:
+    try:
+        fn()
+    except Exception as exc:
+        log.warning("shutdown: %s failed (%s: %s); going on", what, type(exc).__name__, exc)
 
 
 def _reusable_port(folder: Path) -> int | None:

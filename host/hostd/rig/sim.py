@@ -71,7 +71,8 @@ class RigSim:
             log_file = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.command(), stdout=subprocess.PIPE,
                                      stderr=log_file or subprocess.DEVNULL,
-                                     preexec_fn=die_with_parent())
+                                     preexec_fn=die_with_parent(),
+                                     start_new_session=True)  # Ctrl-C is hostd's to handle
         if log_file:
             log_file.close()  # the child holds its own copy
         ready = threading.Event()
