@@ -41,6 +41,9 @@ _REHOME_CODES = ("E_UNHOMED",)
 _BUSY_MODES = ("homing", "moving", "settling")
 _STOP_CODES = ("E_ESTOP", "E_FAULT")
 _MAX_ATTEMPTS_PER_POSE = 8
+# How far (degrees) the rig's reported position or target may be from the pose at capture.
+_AT_POSE_DEG = 0.05
+_STATE_WAIT_S = 2.0  # real seconds for the state after `arrived` to say idle at the pose
 
 
 class ScanAborted(HostdError):
@@ -75,6 +78,7 @@ class Sequencer:
         self.cfg = rig_config or RigConfig()
         self.progress = progress or (lambda info: None)
         self.limits = RigLimits()
+        self.rig_config: dict[str, Any] | None = None  # as read at the scan's start
         self.pose_seconds: list[float] = []  # wall time per pose, for the ETA
         # Per pose, seconds: total, motion (trapezoid + settle, scaled), move (command to
         # `arrived`), capture, write, record; what hostd adds is total - motion.
@@ -112,10 +116,46 @@ class Sequencer:
         self.rig.home(timeout=self.cfg.home_timeout)
 
     def _refresh_limits(self) -> None:
+        self.rig_config = None  # an unread config is compared with nothing, not an old one
         try:
-            self.limits = RigLimits.from_config(self.rig.get_config())
+            self.rig_config = self.rig.get_config()
+            self.limits = RigLimits.from_config(self.rig_config)
         except (RigError, ValueError) as exc:
             log.warning("cannot read the rig's config (%s); using default speeds", exc)
+
+    def _off_pose(self, pose: Pose, state: Any = None) -> str | None:
+        """Why the rig is not standing still at `pose` by `state` (default: its latest), or None."""
+        state = state if state is not None else self.rig.state
+        if state is None:
+            return None
+        if state.mode != "idle":
+            return f"the rig is {state.mode}"
+        for axis, want in (("arc", pose.arc), ("table", pose.table)):
+            for key in (axis, f"{axis}_target"):
+                got = getattr(state, key, None)
+                if isinstance(got, (int, float)) and abs(got - want) > _AT_POSE_DEG:
+                    return f"the rig reports {key} {got:g}, the pose is {want:g}"
+        return None
+
+    def _at_pose(self, pose: Pose) -> str | None:
+        """None once the rig's state says it stands at `pose`; the `arrived` event can come
+        a moment before the state that says idle, so that state is waited for, briefly."""
+        if self._off_pose(pose) is None:
+            return None
+        try:
+            self.rig.wait_state(lambda st: self._off_pose(pose, st) is None, _STATE_WAIT_S)
+        except RigTimeout:
+            return self._off_pose(pose)
+        return None
+
+    def _config_change(self) -> str | None:
+        """The rig's config keys that differ from the scan's start, read now; a barrier too:
+        the rig answers after every command it took before, so the state we hold is as new."""
+        if self.rig_config is None:
+            return None
+        now = self.rig.get_config()
+        changed = sorted(k for k in set(now) | set(self.rig_config) if now.get(k) != self.rig_config.get(k))
+        return ", ".join(f"{k} {self.rig_config.get(k)!r} -> {now.get(k)!r}" for k in changed[:4]) or None
 
     # ------------------------------------------------------------ control
 
@@ -262,11 +302,9 @@ class Sequencer:
             self._check(control)
             t0 = time.monotonic()
             pose = Pose(row.index, row.arc, row.table, row.holdout)
-            arrived = self._visit(pose, control, job)
-            t_arrived = time.monotonic()
-            reported = (float(arrived.get("arc", pose.arc)), float(arrived.get("table", pose.table)))
-            capture = self.camera.capture(*reported)
+            arrived, capture, t_arrived = self._capture_at(pose, control, job)
             t_captured = time.monotonic()
+            reported = (float(arrived.get("arc", pose.arc)), float(arrived.get("table", pose.table)))
             file, digest, info = sink.add(pose, capture, reported)
             t_written = time.monotonic()
             self.store.frame_written(job.id, row.index, file, digest, info)
@@ -290,6 +328,37 @@ class Sequencer:
         if missing:
             raise ScanAborted("paused", f"frames {missing[:5]} not written; resume the job")
         sink.finish(rows)
+
+    def _capture_at(self, pose: Pose, control: JobControl, job: Job) -> tuple[dict[str, Any], Any, float]:
+        """Visit the pose and capture, checking the rig's state before and after the capture
+        and its config after: another client's move or stop in between makes the frame be
+        taken again (a frame at the wrong pose would be kept as the right one), a config
+        change (a trim, a gearing) pauses the job, since every later frame would differ."""
+        why = "?"
+        for attempt in range(_MAX_ATTEMPTS_PER_POSE):
+            arrived = self._visit(pose, control, job)
+            t_arrived = time.monotonic()
+            why = self._at_pose(pose)
+            if why is None:
+                capture = self.camera.capture(float(arrived.get("arc", pose.arc)),
+                                              float(arrived.get("table", pose.table)))
+                try:
+                    changed = self._config_change()
+                except RigError as exc:
+                    changed, why = None, f"the rig's config could not be read after it ({exc})"
+                else:
+                    why = self._off_pose(pose)
+                if changed:
+                    raise ScanAborted("paused", f"the rig's config changed during the scan "
+                                      f"({changed}); frame {pose.index} was not kept. Check "
+                                      "the rig, then resume the job to go on with this config")
+                if why is None:
+                    return arrived, capture, t_arrived
+            log.warning("pose %d: %s around the capture; taking the frame again", pose.index, why,
+                        extra={"job": job.id, "index": pose.index, "reason": why})
+            self._check(control)
+        raise ScanAborted("paused", f"pose {pose.index}: {why} at every one of "
+                          f"{_MAX_ATTEMPTS_PER_POSE} captures; resume the job to retry")
 
     def _motion_seconds(self, frm: tuple[float, float], to: tuple[float, float]) -> float:
         from hostd.planner import pose_time
