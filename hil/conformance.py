@@ -32,6 +32,7 @@ import paho.mqtt.client as mqtt
 
 from hostd import protocol
 from hostd.config import ConfigError, parse_host_port
+from hostd.mqttclient import new_client
 
 # A reported arc this close to its target (degrees) is there: the rig counts whole steps.
 ARC_TOL = 0.05
@@ -79,8 +80,8 @@ class Link:
         self.count = 0
         self._subscribed = False
         self._refused: str | None = None
-        self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2,
-                                  client_id=f"arcscan-hil-{secrets.token_hex(3)}")
+        # TCP_NODELAY, as every host-side client: its latency figures are the rig's, not Nagle's.
+        self.client = new_client(f"arcscan-hil-{secrets.token_hex(3)}")
         if username:
             self.client.username_pw_set(username, password)
         self.client.on_connect = self._on_connect
