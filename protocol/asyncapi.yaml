@@ -88,8 +88,8 @@ channels:
     address: arcscan/v1/hostd/cmd
     description: >-
       Scripts and the CLI -> hostd job requests, QoS 1. A job is stages: capture -> train ->
-      evaluate -> export (radiance child processes); every field is checked at the request and a
-      refused request queues nothing. Two queues: the rig captures one job while the CPU trains
+      evaluate -> export, then mesh when asked (radiance child processes); every field is
+      checked at the request and a refused request queues nothing. Two queues: the rig captures one job while the CPU trains
       another ([pipeline] max_trainings at once).
     messages:
       start: {$ref: '#/components/messages/hostd_cmd_start'}
@@ -271,11 +271,11 @@ components:
     hostd_cmd_start:
       name: start
       payload: {$ref: 'schemas/hostd-cmd-start.json'}
-      examples: [{"payload": {"id": "s1", "op": "start", "views": 96, "holdout": 8}}, {"payload": {"id": "s2", "op": "start", "views": 24, "train": {"model": "tinynerf", "minutes": 8, "set": {"n_samples": 32}}}}, {"payload": {"id": "s3", "op": "start", "plan": "grid", "train": false}}]
+      examples: [{"payload": {"id": "s1", "op": "start", "views": 96, "holdout": 8}}, {"payload": {"id": "s2", "op": "start", "views": 24, "train": {"model": "tinynerf", "minutes": 8, "set": {"n_samples": 32}}}}, {"payload": {"id": "s3", "op": "start", "plan": "grid", "train": false}}, {"payload": {"id": "s4", "op": "start", "views": 96, "holdout": 8, "mesh": {"format": "ply", "resolution": 256}}}]
     hostd_cmd_train:
       name: train
       payload: {$ref: 'schemas/hostd-cmd-train.json'}
-      examples: [{"payload": {"id": "t1", "op": "train", "scan": "20261213-154205-be9f", "model": "fast", "minutes": 5, "export": false}}]
+      examples: [{"payload": {"id": "t1", "op": "train", "scan": "20261213-154205-be9f", "model": "fast", "minutes": 5, "export": false}}, {"payload": {"id": "t2", "op": "train", "scan": "20261213-154205-be9f", "mesh": true}}]
     hostd_cmd_pause:
       name: pause
       payload: {$ref: 'schemas/hostd-cmd-pause.json'}
@@ -307,4 +307,4 @@ components:
     hostd_job:
       name: job
       payload: {$ref: 'schemas/hostd-job.json'}
-      examples: [{"payload": {"job": "20261213-154205-be9f", "kind": "scan", "state": "running", "request": {"views": 96, "holdout": 8, "train": {"model": "fast", "minutes": 3, "downscale": 4, "set": {}, "evaluate": true, "export": true}}, "scan_dir": "/data/scans/20261213-154205-be9f", "created": 1765640525.1, "updated": 1765640600.2, "error": null, "total": 104, "done": 104, "run_dir": "/data/runs/20261213-154205-be9f", "stages": [{"name": "capture", "state": "done", "started": 1765640525.2, "ended": 1765640533.0, "result": {"frames": 104, "scan_dir": "/data/scans/20261213-154205-be9f"}, "error": null}, {"name": "train", "state": "running", "started": 1765640533.1, "ended": null, "result": {"log": "/data/logs/20261213-154205-be9f/train.log", "resumed_from": 0, "step": 410}, "error": null}, {"name": "evaluate", "state": "pending", "started": null, "ended": null, "result": {}, "error": null}, {"name": "export", "state": "pending", "started": null, "ended": null, "result": {}, "error": null}], "train_psnr": null, "psnr": null, "ssim": null, "onnx": null}}]
+      examples: [{"payload": {"job": "20261213-154205-be9f", "kind": "scan", "state": "running", "request": {"views": 96, "holdout": 8, "train": {"model": "fast", "minutes": 3, "downscale": 4, "set": {}, "evaluate": true, "export": true}}, "scan_dir": "/data/scans/20261213-154205-be9f", "created": 1765640525.1, "updated": 1765640600.2, "error": null, "total": 104, "done": 104, "run_dir": "/data/runs/20261213-154205-be9f", "stages": [{"name": "capture", "state": "done", "started": 1765640525.2, "ended": 1765640533.0, "result": {"frames": 104, "scan_dir": "/data/scans/20261213-154205-be9f"}, "error": null}, {"name": "train", "state": "running", "started": 1765640533.1, "ended": null, "result": {"log": "/data/logs/20261213-154205-be9f/train.log", "resumed_from": 0, "step": 410}, "error": null}, {"name": "evaluate", "state": "pending", "started": null, "ended": null, "result": {}, "error": null}, {"name": "export", "state": "pending", "started": null, "ended": null, "result": {}, "error": null}], "train_psnr": null, "psnr": null, "ssim": null, "onnx": null, "mesh": null}}]

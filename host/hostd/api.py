@@ -27,6 +27,7 @@ import time
 from typing import Any, Callable, Mapping
 
 
+from hostd.config import MESH_FORMATS, MESH_RESOLUTIONS
 from hostd.errors import HostdError, shown
 from hostd.jobs import FINAL, MAY_WRITE, Job, JobError, new_job_id
 from hostd.mqttclient import new_client
@@ -48,10 +49,12 @@ MAX_ID_CHARS = 64
 CHANGING_OPS = ("start", "train", "pause", "resume", "cancel")
 REMEMBERED_ACKS = 512
 # The training settings a request may give (the `train` object of start, the top level of train).
-TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export")
+TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export", "mesh")
+# The mesh settings a request may give (`"mesh": true` or an object of these).
+MESH_KEYS = ("format", "resolution", "threshold")
 # Fields each op may carry besides id and op.
 FIELDS: dict[str, frozenset[str]] = {
-    "start": frozenset({"views", "holdout", "arc", "table", "plan", "name", "train"}),
+    "start": frozenset({"views", "holdout", "arc", "table", "plan", "name", "train", "mesh"}),
     "train": frozenset({"scan", *TRAIN_KEYS}),
     "pause": frozenset({"job"}),
     "resume": frozenset({"job"}),
@@ -59,7 +62,7 @@ FIELDS: dict[str, frozenset[str]] = {
     "status": frozenset({"job"}),
     "list": frozenset({"limit"}),
 }
-STAGES = ("capture", "train", "evaluate", "export")
+STAGES = ("capture", "train", "evaluate", "export", "mesh")
 # Job states a waiting client stops at (queued and running go on).
 END_STATES = ("done", "failed", "cancelled", "paused", "stopped")
 
@@ -206,6 +209,42 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
         if not isinstance(chosen, bool):
             raise ApiError("E_FIELD", f"{where}.{flag} must be true or false, got {shown(chosen)}")
         out[flag] = chosen
+    mesh = resolve_mesh(value.get("mesh", defaults.mesh), defaults, f"{where}.mesh")
+    if mesh is not None:  # left out when off, so a job without a mesh reads as before
+        out["mesh"] = mesh
+    return out
+
+
+def resolve_mesh(value: Any, defaults: Any, where: str = "mesh") -> dict[str, Any] | None:
+    """The mesh a job writes after its export: None for false, else its format and resolution
+    (and threshold, when given) with `defaults` ([pipeline] mesh_*) for what `value` leaves out."""
+    if value is False:
+        return None
+    if value is True:
+        value = {}
+    if not isinstance(value, dict):
+        raise ApiError("E_FIELD", f"{where} must be true, false or an object of "
+                       f"{', '.join(MESH_KEYS)}, got {shown(value)}")
+    extra = set(value) - set(MESH_KEYS)
+    if extra:
+        raise ApiError("E_FIELD", f"unknown field {shown(sorted(extra)[0])} in {where} "
+                       f"(allowed: {', '.join(MESH_KEYS)})")
+    fmt = value.get("format", defaults.mesh_format)
+    if not isinstance(fmt, str) or fmt not in MESH_FORMATS:
+        raise ApiError("E_FIELD", f"{where}.format {shown(fmt)} is not a mesh format; one of "
+                       f"{', '.join(MESH_FORMATS)}")
+    resolution = _number(f"{where}.resolution", value.get("resolution", defaults.mesh_resolution),
+                         integer=True)
+    low, high = MESH_RESOLUTIONS
+    if not low <= resolution <= high:
+        raise ApiError("E_FIELD", f"{where}.resolution must be {low}-{high} grid points, got {resolution}")
+    out: dict[str, Any] = {"format": fmt, "resolution": resolution}
+    threshold = value.get("threshold", defaults.mesh_threshold or None)
+    if threshold is not None:
+        threshold = _number(f"{where}.threshold", threshold)
+        if not threshold > 0:
+            raise ApiError("E_FIELD", f"{where}.threshold must be a positive density, got {threshold}")
+        out["threshold"] = threshold
     return out
 
 
@@ -214,7 +253,11 @@ def stages_for(training: Mapping[str, Any] | None, capture: bool = True) -> dict
     run = {"capture": capture, "train": training is not None,
            "evaluate": bool(training and training["evaluate"]),
            "export": bool(training and training["export"])}
-    return {name: "pending" if run[name] else "skipped" for name in STAGES}
+    stages = {name: "pending" if run[name] else "skipped" for name in STAGES if name != "mesh"}
+    # The mesh stage is optional: a job has it only when it writes a mesh.
+    if training and training.get("mesh"):
+        stages["mesh"] = "pending"
+    return stages
 
 
 def validate_message(name: str, body: Any) -> None:
@@ -279,6 +322,20 @@ class JobApi:
             return None
         return resolve_training(value, self.config.pipeline, self.models(), where)
 
+    @staticmethod
+    def _with_mesh(request: dict[str, Any]) -> Any:
+        """start's `train`, with its top-level `mesh` (a shorthand for train.mesh) folded in."""
+        train = request.get("train")
+        if "mesh" not in request:
+            return train
+        if train is False:
+            raise ApiError("E_FIELD", "mesh needs a training; leave out \"train\": false")
+        if isinstance(train, dict) and "mesh" in train:
+            raise ApiError("E_FIELD", "give mesh once: at the top level or in train, not both")
+        if train is not None and train is not True and not isinstance(train, dict):
+            return train  # resolve_training names what is wrong with it
+        return {**(train if isinstance(train, dict) else {}), "mesh": request["mesh"]}
+
     def _op_start(self, request: dict[str, Any]) -> dict[str, Any]:
         plan_keys = {"views", "arc", "table", "plan"} & set(request)
         if not plan_keys:
@@ -290,7 +347,7 @@ class JobApi:
         plan_req = {k: v for k, v in request.items() if k in ("views", "holdout", "arc", "table")}
         if request.get("plan") == "even" and "views" not in plan_req:
             raise ApiError("E_FIELD", "plan \"even\" needs views")
-        training = self._training(request.get("train"), "train")
+        training = self._training(self._with_mesh(request), "train")
         limits = self.limits()
         try:
             plan = plan_scan(plan_req, limits, self.config.scan.arc_step, self.config.scan.table_step)
@@ -525,7 +582,7 @@ def fmt_eta(seconds: Any) -> str:
 class _StageBars:
     """One tqdm bar per stage that runs, each made when its stage first reports."""
 
-    UNITS = {"capture": "view", "train": "s", "evaluate": "stage", "export": "stage"}
+    UNITS = {"capture": "view", "train": "s", "evaluate": "stage", "export": "stage", "mesh": "stage"}
 
     def __init__(self, job_id: str, show: bool) -> None:
         self.job_id, self.show = job_id, show

@@ -22,6 +22,10 @@ from hostd.errors import HostdError
 _log = logging.getLogger("hostd")
 
 RUNTIME_FILE = "hostd.json"
+# What `radiance mesh` writes and the grid sizes it takes; a job's mesh settings are checked
+# against these at the request.
+MESH_FORMATS = ("stl", "ply", "glb")
+MESH_RESOLUTIONS = (8, 1024)
 CONFIG_FILE = "hostd.toml"
 _RIG_ID_RE = re.compile(r"[a-z0-9-]{1,32}")
 
@@ -133,6 +137,10 @@ class PipelineConfig:
     python: str = ""  # interpreter for the children (empty: the one running hostd)
     # Extra `radiance export` options, e.g. ["--fit-iterations", "300"] (small fits for tests).
     export_args: list[str] = field(default_factory=list)
+    mesh: bool = False  # after the export, the object as a mesh (`radiance mesh`): RUN/mesh/part.<format>
+    mesh_format: str = "stl"  # stl, ply (millimetres) or glb (metres)
+    mesh_resolution: int = 256  # grid points along the object box's longest side
+    mesh_threshold: float = 0.0  # surface density, 1 / world unit (0: radiance's default)
 
 
 @dataclass
@@ -254,6 +262,13 @@ def check(config: Config) -> Config:
         raise ConfigError(f"pipeline.checkpoint_every {pipe.checkpoint_every} must be > 0")
     if not 0 <= pipe.nice <= 19:
         raise ConfigError(f"pipeline.nice {pipe.nice} must be 0-19")
+    if pipe.mesh_format not in MESH_FORMATS:
+        raise ConfigError(f"pipeline.mesh_format {pipe.mesh_format!r} must be one of {', '.join(MESH_FORMATS)}")
+    if not MESH_RESOLUTIONS[0] <= pipe.mesh_resolution <= MESH_RESOLUTIONS[1]:
+        raise ConfigError(f"pipeline.mesh_resolution {pipe.mesh_resolution} must be "
+                          f"{MESH_RESOLUTIONS[0]}-{MESH_RESOLUTIONS[1]}")
+    if not pipe.mesh_threshold >= 0:
+        raise ConfigError(f"pipeline.mesh_threshold {pipe.mesh_threshold} must be >= 0 (0: radiance's default)")
     if config.geometry:
         from hostd.geometry import RigGeometry
 

@@ -1,7 +1,7 @@
 """The job store: every job, its stages and its planned frames, in SQLite (WAL) in the data dir.
 
-A job is stages (capture -> train -> evaluate -> export), each with its own state, times and
-result; every change of a job's or a stage's state is one transaction here, so what the runners
+A job is stages (capture -> train -> evaluate -> export, then mesh when asked), each with its
+own state, times and result; every change of a job's or a stage's state is one transaction here, so what the runners
 and the API see is always one consistent record. A job and its planned frames are written
 before the rig moves, and a frame is marked written only after its image is on disk, so a hostd
 killed at any instant resumes without losing or repeating a frame. It stores facts; it never
@@ -30,7 +30,7 @@ STATES = ("queued", "running", "paused", "done", "failed", "cancelled", "stopped
 FINAL = ("done", "failed", "cancelled")
 # A scan job in one of these may still write frames into its folder (a failed one can resume).
 MAY_WRITE = ("queued", "running", "paused", "stopped", "failed")
-STAGES = ("capture", "train", "evaluate", "export")
+STAGES = ("capture", "train", "evaluate", "export", "mesh")  # mesh only in jobs that write one
 STAGE_STATES = ("pending", "running", "done", "failed", "skipped")
 # How a stage run ends, as the runner reports it: done and failed end the stage; paused,
 # stopped and queued (hostd shutting down) leave it pending for a later resume; cancelled
@@ -120,6 +120,7 @@ class Job:
         train = self.stage("train")
         evaluation = self.stage("evaluate")
         export = self.stage("export")
+        mesh = self.stage("mesh")
         return {
             "job": self.id, "kind": self.kind, "state": self.state, "request": self.request,
             "scan_dir": str(self.scan_dir), "created": self.created, "updated": self.updated,
@@ -131,6 +132,9 @@ class Job:
             "psnr": evaluation.result.get("psnr") if evaluation else None,
             "ssim": evaluation.result.get("ssim") if evaluation else None,
             "onnx": export.result.get("onnx") if export else None,
+            "mesh": ({"path": mesh.result["mesh"],
+                      **{k: mesh.result.get(k) for k in ("format", "unit", "faces", "watertight")}}
+                     if mesh and mesh.state == "done" and mesh.result.get("mesh") else None),
         }
 
 

@@ -1,4 +1,4 @@
-"""The CPU stages of a job (train, evaluate, export), each a `python -m radiance` child process.
+"""The CPU stages of a job (train, evaluate, export, mesh), each a `python -m radiance` child process.
 
 hostd never imports radiance: it starts the child, reads its JSON lines (progress, result) and
 keeps its log, republishes progress, and records how the stage ended in the job store. Pause
@@ -28,7 +28,7 @@ from hostd.sequencer import JobControl
 
 log = logging.getLogger(__name__)
 
-CPU_STAGES = ("train", "evaluate", "export")
+CPU_STAGES = ("train", "evaluate", "export", "mesh")
 EXIT_STOPPED = 75  # `radiance train` stopped by SIGTERM after its checkpoint
 _STOP_GRACE_S = 30.0  # a training asked to stop gets this long to write its checkpoint
 _TAIL_LINES = 20
@@ -110,6 +110,12 @@ class StageRunner:
             return [*py, "eval", run, "--json", *views, *threads]
         if stage == "export":
             return [*py, "export", run, "--json", *threads, *self.cfg.export_args]
+        if stage == "mesh":
+            mesh = training.get("mesh") or {}
+            threshold = mesh.get("threshold") or self.cfg.mesh_threshold
+            return [*py, "mesh", run, "--out", str(mesh_path(job)),
+                    "--resolution", str(mesh.get("resolution", self.cfg.mesh_resolution)),
+                    *(["--threshold", f"{threshold:g}"] if threshold else []), "--json", *threads]
         raise HostdError(f"{stage} is not a CPU stage")
 
     # ------------------------------------------------------------ running
@@ -139,7 +145,8 @@ class StageRunner:
                  extra={"job": job.id, "stage": stage, "state": outcome})
         self._report(job, stage, state=outcome,
                      **({"error": error} if error else {}),
-                     **{k: v for k, v in result.items() if k in ("psnr", "ssim", "train_psnr", "step")})
+                     **{k: v for k, v in result.items()
+                        if k in ("psnr", "ssim", "train_psnr", "step", "faces", "watertight")})
         return job
 
     def _total(self, job: Job, stage: str) -> float | None:
@@ -269,6 +276,16 @@ class StageRunner:
                           eval=msg.get("eval"))
         elif stage == "export" and "onnx" in msg:
             result["onnx"] = msg["onnx"]
+        elif stage == "mesh" and "mesh" in msg:
+            result.update({k: msg.get(k) for k in ("mesh", "format", "unit", "faces", "vertices", "watertight",
+                                                    "size", "threshold", "resolution", "pieces")})
+
+
+def mesh_path(job: Job) -> Path:
+    """Where a job's mesh stage writes: RUN/mesh/part.<format>."""
+    assert job.run_dir is not None
+    fmt = ((job.request.get("train") or {}).get("mesh") or {}).get("format", "stl")
+    return job.run_dir / "mesh" / f"part.{fmt}"
 
 
 def _signal(proc: subprocess.Popen, sig: int) -> None:

@@ -1,6 +1,6 @@
-"""A job is the whole way from the turntable to a previewable model: the real `hostd run` with
-its embedded broker, rig-sim and sim camera, and real (tiny) radiance children: 80x60 images,
-tens of steps, one thread, a small Raymarcher fit. Every hostd message seen is checked against
+"""A job is the whole way from the turntable to a previewable model and a mesh: the real `hostd
+run` with its embedded broker, rig-sim and sim camera, and real (tiny) radiance children: 80x60
+images, tens of steps, one thread, a small Raymarcher fit, a 64-point mesh grid. Every hostd message seen is checked against
 protocol/schemas."""
 
 from __future__ import annotations
@@ -12,16 +12,20 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
+import trimesh
 
 from hostd.api import STAGES
+from hostd.errors import HostdError
 
 from hostd_proc import (TEST_PIPELINE, HostdProc, HostdWatch, alive, radiance_children,
                         wait_job)
 
 ARCSCAN = str(Path(sys.executable).parent / "arcscan")
 SCAN = ["--time-scale", "50", "--size", "160x120"]
-# 160x120 captures trained at 80x60.
-PIPELINE = {**TEST_PIPELINE, "downscale": 2}
+# 160x120 captures trained at 80x60; a job asked for a mesh gets a coarse one, at a threshold
+# that 30 steps reach (their field's density peaks at a few per metre, the default is 150).
+PIPELINE = {**TEST_PIPELINE, "downscale": 2, "mesh_resolution": 64, "mesh_threshold": 1.0}
 TRAIN_ONLY = {**PIPELINE, "evaluate": False, "export": False}
 
 
@@ -46,15 +50,25 @@ def _stage(record: dict, name: str) -> dict:
     return next(s for s in record["stages"] if s["name"] == name)
 
 
-def test_one_start_request_captures_trains_evaluates_and_exports(tmp_path):
+def test_one_start_request_captures_trains_evaluates_exports_and_meshes(tmp_path):
     import onnxruntime as ort
 
     data = tmp_path / "data"
     hostd = HostdProc(data, SCAN, pipeline=PIPELINE).start()
     watch = HostdWatch(hostd.api_address())
     try:
+        # Bad mesh settings are refused at the request, nothing queued.
+        api = hostd.api()
+        try:
+            for mesh, words in (({"format": "obj"}, "train.mesh.format 'obj' is not a mesh format; one of stl, ply, glb"),
+                                ({"resolution": 4}, "train.mesh.resolution must be 8-1024 grid points, got 4")):
+                with pytest.raises(HostdError, match="E_FIELD: " + words):
+                    api.request("start", timeout=90, views=4, mesh=mesh)
+            assert api.request("list")["jobs"] == []
+        finally:
+            api.close()
         out = subprocess.run([ARCSCAN, "scan", "start", "--views", "10", "--holdout", "2", "--steps", "30",
-                              "--wait", "--data-dir", str(data)], capture_output=True, text=True, timeout=600)
+                              "--mesh", "--wait", "--data-dir", str(data)], capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stdout + out.stderr[-3000:] + hostd.log_tail()
         job_id = out.stdout.split()[1].rstrip(":")
         for stage in STAGES:
@@ -65,7 +79,7 @@ def test_one_start_request_captures_trains_evaluates_and_exports(tmp_path):
             record = api.request("status", job=job_id)["job"]
         finally:
             api.close()
-        assert [s["state"] for s in record["stages"]] == ["done"] * 4
+        assert [s["state"] for s in record["stages"]] == ["done"] * 5
         assert record["state"] == "done" and record["done"] == 12
         assert _stage(record, "train")["result"]["step"] == 30
         assert 0 < record["psnr"] < 60 and 0 < record["ssim"] <= 1
@@ -80,12 +94,29 @@ def test_one_start_request_captures_trains_evaluates_and_exports(tmp_path):
             rgb = session.run(["rgb"], rays)[0]
             assert rgb.shape == (4, 3) and np.isfinite(rgb).all(), name
 
+        # The mesh: RUN/mesh/part.stl ([pipeline] mesh_format), in millimetres, what the record says.
+        mesh = record["mesh"]
+        assert mesh["path"] == str(run / "mesh" / "part.stl") and (mesh["format"], mesh["unit"]) == ("stl", "mm")
+        assert _stage(record, "mesh")["result"]["resolution"] == 64
+        stl = trimesh.load(mesh["path"])
+        assert len(stl.faces) == mesh["faces"] > 0 and stl.is_watertight == mesh["watertight"]
+        assert (stl.extents < 200).all()  # mm: the gear is tens of millimetres across, not 0.05
+        ended = [b for n, b in watch.messages if n == "progress" and b["stage"] == "mesh" and b["state"] == "done"]
+        assert [(b["faces"], b["watertight"]) for b in ended] == [(mesh["faces"], mesh["watertight"])]
+
         show = subprocess.run([ARCSCAN, "job", "show", job_id, "--data-dir", str(data)],
                               capture_output=True, text=True, timeout=60)
         assert show.returncode == 0, show.stderr
-        for words in ("capture   done", "train     done", "evaluate  done", "export    done",
-                      "held-out PSNR", str(run / "onnx" / "avr.onnx")):
+        for words in ("capture   done", "train     done", "evaluate  done", "export    done", "mesh      done",
+                      f"{mesh['faces']} faces", "held-out PSNR", str(run / "onnx" / "avr.onnx"), mesh["path"]):
             assert words in show.stdout, (words, show.stdout)
+        copy = tmp_path / "part.stl"
+        fetched = subprocess.run([ARCSCAN, "job", "mesh", job_id, "--out", str(copy), "--data-dir", str(data)],
+                                 capture_output=True, text=True, timeout=60)
+        assert fetched.returncode == 0 and copy.read_bytes() == Path(mesh["path"]).read_bytes(), fetched.stderr
+        wrong = subprocess.run([ARCSCAN, "job", "mesh", job_id, "--out", str(tmp_path / "part.ply"),
+                                "--data-dir", str(data)], capture_output=True, text=True, timeout=60)
+        assert wrong.returncode != 0 and "the job's mesh is stl" in wrong.stderr, wrong.stderr
         sheet = tmp_path / "sheet.png"
         preview = subprocess.run([ARCSCAN, "preview", job_id, "--orbit", "2", "--size", "40x30", "--out", str(sheet),
                                   "--threads", "1", "--data-dir", str(data)], capture_output=True, text=True, timeout=120)
@@ -93,7 +124,9 @@ def test_one_start_request_captures_trains_evaluates_and_exports(tmp_path):
         progress = [b for n, b in watch.messages if n == "progress" and b["stage"] == "train"]
         assert any("psnr" in b and "eta_s" in b for b in progress)
         assert {b["stage"] for n, b in watch.messages if n == "progress"} == set(STAGES)
-        assert watch.violations == []
+        # Only the two bad mesh requests, which the start schema refuses as hostd does.
+        assert [v.split(": ")[:3] for v in watch.violations] == [
+            ["arcscan/v1/hostd/cmd", "E_MESSAGE", "hostd-cmd-start"]] * 2, watch.violations
     finally:
         watch.close()
         hostd.stop()

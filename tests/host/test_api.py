@@ -85,3 +85,43 @@ def test_messages_are_checked_against_the_hostd_schemas():
         validate_message("job/j", {"job": "k"})
     with pytest.raises(ProtocolError, match="hostd-ack"):
         validate_message("ack", {"id": "a", "ok": False, "err": "E_FIELD"})  # no msg
+
+
+def test_a_mesh_is_off_by_default_and_comes_from_the_request_or_the_pipeline_config():
+    plain = resolve_training(None, PipelineConfig(), CATALOGUE)
+    assert "mesh" not in plain and "mesh" not in stages_for(plain)  # the stage only where asked
+    asked = resolve_training({"mesh": True}, PipelineConfig(), CATALOGUE)
+    assert asked["mesh"] == {"format": "stl", "resolution": 256}
+    assert list(stages_for(asked).items())[-1] == ("mesh", "pending")  # after the export
+    configured = PipelineConfig(mesh=True, mesh_format="ply", mesh_resolution=64, mesh_threshold=20.0)
+    assert resolve_training(None, configured, CATALOGUE)["mesh"] == {"format": "ply", "resolution": 64,
+                                                                     "threshold": 20.0}
+    assert resolve_training({"mesh": {"format": "glb", "resolution": 32}}, configured, CATALOGUE)["mesh"] == {
+        "format": "glb", "resolution": 32, "threshold": 20.0}
+    assert "mesh" not in resolve_training({"mesh": False}, configured, CATALOGUE)
+
+
+@pytest.mark.parametrize("mesh, words", [
+    ({"format": "obj"}, "train.mesh.format 'obj' is not a mesh format; one of stl, ply, glb"),
+    ({"format": "STL"}, "train.mesh.format 'STL' is not a mesh format"),
+    ({"resolution": 4}, "train.mesh.resolution must be 8-1024 grid points, got 4"),
+    ({"resolution": 4096}, "train.mesh.resolution must be 8-1024 grid points, got 4096"),
+    ({"resolution": 64.5}, "train.mesh.resolution must be a whole number"),
+    ({"resolution": "64"}, "train.mesh.resolution must be a whole number"),
+    ({"threshold": 0}, "train.mesh.threshold must be a positive density, got 0"),
+    ({"faces": 1000}, "unknown field 'faces' in train.mesh (allowed: format, resolution, threshold)"),
+    ("stl", "train.mesh must be true, false or an object of format, resolution, threshold"),
+])
+def test_every_bad_mesh_field_is_refused_with_e_field_naming_it(mesh, words):
+    with pytest.raises(ApiError) as info:
+        resolve_training({"mesh": mesh}, PipelineConfig(), CATALOGUE)
+    assert info.value.code == "E_FIELD" and words in info.value.msg
+
+
+def test_mesh_records_and_progress_match_the_schemas():
+    validate_message("cmd", {"id": "s", "op": "start", "views": 8, "mesh": {"format": "ply", "resolution": 64}})
+    validate_message("cmd", {"id": "t", "op": "train", "scan": "j", "mesh": True})
+    validate_message("progress", {"job": "j", "stage": "mesh", "phase": "mesh", "state": "done",
+                                  "faces": 1200, "watertight": True})
+    with pytest.raises(ProtocolError, match="hostd-cmd-start"):
+        validate_message("cmd", {"id": "s", "op": "start", "views": 8, "mesh": {"resolution": 2}})

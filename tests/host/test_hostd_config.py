@@ -151,3 +151,18 @@ def test_a_password_file_other_users_can_read_is_warned_about(tmp_path, caplog):
     with caplog.at_level("WARNING", logger="hostd"):
         assert BrokerConfig(password_file=str(secret)).password() == "s3cret"
     assert "can be read by other users (mode 644)" in caplog.text and "chmod 600" in caplog.text
+
+
+def test_pipeline_mesh_settings_are_read_and_bad_ones_name_the_key(tmp_path):
+    assert (load(None, tmp_path / "data").pipeline.mesh) is False  # off unless asked
+    path = tmp_path / "hostd.toml"
+    path.write_text('[pipeline]\nmesh = true\nmesh_format = "ply"\nmesh_resolution = 128\nmesh_threshold = 20\n')
+    p = load(path, tmp_path / "data").pipeline
+    assert (p.mesh, p.mesh_format, p.mesh_resolution, p.mesh_threshold) == (True, "ply", 128, 20.0)
+    for text, words in (('mesh_format = "obj"', "pipeline.mesh_format 'obj' must be one of stl, ply, glb"),
+                        ("mesh_resolution = 4", "pipeline.mesh_resolution 4 must be 8-1024"),
+                        ("mesh_threshold = -1", "pipeline.mesh_threshold -1.0 must be >= 0"),
+                        ('mesh = "yes"', "mesh: must be true or false")):
+        path.write_text(f"[pipeline]\n{text}\n")
+        with pytest.raises(ConfigError, match=words.replace(".", r"\.")):
+            load(path, tmp_path / "data")

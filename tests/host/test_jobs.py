@@ -135,8 +135,8 @@ def test_cancel_fails_the_running_stage_and_skips_the_rest(tmp_path):
     assert [s.state for s in store.cancel(other.id).stages] == ["skipped"] * 4
     with pytest.raises(JobError, match="unknown stage outcome 'later'"):
         store.stage_end(other.id, "train", "later")
-    with pytest.raises(JobError, match="stage 'mesh'"):
-        store.create("scan", {}, tmp_path, [], stages={"mesh": "pending"})
+    with pytest.raises(JobError, match="stage 'colmap'"):
+        store.create("scan", {}, tmp_path, [], stages={"colmap": "pending"})
 
 
 def test_a_version_1_store_is_upgraded_with_a_capture_stage_per_job(tmp_path):
@@ -189,3 +189,22 @@ def test_scan_jobs_into_a_folder_are_found_by_state(tmp_path):
     assert store.scan_jobs_into(tmp_path / "dup", ("queued",)) == [a.id]
     store.cancel(a.id)
     assert store.scan_jobs_into(tmp_path / "dup", ("queued", "running")) == []
+
+
+def test_a_done_mesh_stage_puts_its_file_in_the_record(tmp_path):
+    from hostd.api import validate_message
+
+    store = JobStore(tmp_path / "j.sqlite")
+    job = store.create("train", {}, tmp_path, [], stages={"train": "pending", "mesh": "pending"},
+                       run_dir=tmp_path / "run")
+    store.stage_end(job.id, "train", "done")
+    assert store.get(job.id).to_dict()["mesh"] is None  # not before its stage is done
+    store.stage_start(job.id, "mesh")
+    result = {"mesh": str(tmp_path / "run" / "mesh" / "part.ply"), "format": "ply", "unit": "mm", "faces": 900,
+              "vertices": 452, "watertight": True, "size": [40.0, 40.0, 12.5], "threshold": 150.0,
+              "resolution": 64, "pieces": 1, "log": "mesh.log"}
+    record = store.stage_end(job.id, "mesh", "done", result=result).to_dict()
+    assert record["state"] == "done" and [s["name"] for s in record["stages"]] == ["train", "mesh"]
+    assert record["mesh"] == {"path": result["mesh"], "format": "ply", "unit": "mm", "faces": 900,
+                              "watertight": True}
+    validate_message(f"job/{job.id}", record)

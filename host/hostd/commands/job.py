@@ -1,4 +1,5 @@
-"""`arcscan job show JOB`: one job's stages (state, times, figures), its folders and files.
+"""`arcscan job show JOB`: one job's stages (state, times, figures), its folders and files;
+`arcscan job mesh JOB --out FILE`: a copy of the job's mesh.
 
 Asks the running hostd over its job API, as a script would; it never opens the job store.
 """
@@ -8,10 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 from typing import Any
 
+from hostd.atomic import atomic_write_bytes
 from hostd.commands.rig import add_connection_args
-from hostd.commands.scan import _api
+from hostd.commands.scan import _api, mesh_summary
+from hostd.errors import HostdError
 
 
 def _when(t: Any) -> str:
@@ -37,6 +41,10 @@ def _figures(name: str, result: dict[str, Any]) -> str:
         return f"PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.4f} over {result.get('n_views')} views"
     if name == "export" and result.get("onnx"):
         return ", ".join(sorted(result["onnx"]))
+    if name == "mesh" and result.get("faces") is not None:
+        size = " x ".join(f"{e:.4g}" for e in result.get("size") or [])
+        return (f"{result['faces']} faces, {'watertight' if result.get('watertight') else 'not watertight'}"
+                + (f", {size} {result.get('unit')}" if size else ""))
     return ""
 
 
@@ -54,6 +62,8 @@ def print_job(rec: dict[str, Any]) -> None:
             print(f"  {label}: {rec[key]:.4f}")
     for name, path in (rec.get("onnx") or {}).items():
         print(f"  onnx {name}: {path}")
+    if rec.get("mesh"):
+        print(f"  mesh: {mesh_summary(rec['mesh'])}")
 
 
 def _show(args: argparse.Namespace) -> int:
@@ -66,6 +76,37 @@ def _show(args: argparse.Namespace) -> int:
     return 0
 
 
+def job_mesh(rec: dict[str, Any]) -> Path:
+    """The mesh file of a job record; HostdError saying why there is none."""
+    mesh = rec.get("mesh")
+    stage = next((s for s in rec.get("stages", []) if s["name"] == "mesh"), None)
+    if not mesh:
+        if stage is None:
+            raise HostdError(f"job {rec['job']} makes no mesh; mesh its scan with "
+                             f"`arcscan scan train {rec['job']} --mesh`")
+        why = f": {stage['error']}" if stage.get("error") else ""
+        raise HostdError(f"job {rec['job']} has no mesh yet: its mesh stage is {stage['state']}{why}")
+    path = Path(mesh["path"])
+    if not path.is_file():
+        raise HostdError(f"job {rec['job']}'s mesh {path} is not on this machine; run this where hostd "
+                         "keeps its data dir")
+    return path
+
+
+def _mesh(args: argparse.Namespace) -> int:
+    with _api(args) as api:
+        rec = api.request("status", job=args.job)["job"]
+    source = job_mesh(rec)
+    out = args.out / f"{rec['job']}{source.suffix}" if args.out.is_dir() else args.out
+    if out.suffix.lower() != source.suffix:
+        raise HostdError(f"{out}: the job's mesh is {source.suffix[1:]} ({source}); name the copy "
+                         f"*{source.suffix}, or mesh again with `arcscan scan train {rec['job']} "
+                         f"--mesh {out.suffix[1:] or 'FORMAT'}`")
+    atomic_write_bytes(out, source.read_bytes())
+    print(f"{mesh_summary(rec['mesh'] | {'path': str(out)})} <- job {rec['job']}")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     job = subparsers.add_parser("job", help="one job of the running hostd: stages, figures, paths")
     sub = job.add_subparsers(dest="job_command", metavar="JOBCMD", required=True)
@@ -74,3 +115,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     show.add_argument("--json", action="store_true", help="the job record as JSON")
     show.set_defaults(func=_show)
     add_connection_args(show)
+    mesh = sub.add_parser("mesh", help="copy a job's mesh (its mesh stage's STL/PLY/glTF) to a file")
+    mesh.add_argument("job")
+    mesh.add_argument("--out", type=Path, required=True,
+                      help="file to write (its suffix the mesh's format), or a folder for JOB.<format>")
+    mesh.set_defaults(func=_mesh)
+    add_connection_args(mesh)

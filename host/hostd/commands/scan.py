@@ -1,4 +1,4 @@
-"""`arcscan scan ...`: start (capture, then train, evaluate, export), train again, watch, list,
+"""`arcscan scan ...`: start (capture, then train, evaluate, export, mesh), train again, watch, list,
 pause, resume and cancel jobs of a running hostd.
 
 Talks to hostd's job API over MQTT (arcscan/v1/hostd/...) exactly as a script would; it never
@@ -56,6 +56,17 @@ def training_fields(args: argparse.Namespace) -> dict[str, Any]:
         out["evaluate"] = False
     if getattr(args, "no_export", False):
         out["export"] = False
+    mesh: dict[str, Any] = {}
+    if isinstance(getattr(args, "mesh", None), str):
+        mesh["format"] = args.mesh
+    if getattr(args, "mesh_resolution", None) is not None:
+        mesh["resolution"] = args.mesh_resolution
+    if mesh or getattr(args, "mesh", None):
+        out["mesh"] = mesh or True
+    if getattr(args, "no_mesh", False):
+        if "mesh" in out:
+            raise HostdError("give --mesh or --no-mesh, not both")
+        out["mesh"] = False
     return out
 
 
@@ -67,6 +78,14 @@ def print_job_end(rec: dict[str, Any]) -> None:
         print(f"job {rec['job']}: run {rec['run_dir']}" + (f", held-out {', '.join(figures)}" if figures else ""))
     for name, path in (rec.get("onnx") or {}).items():
         print(f"job {rec['job']}: {name} {path}")
+    if rec.get("mesh"):
+        print(f"job {rec['job']}: mesh {mesh_summary(rec['mesh'])}")
+
+
+def mesh_summary(mesh: dict[str, Any]) -> str:
+    """`PATH (N faces, watertight, mm)` of a job record's mesh."""
+    tight = "watertight" if mesh.get("watertight") else "not watertight"
+    return f"{mesh['path']} ({mesh.get('faces')} faces, {tight}, {mesh.get('unit')})"
 
 
 def _start(args: argparse.Namespace) -> int:
@@ -123,6 +142,11 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="model option (repeatable)")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
     p.add_argument("--no-export", action="store_true", help="skip the ONNX export")
+    p.add_argument("--mesh", nargs="?", const=True, metavar="FORMAT",
+                   help="after the export, mesh the object: stl, ply or glb (default: [pipeline] mesh_format)")
+    p.add_argument("--mesh-resolution", type=int, metavar="N",
+                   help="mesh grid points along the object's longest side (implies --mesh)")
+    p.add_argument("--no-mesh", action="store_true", help="no mesh, though [pipeline] mesh is on")
 
 
 def current_stage(job: dict[str, Any]) -> str:
