@@ -155,22 +155,31 @@ def _option_matches(default: Any, value: Any) -> bool:
     return default is None or not isinstance(value, (dict,))
 
 
+def _settings(value: Any, keys: tuple[str, ...], where: str) -> dict[str, Any] | None:
+    """A settings field given as false (None: off), true or null (an empty object: the defaults)
+    or an object of `keys`; ApiError(E_FIELD) for anything else."""
+    if value is False:
+        return None
+    if value is None or value is True:
+        return {}
+    if not isinstance(value, dict):
+        raise ApiError("E_FIELD", f"{where} must be true, false or an object of "
+                       f"{', '.join(keys)}, got {shown(value)}")
+    extra = set(value) - set(keys)
+    if extra:
+        raise ApiError("E_FIELD", f"unknown field {shown(sorted(extra)[0])} in {where} "
+                       f"(allowed: {', '.join(keys)})")
+    return value
+
+
 def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], where: str = "train"
                      ) -> dict[str, Any] | None:
     """The training settings a job runs with: `defaults` ([pipeline]) overridden by `value`
     (True/absent: the defaults; False: none; an object of TRAIN_KEYS). `catalogue` is
     radiance's models with their options (`python -m radiance models --json`)."""
-    if value is False:
+    value = _settings(value, TRAIN_KEYS, where)
+    if value is None:
         return None
-    if value is None or value is True:
-        value = {}
-    if not isinstance(value, dict):
-        raise ApiError("E_FIELD", f"{where} must be true, false or an object of "
-                       f"{', '.join(TRAIN_KEYS)}, got {shown(value)}")
-    extra = set(value) - set(TRAIN_KEYS)
-    if extra:
-        raise ApiError("E_FIELD", f"unknown field {shown(sorted(extra)[0])} in {where} "
-                       f"(allowed: {', '.join(TRAIN_KEYS)})")
     model = value.get("model", defaults.model)
     if not isinstance(model, str) or model not in catalogue:
         raise ApiError("E_FIELD", f"{where}.model {shown(model)} is not a model; one of "
@@ -209,7 +218,8 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
         if not isinstance(chosen, bool):
             raise ApiError("E_FIELD", f"{where}.{flag} must be true or false, got {shown(chosen)}")
         out[flag] = chosen
-    mesh = resolve_mesh(value.get("mesh", defaults.mesh), defaults, f"{where}.mesh")
+    asked = value.get("mesh")
+    mesh = resolve_mesh(defaults.mesh if asked is None else asked, defaults, f"{where}.mesh")
     if mesh is not None:  # left out when off, so a job without a mesh reads as before
         out["mesh"] = mesh
     return out
@@ -218,17 +228,9 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
 def resolve_mesh(value: Any, defaults: Any, where: str = "mesh") -> dict[str, Any] | None:
     """The mesh a job writes after its export: None for false, else its format and resolution
     (and threshold, when given) with `defaults` ([pipeline] mesh_*) for what `value` leaves out."""
-    if value is False:
+    value = _settings(value, MESH_KEYS, where)
+    if value is None:
         return None
-    if value is True:
-        value = {}
-    if not isinstance(value, dict):
-        raise ApiError("E_FIELD", f"{where} must be true, false or an object of "
-                       f"{', '.join(MESH_KEYS)}, got {shown(value)}")
-    extra = set(value) - set(MESH_KEYS)
-    if extra:
-        raise ApiError("E_FIELD", f"unknown field {shown(sorted(extra)[0])} in {where} "
-                       f"(allowed: {', '.join(MESH_KEYS)})")
     fmt = value.get("format", defaults.mesh_format)
     if not isinstance(fmt, str) or fmt not in MESH_FORMATS:
         raise ApiError("E_FIELD", f"{where}.format {shown(fmt)} is not a mesh format; one of "
