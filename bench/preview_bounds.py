@@ -19,6 +19,7 @@ from radiance.distill import as_point_field, load_raymarcher
 from radiance.errors import RadianceError
 from radiance.evaluation import load_run
 from radiance.metrics import psnr
+from radiance.preview_depth import baseline_teacher, depth_agreement
 from radiance.renderers.avr import AVRConfig, render_avr, render_volume_uniform, render_window
 from radiance.renderers.raymarcher import render_raymarcher
 
@@ -58,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
         return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
     base = run(lambda s: render_volume_uniform(field, scene, o[s], d[s], args.samples, bg))
-    depth, opacity = base["depth"], base["opacity"]
+    # Its median depth: on a surface the ray renders, where the expected depth can fall between two.
+    seen = baseline_teacher(field, scene, o, d, args.samples)
+    depth, opacity = seen.depth, seen.opacity
 
     def point_at_depth(s: slice, source) -> dict[str, torch.Tensor]:
         _, rgb = source.query(o[s] + depth[s, None] * d[s], d[s])
@@ -78,20 +81,18 @@ def main(argv: list[str] | None = None) -> int:
         "AVR (fitted)": run(lambda s: render_avr(field, marcher, o[s], d[s], bg, skip_empty=True)),
     }
     ref = float(psnr(base["rgb"].clamp(0, 1), gt))
-    print(f"run {args.run}  held-out views {views}  ('its depth' = the baseline's expected depth)")
+    print(f"run {args.run}  held-out views {views}  ('its depth' = the baseline's median depth)")
     print(f"{'renderer':<46} {'PSNR dB':>8} {'dPSNR':>7}")
     for name, out in rows.items():
         p = float(psnr(out["rgb"].clamp(0, 1), gt))
         print(f"{name:<46} {p:8.2f} {p - ref:+7.2f}")
-    with torch.no_grad():
-        t = torch.cat([marcher.march(o[s:s + 4096], d[s:s + 4096])["t"] for s in range(0, o.shape[0], 4096)])
-    err = ((t - depth).abs() / unit)[opacity > 0.5]
-    if err.numel() == 0:
+    agree = depth_agreement(field, marcher, o, d, args.samples, AVRConfig().delta)
+    if agree.opaque_rays == 0:
         print("march depth error: no opaque held-out rays to measure it on")
         return 0
-    q = torch.quantile(err, torch.tensor([0.5, 0.9, 0.99]))
-    print(f"march depth error on {err.numel()} opaque rays (box sides): median {q[0]:.4f}  p90 {q[1]:.4f}  "
-          f"p99 {q[2]:.4f}  beyond the AVR window {float((err > AVRConfig().delta).float().mean()):.2%}")
+    print(f"march depth error on {agree.opaque_rays} opaque rays (box sides, against the baseline's median "
+          f"depth): median {agree.median:.4f}  p90 {agree.p90:.4f}  p99 {agree.p99:.4f}; first surface outside "
+          f"the AVR window {agree.first_surface_outside_window:.2%}, march behind it {agree.behind_first_surface:.2%}")
     return 0
 
 

@@ -57,7 +57,8 @@ class FitConfig:
     rendering, with the fine-tuned and polished copy's 0.45 dB over it. After the march is fitted,
     polish_colour trains the copy alone for colour_iterations x colour_batch rays at the march's
     final points, which no longer move: a step there costs one field evaluation instead of a whole
-    march. Each point is
+    march. colour_in_fit: the copy trains during the march's fit too (False: only in the polish,
+    and the fit's steps skip its backward pass). Each point is
     jittered along its ray by colour_jitter box sides (Gaussian sigma), as the march's depth varies
     on new views; without it the copy learns the training views' exact points (synth scan, 3
     held-out views: Raymarcher -1.49 dB at 1200 steps unjittered, -0.54 at 0.005, +0.08 dB at 2000
@@ -78,6 +79,7 @@ class FitConfig:
     colour_iterations: int = 2000
     colour_batch: int = 8192
     colour_jitter: float = 0.005
+    colour_in_fit: bool = True
     seed: int = 0
     log_every: int = 50
 
@@ -379,7 +381,9 @@ def fit_raymarcher(
     """Fit a Raymarcher on training rays (origins, directions, rgb: (M, 3)). The field's parameters
     are frozen for the duration (gradients still flow through its inputs, so the image loss moves
     the final point). `progress(step, total, parts)` is called every log_every steps. `seen`: the
-    rays' Teacher when the caller has it already (teacher_targets on the same rays)."""
+    rays' Teacher when the caller has it already (teacher_targets on the same rays). The returned
+    parts are the last losses and `timings` (seconds of each phase: teacher_s, volume_s, march_s,
+    polish_s)."""
     torch.manual_seed(fit.seed)
     params = list(field.parameters()) if isinstance(field, nn.Module) else []
     was = [p.requires_grad for p in params]
@@ -393,11 +397,22 @@ def fit_raymarcher(
             origins, directions, rgb = origins[keep], directions[keep], rgb[keep]
             seen = seen[keep] if seen is not None else None
             m = fit.pool
+        clock = time.monotonic()
+        timings: dict[str, float] = {}
+
+        def lap(name: str) -> None:
+            nonlocal clock
+            now = time.monotonic()
+            timings[name] = round(now - clock, 1)
+            clock = now
+
         if seen is None:
             seen = teacher_targets(field, scene, origins, directions, fit.teacher_samples, background)
+        lap("teacher_s")
         depth_t, opacity_t = seen.depth, seen.opacity
         teacher = (origins, directions, seen) if fit.surface == "carved" else None
         volume = build_feature_volume(field, scene, marcher_config, seed=fit.seed, teacher=teacher)
+        lap("volume_s")
         colour = None
         if fit.colour == "copy":
             if not isinstance(field, nn.Module):
@@ -407,11 +422,11 @@ def fit_raymarcher(
             # needs sharper features than a volume rendering does. That takes (nearly) every
             # training ray in the pool; on a seventh of them the tables memorised it.
             for p in colour.parameters():
-                p.requires_grad_(True)
+                p.requires_grad_(fit.colour_in_fit)
         marcher = Raymarcher(scene, volume, marcher_config, colour=colour)
         march_params = [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour."))]
         groups = [{"params": [volume.learned], "lr": fit.lr * 2.0}, {"params": march_params, "lr": fit.lr}]
-        if colour is not None:
+        if colour is not None and fit.colour_in_fit:
             groups.append({"params": list(colour.parameters()), "lr": fit.colour_lr})
         opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.iterations, eta_min=fit.lr * 0.05)
@@ -437,10 +452,12 @@ def fit_raymarcher(
                 )
                 if progress is not None:
                     progress(step, fit.iterations, parts)
+        lap("march_s")
         polished = polish_colour(marcher, origins, directions, rgb, background, fit)
+        lap("polish_s")
         if polished:
             parts = {**parts, "polish_mse": polished["mse"]}
-        return marcher, parts
+        return marcher, {**parts, "timings": timings}
     finally:
         for p, w in zip(params, was):
             p.requires_grad_(w)

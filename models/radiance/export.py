@@ -155,7 +155,11 @@ def export_graph(graph: nn.Module, renderer: str, meta: dict[str, Any], path: Pa
             output_names=list(OUTPUTS[renderer]),
             dynamic_shapes={"origins": {0: n}, "directions": {0: n}},
             opset_version=OPSET,
-            optimize=True,
+            # The exporter's own optimiser took 3x as long to write these graphs and they then
+            # rendered ~30 % slower in onnxruntime (which folds and fuses at load anyway), with
+            # identical outputs (Raymarcher and AVR of a spokes scan: 90/131 s vs 33/36 s to export,
+            # 474/2735 ms vs 329/2015 ms a 160x120 frame).
+            optimize=False,
             verbose=False,
         )
     model = program.model_proto
@@ -234,12 +238,16 @@ def choose_baseline_samples(model: nn.Module, field: PointField, dataset: Any, m
     near, far = torch.full((n,), dataset.scene.near), torch.full((n,), dataset.scene.far)
     own = float(psnr(model.render_rays(o, d, near, far, bg, training=False)["rgb"].clamp(0, 1), gt))
     sweep = {}
+    # In increasing order, stopping at the first count within tolerance: that is the fewest, and
+    # the larger counts (most of the sweep's cost) need not be rendered.
     for s in BASELINE_CANDIDATES:
         rgb = torch.cat([render_volume_uniform(field, dataset.scene, o[a:a + 2048], d[a:a + 2048], s, bg)["rgb"]
                          for a in range(0, n, 2048)])
         sweep[s] = float(psnr(rgb.clamp(0, 1), gt))
-    ok = [s for s in BASELINE_CANDIDATES if sweep[s] >= own - BASELINE_TOLERANCE_DB]
-    chosen = ok[0] if ok else max(BASELINE_CANDIDATES, key=lambda s: sweep[s])
+        if sweep[s] >= own - BASELINE_TOLERANCE_DB:
+            break
+    ok = [s for s in sweep if sweep[s] >= own - BASELINE_TOLERANCE_DB]
+    chosen = ok[0] if ok else max(sweep, key=lambda s: sweep[s])
     log.info("baseline: field's own renderer %.2f dB; uniform %s; chosen %d samples", own,
              ", ".join(f"{s}: {p:.2f}" for s, p in sweep.items()), chosen)
     return {"samples": chosen, "own_psnr": own, "sweep_psnr": {str(k): v for k, v in sweep.items()},
@@ -270,9 +278,11 @@ def export_run(
     avr: AVRConfig = AVRConfig(),
     volume_samples: int | None = None,
     renderers: tuple[str, ...] = RENDERERS,
+    timings_out: dict[str, float] | None = None,
 ) -> dict[str, Path]:
     """Fit the previews on RUN's trained field if needed (RUN/previews/raymarcher.pt), then write
-    RUN/onnx/{volume,raymarcher,avr}.onnx."""
+    RUN/onnx/{volume,raymarcher,avr}.onnx. `timings_out`, if given, receives the seconds of each
+    phase (teacher_s, volume_s, march_s, polish_s when it fits; baseline_s, graphs_s, total_s)."""
     from radiance.data.rays import RayBatcher
     from radiance.distill import (
         PREVIEWS_FILE, FitConfig, as_point_field, fit_config_dict, fit_raymarcher, load_raymarcher,
@@ -290,6 +300,8 @@ def export_run(
     bg = torch.tensor(dataset.background, dtype=torch.float32)
     fit = fit or FitConfig()
     marcher_path = run_dir / PREVIEWS_FILE
+    t_export = time.monotonic()
+    timings: dict[str, float] = {}
     if marcher_path.is_file() and not refit:
         marcher, stats = load_raymarcher(marcher_path, point_field)
         log.info("using the fitted Raymarcher in %s", marcher_path)
@@ -298,12 +310,16 @@ def export_run(
         t = time.monotonic()
         marcher, parts = fit_raymarcher(point_field, dataset.scene, batch.origins, batch.directions, batch.rgb, bg,
                                         marcher_config or RaymarcherConfig(), fit)
+        timings = parts.pop("timings", {})
         stats = {"fit_s": round(time.monotonic() - t, 1), "final_losses": parts, "fit": fit_config_dict(fit),
-                 "field": "frozen", "colour": "fine-tuned copy" if marcher.colour is not None else "shared field"}
+                 "timings": timings, "field": "frozen",
+                 "colour": "fine-tuned copy" if marcher.colour is not None else "shared field"}
         save_raymarcher(marcher_path, marcher, stats)
     marcher.eval()
+    t = time.monotonic()
     baseline = {"samples": volume_samples, "rule": "given on the command line"} if volume_samples else \
         choose_baseline_samples(model, point_field, dataset)
+    timings = {**timings, "baseline_s": round(time.monotonic() - t, 1)}
     eval_path = run_dir / "eval.json"
     eval_psnr = json.loads(eval_path.read_text()).get("psnr") if eval_path.is_file() else None
     info = {
@@ -317,4 +333,10 @@ def export_run(
         "raymarcher_fit": stats,
     }
     spec = PreviewSpec(point_field, marcher, dataset.scene, tuple(dataset.background), int(baseline["samples"]), avr, info)
-    return export_previews(spec, run_dir / ONNX_DIR, renderers)
+    t = time.monotonic()
+    paths = export_previews(spec, run_dir / ONNX_DIR, renderers)
+    timings = {**timings, "graphs_s": round(time.monotonic() - t, 1), "total_s": round(time.monotonic() - t_export, 1)}
+    log.info("export of %s: %s", run_dir, ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items()))
+    if timings_out is not None:
+        timings_out.update(timings)
+    return paths

@@ -67,11 +67,12 @@ def run(args: argparse.Namespace) -> int:
         marcher = replace(marcher, grid=args.grid)
     if args.bounded is not None:
         marcher = replace(marcher, bounded=args.bounded)
+    timings: dict[str, float] = {}
     paths = export_run(args.run, refit=args.refit, fit=fit, marcher_config=marcher,
                        avr=AVRConfig(args.avr_samples, args.avr_delta), volume_samples=args.volume_samples,
-                       renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()))
+                       renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()), timings_out=timings)
     if args.json:
-        print(json.dumps({"onnx": {name: str(path) for name, path in paths.items()}}))
+        print(json.dumps({"onnx": {name: str(path) for name, path in paths.items()}, "timings": timings}))
         return 0
     for name, path in paths.items():
         print(f"{name}: {path}")
