@@ -122,24 +122,47 @@ class Intrinsics:
 
 @dataclass(frozen=True)
 class Limits:
-    """Soft limits in degrees; the firmware enforces its own, these keep plans inside them."""
+    """The rig's motion limits: the one type the protocol checks commands against, the planner
+    keeps plans inside and estimates durations with, and `[geometry.limits]` configures.
+
+    Angles in degrees (the firmware enforces its own; these keep plans inside them), speeds in
+    degrees per second, the settle time in seconds; every default is the firmware's.
+    `from_config` reads a rig config (get_config's ``config``).
+    """
 
     arc_min: float = -95.0
     arc_max: float = 95.0
     table_min: float = 0.0  # MG90S servo: half a turn; arc -95..95 with it covers every azimuth
     table_max: float = 180.0
+    arc_max_speed: float = 30.0  # deg/s
+    arc_accel: float = 60.0  # deg/s^2
+    table_max_speed: float = 60.0  # deg/s, the servo's slew-rate limit
+    settle_time: float = 0.3  # s
 
     def __post_init__(self) -> None:
-        for name in ("arc_min", "arc_max", "table_min", "table_max"):
+        for name in self.__dataclass_fields__:
             object.__setattr__(self, name, _finite(f"limits {name}", getattr(self, name)))
         if self.arc_min >= self.arc_max or self.table_min >= self.table_max:
             raise GeometryError(f"geometry: limits must be increasing ranges, got {self}")
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "Limits":
+        """Limits from a rig config (get_config's ``config``); missing keys keep the defaults."""
+        return cls(**{k: float(config[k]) for k in cls.__dataclass_fields__ if k in config})
+
+    def angles(self) -> dict[str, float]:
+        """The angle ranges alone, as `[geometry.limits]` and a dataset's geometry record them."""
+        return {k: getattr(self, k) for k in ANGLE_LIMITS}
 
     def check(self, arc_deg: float, table_deg: float) -> None:
         if not self.arc_min <= arc_deg <= self.arc_max:
             raise GeometryError(f"arc {arc_deg:g} outside [{self.arc_min:g}, {self.arc_max:g}] degrees")
         if not self.table_min <= table_deg <= self.table_max:
             raise GeometryError(f"table {table_deg:g} outside [{self.table_min:g}, {self.table_max:g}] degrees")
+
+
+# What `[geometry.limits]` may set: the speeds and the settle time come from the rig's own config.
+ANGLE_LIMITS = ("arc_min", "arc_max", "table_min", "table_max")
 
 
 @dataclass(frozen=True)
@@ -170,6 +193,7 @@ class RigGeometry:
         """Plain values for a dataset's metadata or a TOML file ([geometry] section)."""
         d = asdict(self)
         d["arc_centre_mm"] = list(self.arc_centre_mm)
+        d["limits"] = self.limits.angles()
         return d
 
     @classmethod
@@ -184,7 +208,7 @@ class RigGeometry:
         _refuse_unknown("geometry", table, known)
         camera = _camera_from_dict(dict(table.get("camera", {})))
         lim_t = dict(table.get("limits", {}))
-        _refuse_unknown("geometry.limits", lim_t, {f.name for f in Limits.__dataclass_fields__.values()})
+        _refuse_unknown("geometry.limits", lim_t, set(ANGLE_LIMITS))
         kwargs: dict[str, Any] = {"camera": camera, "limits": Limits(**lim_t)}
         if "arc_radius_mm" in table:
             kwargs["arc_radius_mm"] = table["arc_radius_mm"]

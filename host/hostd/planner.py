@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 from hostd.errors import HostdError, shown
-from hostd.protocol import Limits
+from hostd.geometry import Limits
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 MAX_VIEWS = 5000
@@ -30,16 +30,6 @@ SAME_VIEW_DEG = 1.0
 
 class PlanError(HostdError):
     """A scan request that cannot be planned; the message says which value and why."""
-
-
-@dataclass(frozen=True)
-class RigLimits(Limits):
-    """The protocol's motion limits plus what the duration estimate needs from the rig's config
-    (get_config), with the firmware's defaults; ``from_config`` reads every field."""
-
-    arc_accel: float = 60.0  # deg/s^2
-    table_max_speed: float = 60.0  # deg/s, the servo's slew-rate limit
-    settle_time: float = 0.3  # s
 
 
 @dataclass(frozen=True)
@@ -123,11 +113,11 @@ def _range(request: Mapping[str, Any], axis: str, lo: float, hi: float, step: fl
     return [round(a + k * s, 6) for k in range(count)]
 
 
-def plan_scan(request: Mapping[str, Any], limits: RigLimits | None = None,
+def plan_scan(request: Mapping[str, Any], limits: Limits | None = None,
               arc_step: float = 30.0, table_step: float = 30.0) -> Plan:
     """A plan from a job request: ``views`` (even spread) or ``arc``/``table`` ranges (grid),
     plus optional ``holdout`` views. Raises PlanError naming the offending value."""
-    limits = limits or RigLimits()
+    limits = limits or Limits()
     if not isinstance(request, Mapping):
         raise PlanError("scan request must be an object")
     holdout = _count(request, "holdout", 0)
@@ -164,7 +154,7 @@ def direction(arc: float, table: float) -> tuple[float, float, float]:
     )
 
 
-def rig_angles(polar_deg: float, azimuth_deg: float, limits: RigLimits
+def rig_angles(polar_deg: float, azimuth_deg: float, limits: Limits
                ) -> tuple[float, float] | None:
     """The (arc, table) that puts the camera at this direction, or None if unreachable."""
     for sign, base in ((1.0, 90.0), (-1.0, 270.0)):
@@ -219,7 +209,7 @@ def _cap_lattice(count: int, max_polar: float, offset: float) -> list[tuple[floa
     return points
 
 
-def _reachable_lattice(want: int, limits: RigLimits, offset: float) -> list[tuple[float, float]]:
+def _reachable_lattice(want: int, limits: Limits, offset: float) -> list[tuple[float, float]]:
     max_polar = max(abs(limits.arc_min), abs(limits.arc_max))
     if want == 0:
         return []
@@ -240,7 +230,7 @@ def _reachable_lattice(want: int, limits: RigLimits, offset: float) -> list[tupl
     )
 
 
-def _holdouts(count: int, train: Sequence[tuple[float, float]], limits: RigLimits
+def _holdouts(count: int, train: Sequence[tuple[float, float]], limits: Limits
               ) -> list[tuple[float, float]]:
     """``count`` reachable poses, each at least SAME_VIEW_DEG away from every training pose."""
     if count == 0:
@@ -295,9 +285,9 @@ def _number_poses(train: Sequence[tuple[float, float]], holdout: Sequence[tuple[
     return poses
 
 
-def grid_plan(arcs: Sequence[float], tables: Sequence[float], limits: RigLimits | None = None,
+def grid_plan(arcs: Sequence[float], tables: Sequence[float], limits: Limits | None = None,
               holdout: int = 0) -> Plan:
-    limits = limits or RigLimits()
+    limits = limits or Limits()
     seen = _Directions(1e-3)
     train: list[tuple[float, float]] = []
     for arc in arcs:
@@ -317,8 +307,8 @@ def grid_plan(arcs: Sequence[float], tables: Sequence[float], limits: RigLimits 
                 {"arc": list(arcs), "table": list(tables), "holdout": holdout})
 
 
-def even_plan(views: int, limits: RigLimits | None = None, holdout: int = 0) -> Plan:
-    limits = limits or RigLimits()
+def even_plan(views: int, limits: Limits | None = None, holdout: int = 0) -> Plan:
+    limits = limits or Limits()
     if views + holdout > MAX_VIEWS:
         raise PlanError(f"{views + holdout} views is over the maximum of {MAX_VIEWS}")
     train = _reachable_lattice(views, limits, 0.0)
@@ -346,19 +336,19 @@ def move_time(distance: float, speed: float, accel: float) -> float:
     return 2.0 * math.sqrt(distance / accel)
 
 
-def pose_time(frm: tuple[float, float], to: tuple[float, float], limits: RigLimits) -> float:
+def pose_time(frm: tuple[float, float], to: tuple[float, float], limits: Limits) -> float:
     """Motion plus settle for one move; both axes move at once, so the slower one counts."""
     arc_t = move_time(to[0] - frm[0], limits.arc_max_speed, limits.arc_accel)
     table_t = abs(to[1] - frm[1]) / limits.table_max_speed if limits.table_max_speed > 0 else 0.0
     return max(arc_t, table_t) + limits.settle_time
 
 
-def estimate_seconds(poses: Sequence[Pose], limits: RigLimits | None = None,
+def estimate_seconds(poses: Sequence[Pose], limits: Limits | None = None,
                      start: tuple[float, float] = (0.0, 0.0), per_pose_overhead: float = 0.0,
                      time_scale: float = 1.0) -> float:
     """Wall-clock seconds to visit ``poses`` from ``start``: motion and settle in the rig's
     (scaled) time plus hostd's own ``per_pose_overhead`` (capture, write) in real time."""
-    limits = limits or RigLimits()
+    limits = limits or Limits()
     total = 0.0
     here = start
     for pose in poses:

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from hostd.errors import HostdError
+from hostd.geometry import Limits  # the one limits type; the protocol range-checks commands against it
 
 __all__ = [
     "ACK_QOS",
@@ -153,23 +154,6 @@ class ProtocolError(HostdError, ValueError):
     def to_ack(self) -> dict[str, Any]:
         """The refusal ack the rig sends for this error."""
         return {"id": self.id, "ok": False, "err": self.code, "msg": self.msg}
-
-
-@dataclass(frozen=True)
-class Limits:
-    """The rig's motion limits that a command is range-checked against (firmware defaults)."""
-
-    arc_min: float = -95.0
-    arc_max: float = 95.0
-    table_min: float = 0.0
-    table_max: float = 180.0
-    arc_max_speed: float = 30.0
-
-    @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> "Limits":
-        """Limits from a rig config (get_config's ``config``); missing keys keep defaults."""
-        names = cls.__dataclass_fields__.keys()
-        return cls(**{k: float(config[k]) for k in names if k in config})
 
 
 @dataclass(frozen=True)

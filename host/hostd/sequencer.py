@@ -21,8 +21,9 @@ from hostd.cameras.base import Camera, CameraError
 from hostd.config import RigConfig
 from hostd.dataset import sha256_file
 from hostd.errors import HostdError
+from hostd.geometry import Limits
 from hostd.jobs import FrameRow, Job, JobStore
-from hostd.planner import Pose, RigLimits, estimate_seconds
+from hostd.planner import Pose, estimate_seconds
 from hostd.rig.errors import (
     RigError,
     RigEstop,
@@ -77,7 +78,7 @@ class Sequencer:
         self.sink_factory = sink_factory
         self.cfg = rig_config or RigConfig()
         self.progress = progress or (lambda info: None)
-        self.limits = RigLimits()
+        self.limits = Limits()
         self.rig_config: dict[str, Any] | None = None  # as read at the scan's start
         self.pose_seconds: list[float] = []  # wall time per pose, for the ETA
         # Per pose, seconds: total, motion (trapezoid + settle, scaled), move (command to
@@ -119,7 +120,7 @@ class Sequencer:
         self.rig_config = None  # an unread config is compared with nothing, not an old one
         try:
             self.rig_config = self.rig.get_config()
-            self.limits = RigLimits.from_config(self.rig_config)
+            self.limits = Limits.from_config(self.rig_config)
         except (RigError, ValueError) as exc:
             log.warning("cannot read the rig's config (%s); using default speeds", exc)
 

@@ -33,10 +33,10 @@ from hostd.broker import EmbeddedBroker, port_accepts
 from hostd.cameras import make_camera
 from hostd.config import Config
 from hostd.errors import HostdError, disk_full, shown
+from hostd.geometry import Limits
 from hostd.jobs import Job, JobStore
 from hostd.mqttclient import new_client
 from hostd.pipeline import CPU_STAGES, ModelCatalogue, StageRunner
-from hostd.planner import RigLimits
 from hostd.rig import RigClient, RigError, RigSim
 from hostd import __version__
 from hostd.sequencer import JobControl, ScanSink, Sequencer
@@ -111,7 +111,7 @@ class Service:
         self._children_done = threading.Event()  # set once close() has stopped the children
         self._last_progress: dict[str, dict[str, Any]] = {}
         self._answered: OrderedDict[str, str] = OrderedDict()  # request id -> its ack, sent
-        self.limits = RigLimits()
+        self.limits = Limits()
 
     # ------------------------------------------------------------ life cycle
 
@@ -441,10 +441,10 @@ class Service:
         assert self.models is not None
         return self.models.get()
 
-    def _current_limits(self) -> RigLimits:
+    def _current_limits(self) -> Limits:
         if self.rig is not None and self.rig.online:
             try:
-                self.limits = RigLimits.from_config(self.rig.get_config())
+                self.limits = Limits.from_config(self.rig.get_config())
             except (RigError, ValueError) as exc:
                 log.info("using the last known rig limits (%s)", exc)
         return self.limits

@@ -6,9 +6,9 @@ import math
 
 import pytest
 
+from hostd.geometry import Limits
 from hostd.planner import (
     PlanError,
-    RigLimits,
     direction,
     estimate_seconds,
     even_plan,
@@ -48,7 +48,7 @@ def test_grid_order_is_serpentine_so_the_table_never_flies_back():
 
 @pytest.mark.parametrize("views", [1, 24, 96, 120])
 def test_even_plan_gives_exactly_n_reachable_well_spread_views(views):
-    limits = RigLimits()
+    limits = Limits()
     plan = even_plan(views, limits)
     assert len(plan.poses) == views
     for p in plan.poses:
@@ -62,7 +62,7 @@ def test_even_plan_gives_exactly_n_reachable_well_spread_views(views):
 
 
 def test_even_plan_fits_a_narrow_table_range():
-    limits = RigLimits(table_min=0, table_max=90)
+    limits = Limits(table_min=0, table_max=90)
     plan = even_plan(40, limits)
     assert len(plan.poses) == 40
     assert all(0 <= p.table <= 90 for p in plan.poses)
@@ -105,7 +105,7 @@ def test_move_time_follows_the_trapezoid_and_the_triangle():
 
 def test_estimate_adds_settle_per_pose_scales_with_time_and_adds_overhead():
     plan = plan_scan({"arc": [0, 60, 30], "table": [0, 0, 30]})
-    limits = RigLimits(settle_time=0.3)
+    limits = Limits(settle_time=0.3)
     real = estimate_seconds(plan.poses, limits, start=(0, 0))
     expected = 0.3 + (move_time(30, 30, 60) + 0.3) * 2
     assert real == pytest.approx(expected)
