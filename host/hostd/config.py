@@ -8,6 +8,7 @@ rig ``sim`` (hostd starts rig-sim), camera ``sim`` (renders the simulated gear).
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import os
@@ -144,6 +145,48 @@ class PipelineConfig:
 
 
 @dataclass
+class HttpConfig:
+    """The web page (hostd.web): ``listen = "host:port"``, ``""`` for none. Any address but
+    loopback needs ``token_file`` (a file holding only the token, mode 0600)."""
+
+    listen: str = "127.0.0.1:8080"
+    token_file: str | None = None
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.listen) and self.listen != "off"
+
+    def host_port(self) -> tuple[str, int]:
+        host, port = parse_host_port(self.listen, default_port=8080, what="http.listen", zero=True)
+        return host.strip("[]"), port
+
+    def token(self) -> str | None:
+        if not self.token_file:
+            return None
+        path = Path(self.token_file).expanduser()
+        try:
+            mode = path.stat().st_mode
+            text = path.read_text().strip()
+        except OSError as exc:
+            raise ConfigError(f"http.token_file {path}: {exc.strerror}") from None
+        if not text:
+            raise ConfigError(f"http.token_file {path} is empty; put the token in it")
+        if mode & 0o077:
+            _log.warning("token file %s can be read by other users (mode %o); `chmod 600 %s`",
+                         path, mode & 0o777, path)
+        return text
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass
 class Config:
     data_dir: Path = field(default_factory=default_data_dir)
     broker: BrokerConfig = field(default_factory=BrokerConfig)
@@ -151,6 +194,7 @@ class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     scan: ScanConfig = field(default_factory=ScanConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    http: HttpConfig = field(default_factory=HttpConfig)
     # Rig geometry and camera calibration, as hostd.geometry.RigGeometry.from_dict reads it.
     geometry: dict[str, Any] = field(default_factory=dict)
     log_format: str = "text"  # "text" or "json"
@@ -177,16 +221,18 @@ class Config:
         return self.data_dir / "jobs.sqlite"
 
 
-def parse_host_port(text: str, default_port: int = 1883) -> tuple[str, int]:
-    """``"host:port"`` (or ``"host"``, or ``"mqtt://host:port"``) -> (host, port)."""
+def parse_host_port(text: str, default_port: int = 1883, what: str = "broker address",
+                    zero: bool = False) -> tuple[str, int]:
+    """``"host:port"`` (or ``"host"``, or ``"mqtt://host:port"``) -> (host, port); ``zero``
+    allows port 0 (a free one)."""
     rest = text.split("://", 1)[1] if "://" in text else text
     host, _, port = rest.rpartition(":") if ":" in rest else (rest, "", "")
     if not host:
-        raise ConfigError(f"broker address {text!r} is not host:port")
+        raise ConfigError(f"{what} {text!r} is not host:port")
     if not port:
         return host, default_port
-    if not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConfigError(f"broker address {text!r}: port {port!r} is not 1-65535")
+    if not port.isdigit() or not (0 if zero else 1) <= int(port) < 65536:
+        raise ConfigError(f"{what} {text!r}: port {port!r} is not 1-65535")
     return host, int(port)
 
 
@@ -249,6 +295,13 @@ def check(config: Config) -> Config:
         raise ConfigError(f"log_format {config.log_format!r} must be 'text' or 'json'")
     if not config.broker.embedded:
         config.broker.host_port()
+    if config.http.enabled:
+        host, _ = config.http.host_port()
+        if not is_loopback(host) and not config.http.token_file:
+            raise ConfigError(f"http.listen {config.http.listen!r} is reachable from other machines; "
+                              "set http.token_file (a file holding a secret token) or listen on "
+                              "127.0.0.1")
+        config.http.token()
     pipe = config.pipeline
     if not pipe.minutes > 0:
         raise ConfigError(f"pipeline.minutes {pipe.minutes} must be > 0")

@@ -112,6 +112,7 @@ class Service:
         self._last_progress: dict[str, dict[str, Any]] = {}
         self._answered: OrderedDict[str, str] = OrderedDict()  # request id -> its ack, sent
         self.limits = Limits()
+        self.web = None  # hostd.web.WebServer when [http] listen is set
 
     # ------------------------------------------------------------ life cycle
 
@@ -160,6 +161,13 @@ class Service:
         self.jobs = JobApi(self.store, cfg, self._models, self._current_limits, self._rig_summary,
                            self._job_record, self._claims, self._lock, self._wake_runner)
         self._start_api(host, port, cfg.broker.username, password)
+        if cfg.http.enabled:
+            from hostd.web import WebServer
+
+            web_host, web_port = cfg.http.host_port()
+            self.web = WebServer(self, web_host, web_port, cfg.http.token()).start()
+            self._write_runtime()
+            log.info("web page on %s", self.web.url)
         for job in self.store.active():
             stage = job.next_stage()
             log.info("job %s will resume at %s (%d of %d frames written)", job.id,
@@ -188,7 +196,7 @@ class Service:
             "pid": os.getpid(), "broker": f"{self.broker_host}:{self.broker_port}",
             "embedded": self.config.broker.embedded, "rig_id": self.config.rig.id, "api": API_ROOT,
             "version": __version__, "children": [p for p in (self._broker_pid(), self._sim_pid()) if p],
-            "started": self._started_at,
+            "started": self._started_at, "http": self.web.url if self.web else None,
         })
 
     def _supervise(self) -> None:
@@ -285,6 +293,8 @@ class Service:
                 claim.control.shutdown.set()
         with self._wake:
             self._wake.notify_all()
+        if self.web:
+            _step("stopping the web page", self.web.stop)
         if self.rig:
             # Ends a wait for `arrived` at once; a frame being written is finished first.
             self.rig.close()
@@ -536,6 +546,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--time-scale", type=float, help="rig-sim time scale (faster than real)")
     run.add_argument("--camera", choices=("sim", "usb"))
     run.add_argument("--size", help="camera WxH, e.g. 640x480")
+    run.add_argument("--http", metavar="HOST:PORT", help="where the web page listens "
+                     "(default 127.0.0.1:8080; 'off' for none)")
     run.add_argument("--log-format", choices=("text", "json"))
     run.add_argument("-v", "--verbose", action="store_true")
     cfg = sub.add_parser("config", help="print the effective config as JSON")
@@ -562,6 +574,8 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         except ValueError:
             raise cfgmod.ConfigError(f"--size {args.size!r} is not WxH, e.g. 640x480") from None
         out.setdefault("camera", {}).update(width=w, height=h)
+    if getattr(args, "http", None):
+        out.setdefault("http", {})["listen"] = "" if args.http == "off" else args.http
     if getattr(args, "log_format", None):
         out["log_format"] = args.log_format
     return out

@@ -53,8 +53,10 @@ class HostdProc:
             lines = ["[pipeline]"] + [f"{k} = {_toml_value(v)}" for k, v in self.pipeline.items()]
             (self.data_dir / "hostd.toml").write_text("\n".join(lines) + "\n")
         log = self.log_path.open("ab")
+        # The web page only where a test asks for it: 8080 is one port for many tests.
+        web = [] if "--http" in self.args else ["--http", "off"]
         self.proc = subprocess.Popen(
-            [str(VENV_BIN / "hostd"), "run", "--data-dir", str(self.data_dir), *self.args],
+            [str(VENV_BIN / "hostd"), "run", "--data-dir", str(self.data_dir), *web, *self.args],
             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         log.close()
         self.starts += 1
