@@ -169,14 +169,23 @@ ANGLE_LIMITS = ("arc_min", "arc_max", "table_min", "table_max")
 class RigGeometry:
     """Where the arc is and what the camera sees. Lengths in millimetres, angles in degrees.
 
-    `arc_centre_mm` is the point the camera looks at (the arc's pivot), in the world frame at
-    table 0; a non-zero x/y models an arc that is not centred on the turntable axis.
+    Every parameter a calibration can fit is here (the defaults are the ideal rig):
+
+    * `arc_radius_mm`: pivot to camera centre.
+    * `arc_centre_mm`: the point the camera looks at (the arc's pivot), in the world frame at
+      table 0. The world origin is on the turntable axis, so its x/y is the table axis offset
+      (an arc that is not centred on the turntable axis) and its z the pivot's height.
+    * `arc_zero_deg`: the true arc angle at a reported arc of 0 (true = reported + zero).
+    * `table_zero_deg`: the same for the turntable (the home mark's error).
+    * `camera`: the intrinsics; `limits`: the motion limits (not a calibration).
     """
 
     arc_radius_mm: float = 600.0
     arc_centre_mm: tuple[float, float, float] = (0.0, 0.0, 15.0)
     camera: Intrinsics = field(default_factory=Intrinsics)
     limits: Limits = field(default_factory=Limits)
+    arc_zero_deg: float = 0.0
+    table_zero_deg: float = 0.0
 
     def __post_init__(self) -> None:
         c = tuple(self.arc_centre_mm)
@@ -184,6 +193,8 @@ class RigGeometry:
             raise GeometryError(f"geometry: arc_centre_mm must be [x, y, z], got {self.arc_centre_mm!r}")
         object.__setattr__(self, "arc_centre_mm", tuple(_finite("arc_centre_mm", v) for v in c))
         object.__setattr__(self, "arc_radius_mm", _finite("arc_radius_mm", self.arc_radius_mm, positive=True))
+        for name in ("arc_zero_deg", "table_zero_deg"):
+            object.__setattr__(self, name, _finite(name, getattr(self, name)))
 
     @property
     def arc_centre_m(self) -> np.ndarray:
@@ -204,7 +215,7 @@ class RigGeometry:
         (+ `sensor_height_mm`), or a calibration `fl_x`, `fl_y`, `cx`, `cy` (+ `k1 k2 p1 p2`).
         """
         table = dict(table)
-        known = {"arc_radius_mm", "arc_centre_mm", "camera", "limits"}
+        known = {"arc_radius_mm", "arc_centre_mm", "arc_zero_deg", "table_zero_deg", "camera", "limits"}
         _refuse_unknown("geometry", table, known)
         camera = _camera_from_dict(dict(table.get("camera", {})))
         lim_t = dict(table.get("limits", {}))
@@ -214,6 +225,9 @@ class RigGeometry:
             kwargs["arc_radius_mm"] = table["arc_radius_mm"]
         if "arc_centre_mm" in table:
             kwargs["arc_centre_mm"] = tuple(table["arc_centre_mm"])
+        for name in ("arc_zero_deg", "table_zero_deg"):
+            if name in table:
+                kwargs[name] = table[name]
         return cls(**kwargs)
 
 
@@ -265,6 +279,9 @@ def load_geometry(path: Path | str | None = None, section: str = "geometry") -> 
         raise GeometryError(f"{path}: {exc}") from None
 
 
+_IDEAL = RigGeometry()
+
+
 def rot_x(deg: float) -> np.ndarray:
     c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
@@ -275,21 +292,37 @@ def rot_z(deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def arc_direction(arc_deg: float, table_deg: float, geometry: RigGeometry | None = None) -> tuple[float, float, float]:
+    """Unit vector from the arc's pivot to the camera centre in the world (object) frame.
+
+    The one statement of the sign convention (ARCHITECTURE.md): arc 0 is straight above, positive
+    arc toward the front (-y); a table turn by phi turns the camera by -phi about z. Pure
+    arithmetic on floats, so the planner can call it for every candidate of a large plan.
+    """
+    g = geometry or _IDEAL
+    a = math.radians(arc_deg + g.arc_zero_deg)
+    t = math.radians(table_deg + g.table_zero_deg)
+    # Rz(-t) @ Rx(a) @ (0, 0, 1)
+    return (-math.sin(a) * math.sin(t), -math.sin(a) * math.cos(t), math.cos(a))
+
+
 def camera_to_world(arc_deg: float, table_deg: float, geometry: RigGeometry | None = None,
                     check_limits: bool = True) -> np.ndarray:
     """4x4 camera-to-world (OpenGL camera, metres) with the rig at (arc, table) degrees.
 
-    At table 0 the camera sits at arc_centre + Rx(arc) @ (0, 0, R), axes Rx(arc); the turntable
-    turn is applied as the inverse rotation of the camera about the world z axis.
+    The limits apply to the angles given (the rig's); the pose to the true angles (plus the
+    zeros). At table 0 the camera sits at arc_centre + Rx(arc) @ (0, 0, R), axes Rx(arc); the
+    turntable turn is applied as the inverse rotation of the camera about the world z axis, so
+    the camera centre is Rz(-table) @ arc_centre + R * arc_direction(arc, table).
     """
-    g = geometry or RigGeometry()
+    g = geometry or _IDEAL
     arc, table = _finite("arc", arc_deg), _finite("table", table_deg)
     if check_limits:
         g.limits.check(arc, table)
-    r_arc = rot_x(arc)
+    r_arc = rot_x(arc + g.arc_zero_deg)
     centre = g.arc_centre_m
     position = centre + r_arc @ np.array([0.0, 0.0, g.arc_radius_mm / MM_PER_M])
-    r_table = rot_z(-table)
+    r_table = rot_z(-(table + g.table_zero_deg))
     c2w = np.eye(4)
     c2w[:3, :3] = r_table @ r_arc
     c2w[:3, 3] = r_table @ position
@@ -301,20 +334,36 @@ def view_direction(c2w: np.ndarray) -> np.ndarray:
     return -np.asarray(c2w)[:3, 2]
 
 
+def reach(azimuth_deg: float, polar_deg: float, limits: Limits) -> tuple[float, float] | None:
+    """The (arc, table) of an ideal rig (zeros 0) with the camera at world azimuth `azimuth_deg`
+    (CCW from +x) and `polar_deg` from vertical inside `limits`, or None when out of reach.
+
+    The inverse of `arc_direction`: a camera at +arc sits at azimuth -90 - table, at -arc at
+    +90 - table, so with the turntable's half turn the front (arc > 0) or the back (arc < 0) of
+    the arc reaches any azimuth; the front is tried first.
+    """
+    for arc, base in ((polar_deg, -90.0), (-polar_deg, 90.0)):
+        table = (base - azimuth_deg) % 360.0
+        for cand in (table, table - 360.0, table + 360.0):
+            if limits.arc_min - 1e-9 <= arc <= limits.arc_max + 1e-9 \
+                    and limits.table_min - 1e-9 <= cand <= limits.table_max + 1e-9:
+                return arc, min(max(cand, limits.table_min), limits.table_max)
+    return None
+
+
 def rig_angles_for_view(azimuth_deg: float, polar_deg: float, geometry: RigGeometry | None = None) -> tuple[float, float]:
     """(arc, table) that put the camera at `polar_deg` from vertical and world azimuth `azimuth_deg`.
 
-    Azimuth is measured CCW from +x in the world (object) frame. With the turntable's half turn
-    either the front (arc > 0) or the back (arc < 0) of the arc reaches any azimuth; the one whose
-    table angle lies inside the limits is returned. Raises GeometryError when neither fits.
+    Azimuth is measured CCW from +x in the world (object) frame; `reach` picks the side of the
+    arc, and the geometry's zeros are taken off (the angles returned are the rig's). Raises
+    GeometryError when no pose inside the limits reaches the view.
     """
-    g = geometry or RigGeometry()
+    g = geometry or _IDEAL
     polar = _finite("polar", polar_deg)
     az = _finite("azimuth", azimuth_deg)
-    # Camera at +arc sits at world azimuth -90 - table; at -arc at +90 - table.
-    for arc, base in ((polar, -90.0), (-polar, 90.0)):
-        table = (base - az) % 360.0
-        for cand in (table, table - 360.0, table + 360.0):
-            if g.limits.arc_min <= arc <= g.limits.arc_max and g.limits.table_min - 1e-9 <= cand <= g.limits.table_max + 1e-9:
-                return arc, min(max(cand, g.limits.table_min), g.limits.table_max)
-    raise GeometryError(f"no (arc, table) inside the limits reaches azimuth {az:g}, polar {polar:g} degrees")
+    shifted = replace(g.limits, arc_min=g.limits.arc_min + g.arc_zero_deg, arc_max=g.limits.arc_max + g.arc_zero_deg,
+                      table_min=g.limits.table_min + g.table_zero_deg, table_max=g.limits.table_max + g.table_zero_deg)
+    found = reach(az, polar, shifted)
+    if found is None:
+        raise GeometryError(f"no (arc, table) inside the limits reaches azimuth {az:g}, polar {polar:g} degrees")
+    return found[0] - g.arc_zero_deg, found[1] - g.table_zero_deg

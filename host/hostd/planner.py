@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 from hostd.errors import HostdError, shown
-from hostd.geometry import Limits
+from hostd.geometry import Limits, arc_direction, reach
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 MAX_VIEWS = 5000
@@ -140,31 +140,18 @@ def plan_scan(request: Mapping[str, Any], limits: Limits | None = None,
 
 
 def direction(arc: float, table: float) -> tuple[float, float, float]:
-    """Unit vector from the object to the camera in the object's frame (turntable fixed).
-
-    Arc 0 is straight above; positive arc tilts toward the front (+y); a table turn by phi is the
-    camera turning by -phi about z. Only relative positions matter to the planner.
-    """
-    polar = math.radians(abs(arc))
-    azimuth = math.radians((90.0 if arc >= 0 else 270.0) - table)
-    return (
-        math.sin(polar) * math.cos(azimuth),
-        math.sin(polar) * math.sin(azimuth),
-        math.cos(polar),
-    )
+    """Unit vector from the object to the camera in the object's frame (turntable fixed): the
+    rig model's own (`geometry.arc_direction`, the ideal rig), so a plan's spacing is the spacing
+    of the poses the dataset records."""
+    return arc_direction(arc, table)
 
 
 def rig_angles(polar_deg: float, azimuth_deg: float, limits: Limits
                ) -> tuple[float, float] | None:
     """The (arc, table) that puts the camera at this direction, or None if unreachable."""
-    for sign, base in ((1.0, 90.0), (-1.0, 270.0)):
-        arc = sign * polar_deg
-        table = (base - azimuth_deg) % 360.0
-        if table > limits.table_max + 1e-9 and table - 360.0 >= limits.table_min - 1e-9:
-            table -= 360.0
-        if (limits.arc_min - 1e-9 <= arc <= limits.arc_max + 1e-9
-                and limits.table_min - 1e-9 <= table <= limits.table_max + 1e-9):
-            return (round(arc, 4), round(min(max(table, limits.table_min), limits.table_max), 4))
+    found = reach(azimuth_deg, polar_deg, limits)
+    if found is not None:
+        return (round(found[0], 4), round(found[1], 4))
     if polar_deg < 1e-6:
         return (0.0, limits.table_min)
     return None
@@ -204,7 +191,9 @@ def _cap_lattice(count: int, max_polar: float, offset: float) -> list[tuple[floa
     for k in range(count):
         z = 1.0 - (k + 0.5) / count * (1.0 - z_min)
         polar = math.degrees(math.acos(max(-1.0, min(1.0, z))))
-        azimuth = math.degrees((k + offset) * GOLDEN_ANGLE) % 360.0
+        # Starting at the back (azimuth 180) keeps the plans hostd made before the planner used
+        # the rig model's frame, whose azimuth 0 is the planner's old 180.
+        azimuth = (math.degrees((k + offset) * GOLDEN_ANGLE) + 180.0) % 360.0
         points.append((polar, azimuth))
     return points
 

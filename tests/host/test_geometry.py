@@ -150,3 +150,15 @@ def test_bad_geometry_config_names_the_file_and_the_key(tmp_path, text, message)
     with pytest.raises(GeometryError, match=message) as info:
         load_geometry(path)
     assert str(path) in str(info.value)
+
+
+def test_the_zeros_are_offsets_of_the_true_angles_and_the_inverse_takes_them_off():
+    g = RigGeometry(arc_zero_deg=1.5, table_zero_deg=-2.0)
+    np.testing.assert_allclose(camera_to_world(30.0, 40.0, g), camera_to_world(31.5, 38.0), atol=1e-15)
+    assert RigGeometry.from_dict({"arc_zero_deg": 1.5, "table_zero_deg": -2.0}) == g
+    assert RigGeometry.from_dict(g.to_dict()) == g
+    arc, table = rig_angles_for_view(200.0, 50.0, g)
+    np.testing.assert_allclose(camera_to_world(arc, table, g), camera_to_world(*rig_angles_for_view(200.0, 50.0)),
+                               atol=1e-12)
+    with pytest.raises(GeometryError, match="arc_zero_deg"):
+        RigGeometry(arc_zero_deg=float("nan"))

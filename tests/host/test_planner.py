@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from hostd.geometry import Limits
+from hostd.geometry import Limits, RigGeometry, arc_direction, camera_to_world, rig_angles_for_view, rot_z
 from hostd.planner import (
     PlanError,
     direction,
@@ -14,6 +15,7 @@ from hostd.planner import (
     even_plan,
     move_time,
     plan_scan,
+    rig_angles,
     serpentine,
 )
 
@@ -134,3 +136,30 @@ def test_the_largest_plans_are_built_with_every_view_apart():
     assert (plan.train_count, plan.holdout_count) == (2500, 2500)
     # All table angles at arc 0 are one view, kept once.
     assert len(plan_scan({"arc": [0, 0], "table": [0, 180, 0.01]}).poses) == 1
+
+
+@pytest.mark.parametrize("geometry", [RigGeometry(), RigGeometry(arc_radius_mm=450.0, arc_centre_mm=(3.0, -2.0, 20.0))])
+def test_the_planners_directions_are_the_rig_models_camera_centres(geometry):
+    # One sign convention: the direction the planner spaces views by is where camera_to_world
+    # puts the camera, seen from the arc's pivot (turned with the table), for every pose of a plan.
+    plan = plan_scan({"views": 60, "holdout": 6})
+    grid = plan_scan({"arc": [-90, 90, 30], "table": [0, 180, 30]})
+    for pose in plan.poses + grid.poses:
+        c2w = camera_to_world(pose.arc, pose.table, geometry)
+        pivot = rot_z(-pose.table) @ geometry.arc_centre_m
+        centre = (c2w[:3, 3] - pivot) / (geometry.arc_radius_mm / 1000.0)
+        assert np.allclose(direction(pose.arc, pose.table), centre, atol=1e-12)
+        assert np.allclose(arc_direction(pose.arc, pose.table, geometry), centre, atol=1e-12)
+    # ARCHITECTURE.md: positive arc toward the front (-y), the table counter-clockwise seen from
+    # above turns the camera clockwise: at arc 90, table 90 the camera sits at -x.
+    assert np.allclose(direction(90, 0), (0, -1, 0), atol=1e-12)
+    assert np.allclose(direction(90, 90), (-1, 0, 0), atol=1e-12)
+
+
+def test_the_planners_inverse_is_the_models():
+    for polar in (10.0, 45.0, 80.0):
+        for azimuth in range(0, 360, 15):
+            arc, table = rig_angles(polar, float(azimuth), Limits())
+            assert (arc, table) == pytest.approx(rig_angles_for_view(float(azimuth), polar), abs=1e-4)
+            d = direction(arc, table)
+            assert math.degrees(math.atan2(d[1], d[0])) % 360.0 == pytest.approx(azimuth % 360, abs=1e-3)
