@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     from hostd.simworld import RenderOptions, SimWorld
     from hostd.simworld.catalogue import OBJECT_NAMES
     from hostd.simworld.objects import make_object
-    from hostd.simworld.poses import grid_poses
+    from hostd.planner import ring_poses
 
     names = OBJECT_NAMES if args.objects == "all" else tuple(args.objects.split(","))
     geometry = RigGeometry()
@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         worlds[name] = SimWorld(make_object(name), threads=args.threads)
         build_ms[name] = 1000 * (time.perf_counter() - t0)
-    poses = [camera_to_world(a, t, geometry) for a, t in grid_poses(24, geometry)]
+    poses = [camera_to_world(a, t, geometry) for a, t in ring_poses(24, geometry)]
     options = RenderOptions(noise_sigma=args.noise)
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
     total = len(names) * len(sizes) * args.repeats * len(poses)

@@ -11,7 +11,7 @@ import trimesh
 
 from hostd.geometry import RigGeometry, camera_to_world, view_direction
 from hostd.simworld import GearParams, RenderOptions, SimWorld, WorldError, camera_rays, gear_mesh, table_mesh
-from hostd.simworld.poses import grid_poses, holdout_poses, min_angle_between_views
+from hostd.planner import PlanError, min_angle_between_views, ring_holdouts, ring_poses
 from hostd.simworld.texture import LATTICE, SolidNoise
 
 G = RigGeometry()
@@ -159,8 +159,8 @@ def test_solid_noise_does_not_repeat_at_its_lattice_period():
 
 
 @pytest.mark.parametrize("n", [3, 8, 24, 61])
-def test_grid_poses_give_n_views_inside_the_limits_around_the_whole_object(n):
-    poses = grid_poses(n, G)
+def test_ring_poses_give_n_views_inside_the_limits_around_the_whole_object(n):
+    poses = ring_poses(n, G)
     assert len(poses) == n and len(set(poses)) == n
     for arc, table in poses:
         G.limits.check(arc, table)
@@ -171,16 +171,16 @@ def test_grid_poses_give_n_views_inside_the_limits_around_the_whole_object(n):
 
 @pytest.mark.parametrize("n", [6, 24, 100])
 def test_holdout_views_are_away_from_every_grid_view(n):
-    grid = grid_poses(n, G)
-    held = holdout_poses(5, G, n_grid=n)
+    grid = ring_poses(n, G)
+    held = ring_holdouts(5, G, n_grid=n)
     assert len(held) == 5
     for arc, table in held:
         G.limits.check(arc, table)
     assert min_angle_between_views(held, grid, G) > 5.0
     d = np.array([view_direction(camera_to_world(a, t)) for a, t in held])
     assert (d @ d.T - np.eye(5)).max() < 0.999  # distinct from each other too
-    with pytest.raises(WorldError):
-        grid_poses(2, G)
+    with pytest.raises(PlanError):
+        ring_poses(2, G)
 
 
 def test_colmap_registers_every_view_of_a_ring_and_agrees_with_the_poses(tmp_path):

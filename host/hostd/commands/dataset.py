@@ -74,13 +74,13 @@ def run_synth(args: argparse.Namespace) -> int:
     from hostd.geometry import camera_to_world, load_geometry
     from hostd.simworld import RenderOptions, SimWorld
     from hostd.simworld.objects import make_object
-    from hostd.simworld.poses import grid_poses, holdout_poses
+    from hostd.planner import ring_holdouts, ring_poses
 
     geometry = load_geometry(args.geometry)
     width, height = args.size
     intrinsics = geometry.camera.scaled(width, height)
-    grid = grid_poses(args.views, geometry)
-    held = holdout_poses(args.holdout, geometry, n_grid=args.views)
+    grid = ring_poses(args.views, geometry)
+    held = ring_holdouts(args.holdout, geometry, n_grid=args.views)
     plan = [(a, t, False) for a, t in grid] + [(a, t, True) for a, t in held]
     obj = make_object(args.object, args.seed)
     source = {"kind": "synth", "seed": args.seed, "views": args.views, "holdout": args.holdout,
