@@ -143,7 +143,7 @@ def table(records: list[dict], sizes: list[str]) -> list[str]:
             dm = [r["depth"]["median"] for r in records]
             d9 = [r["depth"]["p90"] for r in records]
             dw = [r["depth"]["first_surface_outside_window"] for r in records]
-            ex = [r["export_s"] for r in records]
+            ex = [r["export_s"] for r in records if r["export_s"] == r["export_s"]] or [float("nan")]  # not NaN
             c += [f"{(max if worst else statistics.median)(dm):.4f}", f"{(max if worst else statistics.median)(d9):.4f}",
                   f"{100 * (max if worst else statistics.median)(dw):.1f} %",
                   f"{(max if worst else statistics.median)(ex):.0f}"]

@@ -76,3 +76,23 @@ def test_avr_skipping_empty_rays_renders_them_as_background_and_the_rest_unchang
     assert torch.all(skipped["opacity"][~keep] == 0) and torch.all(skipped["depth"][~keep] == SCENE.far)
     # The march's opacity on the skipped rays was right: the window finds (almost) nothing there.
     assert float(full["opacity"][~keep].max()) < 0.05
+
+
+def test_a_filled_window_that_misses_the_surface_takes_the_raymarchers_colour(sphere_field, fitted):
+    """A window far too narrow to reach the sphere's weight: unfilled, the rays come out nearly the
+    background; filled, the light the march says is lost takes the Raymarcher's colour, so the
+    image is close to the Raymarcher's own."""
+    from radiance.renderers.raymarcher import render_raymarcher
+
+    marcher, _ = fitted
+    o, d, _ = orbit_rays(2, 32, 24, seed=11)
+    bg = torch.ones(3)
+    with torch.no_grad():
+        rm = render_raymarcher(sphere_field, marcher, o, d, bg)
+        fg = rm["opacity"] > 0.5
+        narrow = dict(samples=2, delta=1e-4)
+        plain = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow))
+        filled = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow, fill=True))
+    assert float(plain["opacity"][fg].mean()) < 0.2  # the window holds little of the surface
+    assert _psnr(filled["rgb"][fg], rm["rgb"][fg]) > _psnr(plain["rgb"][fg], rm["rgb"][fg]) + 10.0
+    assert torch.all(filled["opacity"] >= plain["opacity"])

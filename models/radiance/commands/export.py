@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avr-samples", type=int, default=AVRConfig.samples, help="AVR samples per ray")
     p.add_argument("--avr-delta", type=float, default=AVRConfig.delta,
                    help="AVR half-window in normalised units (the scene box's longest side = 1)")
+    p.add_argument("--avr-fill", action=argparse.BooleanOptionalAction, default=AVRConfig.fill,
+                   help="AVR gives the light its window misses the Raymarcher's colour (default "
+                        f"{'on' if AVRConfig.fill else 'off'})")
     p.add_argument("--grid", type=int, help=f"feature-volume resolution (default {RaymarcherConfig.grid})")
     p.add_argument("--bounded", action=argparse.BooleanOptionalAction, default=None,
                    help="march steps never pass an occupied cell of the feature volume "
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         marcher = replace(marcher, bounded=args.bounded)
     timings: dict[str, float] = {}
     paths = export_run(args.run, refit=args.refit, fit=fit, marcher_config=marcher,
-                       avr=AVRConfig(args.avr_samples, args.avr_delta), volume_samples=args.volume_samples,
+                       avr=AVRConfig(args.avr_samples, args.avr_delta, args.avr_fill), volume_samples=args.volume_samples,
                        renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()), timings_out=timings)
     if args.json:
         print(json.dumps({"onnx": {name: str(path) for name, path in paths.items()}, "timings": timings}))

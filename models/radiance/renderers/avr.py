@@ -26,10 +26,17 @@ class AVRConfig:
     than that around its expected depth, so 10 samples at +/-0.05 lose 0.45 dB (synth scan) to
     1.25 dB (demo scan) against the baseline. 16 samples at +/-0.08 keep the baseline's spacing
     (~0.01 box sides) over a window that holds the weight: +0.02 and -0.17 dB on the same two runs
-    (README, Previews)."""
+    (README, Previews).
+
+    fill: the light the window leaves that the march says the ray loses (its opacity above the
+    window's) takes the Raymarcher's colour at the march's point instead of the background's. A
+    surface the field renders as low density spread along the ray (a pale turntable, a fog the
+    window sees only a slice of) then no longer turns to background. One more field evaluation
+    per ray."""
 
     samples: int = 16
     delta: float = 0.08
+    fill: bool = False
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -91,15 +98,27 @@ def render_avr(
     t_hi = torch.minimum(m["t"] + half, m["t1"])
     t_hi = torch.where(m["hit"], t_hi, t_lo)
     far = torch.full_like(m["t"], marcher.scene.far)
+    def window(index: Tensor | None) -> dict[str, Tensor]:
+        pick = (lambda x: x) if index is None else (lambda x: x.index_select(0, index))
+        o, d = pick(origins), pick(directions)
+        out = render_window(field, o, d, pick(t_lo), pick(t_hi), config.samples, background)
+        if config.fill:
+            colour = marcher.colour if marcher.colour is not None else field
+            _, c_march = colour.query(o + pick(m["t"]).unsqueeze(-1) * d, d)
+            rest = torch.clamp(pick(m["opacity"]) - out["opacity"], min=0.0).unsqueeze(-1)
+            bg = torch.as_tensor(background, dtype=o.dtype)
+            out = {**out, "rgb": out["rgb"] + rest * (c_march - bg),
+                   "opacity": torch.maximum(out["opacity"], pick(m["opacity"]))}
+        return out
+
     if skip_empty:
         _, index = rays_to_render(m, marcher.config.skip_below)
-        kept = render_window(field, origins.index_select(0, index), directions.index_select(0, index),
-                             t_lo.index_select(0, index), t_hi.index_select(0, index), config.samples, background)
+        kept = window(index)
         bg = torch.as_tensor(background, dtype=origins.dtype).expand_as(origins)
         out = {"rgb": scatter_rays(kept["rgb"], index, bg.clone()),
                "depth": scatter_rays(kept["depth"], index, far.clone()),
                "opacity": scatter_rays(kept["opacity"], index, torch.zeros_like(far))}
     else:
-        out = render_window(field, origins, directions, t_lo, t_hi, config.samples, background)
+        out = window(None)
     depth = torch.where(m["hit"] & (out["opacity"] > 1e-4), out["depth"], far)
     return {"rgb": out["rgb"], "depth": depth, "opacity": out["opacity"]}
