@@ -116,7 +116,7 @@ def test_metadata_names_the_scene_and_quality(exported):
         assert meta["training_psnr"] == 31.5 and float(props["training_psnr"]) == 31.5
         assert json.loads(props["scene_box"])["aabb_max"] == [1.0, 1.0, 1.0]
     avr = json.loads({p.key: p.value for p in onnx.load(str(paths["avr"])).metadata_props}["arcscan"])["avr"]
-    assert avr == {"samples": spec.avr.samples, "delta": spec.avr.delta}
+    assert avr == {"samples": spec.avr.samples, "delta": spec.avr.delta, "fill": spec.avr.fill}
 
 
 def test_graphs_use_no_grid_sample_and_no_loops(exported):

@@ -137,8 +137,9 @@ def test_existing_run_is_not_overwritten_without_resume(scan, tmp_path) -> None:
 def test_json_progress_lines_and_bf16_autocast(scan, tmp_path, capsys) -> None:
     result = train(_cfg(scan, 12, bf16=True), tmp_path / "bf16", progress="json")
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
-    assert lines and lines[-1]["event"] == "done" and lines[-1]["step"] == 12
-    assert all({"step", "fraction", "eta_s", "psnr"} <= set(rec) for rec in lines)
+    assert lines and lines[0]["event"] == "start" and lines[0]["step"] == 0  # where it starts (or resumes)
+    assert lines[-1]["event"] == "done" and lines[-1]["step"] == 12
+    assert all({"step", "fraction", "eta_s", "psnr"} <= set(rec) for rec in lines[1:])
     ckpt = torch.load(tmp_path / "bf16" / CHECKPOINT_FILE, weights_only=False)
     assert all(v.dtype == torch.float32 for v in ckpt["model"].values())  # autocast keeps fp32 weights
     assert result.loss == result.loss  # finite, not NaN
