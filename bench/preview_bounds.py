@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, out in rows.items():
         p = float(psnr(out["rgb"].clamp(0, 1), gt))
         print(f"{name:<46} {p:8.2f} {p - ref:+7.2f}")
-    agree = depth_agreement(field, marcher, o, d, args.samples, AVRConfig().delta)
+    agree = depth_agreement(field, marcher, o, d, args.samples, AVRConfig().delta, base=seen)
     if agree.opaque_rays == 0:
         print("march depth error: no opaque held-out rays to measure it on")
         return 0

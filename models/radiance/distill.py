@@ -294,6 +294,11 @@ class Teacher:
     def __getitem__(self, index: Tensor) -> "Teacher":
         return Teacher(self.depth[index], self.front[index], self.opacity[index])
 
+    @staticmethod
+    def cat(parts: list["Teacher"]) -> "Teacher":
+        """The Teachers of consecutive chunks of rays, as one."""
+        return Teacher(*(torch.cat([getattr(p, k) for p in parts]) for k in ("depth", "front", "opacity")))
+
 
 # Light a ray may lose before it counts as having met matter (carving stops there): low enough that
 # a thin part the ray grazes stops it, high enough that the fog a field leaves does not.
@@ -346,7 +351,7 @@ def teacher_targets(
         parts.append(teacher_from_weights(w, scene.far))
     source = "the field's own renderer" if own else f"{samples} uniform samples"
     log.info("teacher depth/opacity for %d rays (%s) in %.1fs", origins.shape[0], source, time.monotonic() - t_start)
-    return Teacher(*(torch.cat([getattr(p, k) for p in parts]) for k in ("depth", "front", "opacity")))
+    return Teacher.cat(parts)
 
 
 def preview_loss(

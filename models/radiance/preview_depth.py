@@ -43,15 +43,17 @@ def baseline_teacher(field: PointField, scene: SceneBox, origins: Tensor, direct
     parts = [teacher_from_weights(uniform_weights(field, scene, origins[s:s + chunk], directions[s:s + chunk], samples),
                                   scene.far)
              for s in range(0, origins.shape[0], chunk)]
-    return Teacher(*(torch.cat([getattr(p, k) for p in parts]) for k in ("depth", "front", "opacity")))
+    return Teacher.cat(parts)
 
 
 @torch.no_grad()
 def depth_agreement(field: PointField, marcher: Raymarcher, origins: Tensor, directions: Tensor, samples: int,
-                    avr_delta: float, chunk: int = 4096) -> DepthAgreement:
-    """The DepthAgreement of `marcher` with the `samples`-sample baseline on these rays."""
+                    avr_delta: float, chunk: int = 4096, base: Teacher | None = None) -> DepthAgreement:
+    """The DepthAgreement of `marcher` with the `samples`-sample baseline on these rays (`base`: its
+    baseline_teacher, when the caller has it already)."""
     scene, unit = marcher.scene, marcher.unit
-    base = baseline_teacher(field, scene, origins, directions, samples, chunk)
+    if base is None:
+        base = baseline_teacher(field, scene, origins, directions, samples, chunk)
     t = torch.cat([marcher.march(origins[s:s + chunk], directions[s:s + chunk])["t"]
                    for s in range(0, origins.shape[0], chunk)])
     opaque = base.opacity > 0.5
