@@ -24,6 +24,7 @@ import hashlib
 import json
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -38,6 +39,7 @@ from hostd.geometry import GeometryError, Intrinsics
 log = logging.getLogger(__name__)
 
 TRANSFORMS = "transforms.json"
+TRUE_TRANSFORMS = "transforms_true.json"  # a simulated rig's truth, for evaluation only
 FORMAT_VERSION = 1
 CAMERA_MODELS = ("OPENCV", "PINHOLE")
 IMAGE_DIR, MASK_DIR = "images", "masks"
@@ -155,32 +157,38 @@ class DatasetWriter:
     """
 
     def __init__(self, folder: Path, intrinsics: Intrinsics, frames: list[dict[str, Any]],
-                 meta: dict[str, Any], next_index: int) -> None:
+                 meta: dict[str, Any], next_index: int, truth: "Truth | None" = None) -> None:
         self.folder = folder
         self.intrinsics = intrinsics
         self._frames = frames
         self.meta = meta
         self._next = next_index
+        self.truth = truth
 
     @classmethod
-    def open(cls, folder: Path | str, intrinsics: Intrinsics, meta: dict[str, Any] | None = None) -> "DatasetWriter":
+    def open(cls, folder: Path | str, intrinsics: Intrinsics, meta: dict[str, Any] | None = None,
+             truth: "Truth | None" = None) -> "DatasetWriter":
+        """`truth` (a simulated imperfect rig's true intrinsics and record, no frames yet) makes
+        the dataset keep transforms_true.json beside transforms.json."""
         folder = Path(folder)
         if folder.exists() and not folder.is_dir():
             raise DatasetError(f"{folder}: exists and is not a folder; nothing was written")
         if (folder / TRANSFORMS).exists():
-            return cls._resume(folder, intrinsics, meta or {})
+            return cls._resume(folder, intrinsics, meta or {}, truth)
         # Leftover temp files of an interrupted first write (hostd.atomic's ".name.*.tmp") are not content.
         if folder.exists() and any(not (p.name.startswith(".") and p.name.endswith(".tmp")) for p in folder.iterdir()):
             raise DatasetError(f"{folder}: folder is not empty and holds no dataset; choose an empty or new folder "
                                f"(nothing was overwritten)")
         now = _utc_now()
         writer = cls(folder, intrinsics, [], {"format": FORMAT_VERSION, "units": "metres", "complete": False,
-                                              "created_at": now, **(meta or {})}, 0)
+                                              "created_at": now, **(meta or {})}, 0,
+                     None if truth is None else Truth(truth.intrinsics, dict(truth.meta), []))
         writer.flush()  # the folder is a (partial) dataset from its first moment
         return writer
 
     @classmethod
-    def _resume(cls, folder: Path, intrinsics: Intrinsics, meta: dict[str, Any]) -> "DatasetWriter":
+    def _resume(cls, folder: Path, intrinsics: Intrinsics, meta: dict[str, Any],
+                truth: "Truth | None") -> "DatasetWriter":
         path = folder / TRANSFORMS
         data = _read_json(path)
         block = data.get("arcscan")
@@ -207,8 +215,12 @@ class DatasetWriter:
                 kept.append(entry)
             except DatasetError as exc:
                 log.warning("dropping a frame that failed its check on resume: %s", exc)
+        stored_truth = _resume_truth(folder, truth, kept)
+        if stored_truth is not None:
+            known = {e["file_path"] for e in stored_truth.frames}
+            kept = [e for e in kept if e["file_path"] in known]
         log.info("resuming %s with %d of %d frames", folder, len(kept), len(data.get("frames", [])))
-        return cls(folder, stored, kept, {**block, **meta}, highest + 1)
+        return cls(folder, stored, kept, {**block, **meta}, highest + 1, stored_truth)
 
     @property
     def frames(self) -> list[dict[str, Any]]:
@@ -219,67 +231,78 @@ class DatasetWriter:
                   arc_cmd: float | None = None, table_cmd: float | None = None,
                   captured_at: datetime | float | str | None = None, holdout: bool = False,
                   alpha: np.ndarray | None = None, extra: dict[str, Any] | None = None,
-                  flush: bool = True) -> dict[str, Any]:
-        """Write one frame (image, then alpha, then transforms.json when `flush`) and return its entry.
+                  true_c2w: np.ndarray | None = None, flush: bool = True) -> dict[str, Any]:
+        """Write one frame (alpha, then image, then transforms.json when `flush`) and return its entry.
 
         `arc`/`table` are the angles the rig reported (the pose was computed from them);
-        `arc_cmd`/`table_cmd` what was commanded (default: the same).
+        `arc_cmd`/`table_cmd` what was commanded (default: the same). `true_c2w` is where the
+        camera really was (a simulated imperfect rig): required when the dataset records the
+        truth (opened with `truth`), refused otherwise; it goes to transforms_true.json only.
         """
         if self.meta.get("complete"):
             raise DatasetError(f"{self.folder}: the dataset is complete; frames cannot be added to it")
-        cam = self.intrinsics
         index = self._next
-        name = f"frame_{index:05d}.png"
-        where = f"{self.folder / IMAGE_DIR / name}"
-        rgb = np.asarray(rgb)
-        if rgb.dtype != np.uint8 or rgb.shape != (cam.height, cam.width, 3):
-            raise DatasetError(f"{where}: image must be uint8 {cam.height}x{cam.width}x3, got {rgb.dtype} {rgb.shape}")
+        where = f"{self.folder / IMAGE_DIR / _frame_name(index)}"
         pose = _check_pose(c2w, where)
-        if alpha is not None:
-            alpha = np.asarray(alpha)
-            if alpha.dtype != np.uint8 or alpha.shape != (cam.height, cam.width):
-                raise DatasetError(f"{where}: alpha must be uint8 {cam.height}x{cam.width}, got {alpha.dtype} {alpha.shape}")
+        truth = self._true_pose(true_c2w, where)
         clash = sorted(set(extra or {}) & RECORDED_KEYS)
         if clash:
             raise DatasetError(f"{where}: extra key {clash[0]!r} would replace a recorded field")
-        png = encode_png(rgb)
-        atomic_write_bytes(self.folder / IMAGE_DIR / name, png)
-        block: dict[str, Any] = {
-            "index": index,
-            "arc": None if arc is None else float(arc),
-            "table": None if table is None else float(table),
-            "arc_cmd": None if arc_cmd is None and arc is None else float(arc if arc_cmd is None else arc_cmd),
-            "table_cmd": None if table_cmd is None and table is None else float(table if table_cmd is None else table_cmd),
-            "captured_at": _timestamp(captured_at),
-            "holdout": bool(holdout),
-            "sha256": hashlib.sha256(png).hexdigest(),
-        }
-        if alpha is not None:
-            mask_png = encode_png(alpha)
-            atomic_write_bytes(self.folder / MASK_DIR / name, mask_png)
-            block["alpha_path"] = f"{MASK_DIR}/{name}"
-            block["alpha_sha256"] = hashlib.sha256(mask_png).hexdigest()
-        block.update(extra or {})
-        entry = {"file_path": f"{IMAGE_DIR}/{name}", "transform_matrix": pose.tolist(), "arcscan": block}
+        files = self.write_images(index, rgb, alpha)
+        entry = frame_entry(files, pose, index=index, arc=arc, table=table, arc_cmd=arc_cmd, table_cmd=table_cmd,
+                            captured_at=captured_at, holdout=holdout, extra=extra)
         self._frames.append(entry)
+        if self.truth is not None:
+            self.truth.frames.append(true_entry(entry, truth))
         self._next = index + 1
         if flush:
             self.flush()
         return entry
 
+    def write_images(self, index: int, rgb: np.ndarray, alpha: np.ndarray | None = None) -> dict[str, Any]:
+        """Write frame `index`'s image (and alpha) atomically, alpha first: once the image is
+        there the frame's files are complete. Returns `file_path`, `sha256` (+ `alpha_path`,
+        `alpha_sha256`), the fields `frame_entry` records."""
+        cam = self.intrinsics
+        name = _frame_name(index)
+        where = f"{self.folder / IMAGE_DIR / name}"
+        rgb = np.asarray(rgb)
+        if rgb.dtype != np.uint8 or rgb.shape != (cam.height, cam.width, 3):
+            raise DatasetError(f"{where}: image must be uint8 {cam.height}x{cam.width}x3, got {rgb.dtype} {rgb.shape}")
+        if alpha is not None:
+            alpha = np.asarray(alpha)
+            if alpha.dtype != np.uint8 or alpha.shape != (cam.height, cam.width):
+                raise DatasetError(f"{where}: alpha must be uint8 {cam.height}x{cam.width}, got {alpha.dtype} {alpha.shape}")
+        files: dict[str, Any] = {}
+        png = encode_png(rgb)
+        if alpha is not None:
+            mask_png = encode_png(alpha)
+            atomic_write_bytes(self.folder / MASK_DIR / name, mask_png)
+            files["alpha_path"] = f"{MASK_DIR}/{name}"
+            files["alpha_sha256"] = hashlib.sha256(mask_png).hexdigest()
+        atomic_write_bytes(self.folder / IMAGE_DIR / name, png)
+        return {"file_path": f"{IMAGE_DIR}/{name}", "sha256": hashlib.sha256(png).hexdigest(), **files}
+
+    def _true_pose(self, true_c2w: Any, where: str) -> np.ndarray | None:
+        if self.truth is None:
+            if true_c2w is not None:
+                raise DatasetError(f"{where}: a true pose was given but the dataset was opened without a truth")
+            return None
+        if true_c2w is None:
+            raise DatasetError(f"{where}: the dataset records true poses (transforms_true.json); give true_c2w")
+        return _check_pose(true_c2w, f"{where} (true pose)")
+
     def to_json(self) -> dict[str, Any]:
-        frames = self._frames
-        doc: dict[str, Any] = {**_intrinsics_json(self.intrinsics), "frames": frames}
-        held = [f["file_path"] for f in frames if f["arcscan"].get("holdout")]
-        if held:  # nerfstudio wants every split listed once any is; without holdouts it splits itself
-            doc["train_filenames"] = [f["file_path"] for f in frames if not f["arcscan"].get("holdout")]
-            doc["val_filenames"] = held
-            doc["test_filenames"] = held
-        doc["arcscan"] = {**self.meta, "updated_at": _utc_now()}
-        return doc
+        return _transforms_doc(self.intrinsics, self._frames, {**self.meta, "updated_at": _utc_now()})
 
     def flush(self) -> Path:
-        """Rewrite transforms.json atomically with every frame recorded so far."""
+        """Rewrite transforms.json atomically with every frame recorded so far (the truth file
+        first, so a frame in transforms.json always has its true pose)."""
+        if self.truth is not None:
+            atomic_write_json(self.folder / TRUE_TRANSFORMS, _transforms_doc(
+                self.truth.intrinsics, self.truth.frames,
+                {**self.truth.meta, "truth": True, "complete": bool(self.meta.get("complete")),
+                 "updated_at": _utc_now()}))
         return atomic_write_json(self.folder / TRANSFORMS, self.to_json())
 
     def finish(self) -> Path:
@@ -288,21 +311,108 @@ class DatasetWriter:
         return self.flush()
 
 
+def _transforms_doc(intrinsics: Intrinsics, frames: list[dict[str, Any]], block: dict[str, Any]) -> dict[str, Any]:
+    doc: dict[str, Any] = {**_intrinsics_json(intrinsics), "frames": frames}
+    held = [f["file_path"] for f in frames if f["arcscan"].get("holdout")]
+    if held:  # nerfstudio wants every split listed once any is; without holdouts it splits itself
+        doc["train_filenames"] = [f["file_path"] for f in frames if not f["arcscan"].get("holdout")]
+        doc["val_filenames"] = held
+        doc["test_filenames"] = held
+    doc["arcscan"] = block
+    return doc
+
+
+@dataclass
+class Truth:
+    """Where a simulated imperfect rig's camera really was, kept beside the dataset for
+    evaluation only (transforms_true.json, same layout and file paths as transforms.json): the
+    true intrinsics (with their distortion), the record of the errors (`meta`), and per frame
+    the true camera-to-world and the true angles. Trainers read transforms.json, never this."""
+
+    intrinsics: Intrinsics
+    meta: dict[str, Any] = field(default_factory=dict)
+    frames: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _frame_name(index: int) -> str:
+    return f"frame_{index:05d}.png"
+
+
+def frame_entry(files: dict[str, Any], c2w: np.ndarray, *, index: int, arc: float | None = None,
+                table: float | None = None, arc_cmd: float | None = None, table_cmd: float | None = None,
+                captured_at: datetime | float | str | None = None, holdout: bool = False,
+                extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One frame's transforms.json entry: `files` as `DatasetWriter.write_images` returns them,
+    the pose, and the arcscan block (rig angles, capture time, split, checksums, then `extra`)."""
+    block: dict[str, Any] = {
+        "index": int(index),
+        "arc": None if arc is None else float(arc),
+        "table": None if table is None else float(table),
+        "arc_cmd": None if arc_cmd is None and arc is None else float(arc if arc_cmd is None else arc_cmd),
+        "table_cmd": None if table_cmd is None and table is None else float(table if table_cmd is None else table_cmd),
+        "captured_at": _timestamp(captured_at),
+        "holdout": bool(holdout),
+        "sha256": files["sha256"],
+    }
+    for key in ("alpha_path", "alpha_sha256"):
+        if key in files:
+            block[key] = files[key]
+    block.update(extra or {})
+    return {"file_path": files["file_path"], "transform_matrix": np.asarray(c2w, dtype=np.float64).tolist(),
+            "arcscan": block}
+
+
+def true_entry(entry: dict[str, Any], true_c2w: np.ndarray, angles: dict[str, float] | None = None) -> dict[str, Any]:
+    """The transforms_true.json entry of a frame: its file, its true pose, and (`angles`) the
+    true arc/table the simulated rig stood at."""
+    block = {k: entry["arcscan"][k] for k in ("index", "holdout", "sha256") if k in entry["arcscan"]}
+    block.update({k: float(v) for k, v in (angles or {}).items()})
+    return {"file_path": entry["file_path"], "transform_matrix": np.asarray(true_c2w, dtype=np.float64).tolist(),
+            "arcscan": block}
+
+
+def _resume_truth(folder: Path, truth: Truth | None, kept: list[dict[str, Any]]) -> Truth | None:
+    path = folder / TRUE_TRANSFORMS
+    if truth is None:
+        if path.exists():
+            raise DatasetError(f"{path}: the partial dataset records true poses; resume it with the same true "
+                               f"geometry or choose a new folder (nothing was overwritten)")
+        return None
+    if not path.exists():
+        if kept:
+            raise DatasetError(f"{folder}: the partial dataset has no {TRUE_TRANSFORMS}; resume it without a true "
+                               f"geometry or choose a new folder (nothing was overwritten)")
+        return Truth(truth.intrinsics, dict(truth.meta), [])
+    data = _read_json(path)
+    stored = _parse_intrinsics(path, data)
+    wanted = json.loads(json.dumps(truth.meta))
+    diff = None if stored == truth.intrinsics else "other true intrinsics"
+    diff = diff or _first_difference({k: (data.get("arcscan") or {}).get(k) for k in wanted}, wanted, "truth")
+    if diff:
+        raise DatasetError(f"{path}: the partial dataset was made with another true geometry ({diff}); "
+                           f"choose a new folder (nothing was overwritten)")
+    by_file = {e.get("file_path"): e for e in data.get("frames", []) if isinstance(e, dict)}
+    frames = [by_file[e["file_path"]] for e in kept if e["file_path"] in by_file]
+    return Truth(stored, dict(truth.meta), frames)
+
+
 def write_scan_index(folder: Path | str, intrinsics: Intrinsics, geometry: Any, rows: Any,
-                     meta: dict[str, Any] | None = None) -> Path:
+                     meta: dict[str, Any] | None = None, truth: Truth | None = None) -> Path:
     """transforms.json for frames already on disk, as a scan's job store records them.
 
     Each row needs `index`, `holdout`, `file` (path relative to `folder`), `sha256`, and `info`
     with the reported `arc`/`table` (else the row's commanded `arc`/`table`), `arc_cmd`,
-    `table_cmd`, `captured_at`; further `info` keys go into the frame's arcscan block. The
-    pose comes from the reported angles. Every image is checked against its sha256 first, so
-    the index is written last and only over intact frames.
+    `table_cmd`, `captured_at`, `alpha_path`/`alpha_sha256` when there is an alpha; further
+    `info` keys go into the frame's arcscan block, except `truth` (the true pose and angles
+    `ScanSink` keeps), which goes to transforms_true.json when `truth` is given. The pose
+    comes from the reported angles. Every image is checked against its sha256 first, so the
+    index is written last and only over intact frames.
     """
     from hostd.geometry import RigGeometry, camera_to_world
 
     folder = Path(folder)
     geometry = geometry or RigGeometry()
-    entries, highest = [], -1
+    entries, true_frames, highest = [], [], -1
     for row in sorted(rows, key=lambda r: r.index):
         if not row.file or not row.sha256:
             raise DatasetError(f"{folder}: frame {row.index} was never written; resume the scan first")
@@ -310,19 +420,69 @@ def write_scan_index(folder: Path | str, intrinsics: Intrinsics, geometry: Any, 
         arc, table = float(info.pop("arc", row.arc)), float(info.pop("table", row.table))
         c2w = camera_to_world(arc, table, geometry, check_limits=False)
         _check_image(folder / row.file, f"frame {row.index}", intrinsics, row.sha256)
-        block = {"index": int(row.index), "arc": arc, "table": table,
-                 "arc_cmd": float(info.pop("arc_cmd", row.arc)), "table_cmd": float(info.pop("table_cmd", row.table)),
-                 "captured_at": _timestamp(info.pop("captured_at", None)), "holdout": bool(row.holdout),
-                 "sha256": row.sha256}
-        info.pop("index", None), info.pop("holdout", None)
-        block.update(info)
-        entries.append({"file_path": str(row.file), "transform_matrix": c2w.tolist(), "arcscan": block})
+        files = {"file_path": str(row.file), "sha256": row.sha256}
+        for key in ("alpha_path", "alpha_sha256"):
+            if key in info:
+                files[key] = info.pop(key)
+        true = info.pop("truth", None)
+        info.pop("index", None), info.pop("holdout", None), info.pop("sha256", None)
+        entry = frame_entry(files, c2w, index=row.index, arc=arc, table=table,
+                            arc_cmd=float(info.pop("arc_cmd", row.arc)), table_cmd=float(info.pop("table_cmd", row.table)),
+                            captured_at=info.pop("captured_at", None), holdout=row.holdout, extra=info)
+        entries.append(entry)
+        if truth is not None:
+            if not isinstance(true, dict) or "transform_matrix" not in true:
+                raise DatasetError(f"{folder}: frame {row.index} has no true pose, but the scan records the truth")
+            angles = {k: v for k, v in true.items() if k in ("arc", "table")}
+            true_frames.append(true_entry(entry, _check_pose(true["transform_matrix"], f"frame {row.index} (true pose)"),
+                                          angles))
         highest = max(highest, int(row.index))
     if not entries:
         raise DatasetError(f"{folder}: a scan with no frames cannot be written as a dataset")
     full_meta = {"format": FORMAT_VERSION, "units": "metres", "complete": True, "created_at": _utc_now(),
                  "geometry": geometry.to_dict(), **(meta or {})}
-    return DatasetWriter(folder, intrinsics, entries, full_meta, highest + 1).flush()
+    kept_truth = None if truth is None else Truth(truth.intrinsics, dict(truth.meta), true_frames)
+    return DatasetWriter(folder, intrinsics, entries, full_meta, highest + 1, kept_truth).flush()
+
+
+class ScanSink:
+    """A scan's frames into its folder through the dataset writer: each frame's files as soon
+    as it is captured (their sha256 and alpha go to the job store), transforms.json (and, on a
+    simulated imperfect rig, transforms_true.json) at `finish`, from the job store's rows, so a
+    folder without an index is an unfinished scan."""
+
+    def __init__(self, scan_dir: Path | str, camera: Any, geometry: Any = None) -> None:
+        from hostd.geometry import RigGeometry
+
+        self.scan_dir = Path(scan_dir)
+        self.camera = camera
+        self.geometry = geometry or RigGeometry()
+        self.truth: Truth | None = getattr(camera, "truth", lambda: None)()
+        self._writer = DatasetWriter(self.scan_dir, camera.intrinsics, [], {}, 0)
+
+    def add(self, pose: Any, capture: Any, reported: tuple[float, float]) -> tuple[str, str, dict[str, Any]]:
+        """Write the frame of `pose` (a planner Pose); returns (file, sha256, info) for the store."""
+        files = self._writer.write_images(pose.index, capture.rgb, capture.alpha)
+        info: dict[str, Any] = {
+            "index": pose.index, "holdout": pose.holdout,
+            "arc_cmd": pose.arc, "table_cmd": pose.table,
+            "arc": reported[0], "table": reported[1],
+            "captured_at": capture.info.get("time", time.time()),
+            "camera": capture.info.get("camera", getattr(self.camera, "kind", "camera")),
+        }
+        info.update({k: v for k, v in files.items() if k.startswith("alpha")})
+        if self.truth is not None:
+            true = capture.info.get("truth")
+            if not isinstance(true, dict):
+                raise DatasetError(f"{self.scan_dir}: the camera records the truth but frame {pose.index} has none")
+            info["truth"] = true
+        return files["file_path"], files["sha256"], info
+
+    def finish(self, rows: list[Any]) -> Path:
+        """transforms.json, written last, with poses from the *reported* angles."""
+        return write_scan_index(self.scan_dir, self.camera.intrinsics, self.geometry, rows,
+                                meta={"camera": self.camera.kind, "source": "hostd", **self.camera.scene_info()},
+                                truth=self.truth)
 
 
 def _first_difference(stored: Any, wanted: Any, where: str) -> str | None:
@@ -536,5 +696,6 @@ def read_image(dataset: Dataset, frame: FrameRecord) -> np.ndarray:
         return np.asarray(im.convert("RGB"))
 
 
-__all__ = ["CAMERA_MODELS", "Dataset", "DatasetError", "DatasetWriter", "FrameRecord", "TRANSFORMS",
-           "encode_png", "load_dataset", "read_image", "write_scan_index"]
+__all__ = ["CAMERA_MODELS", "Dataset", "DatasetError", "DatasetWriter", "FrameRecord", "ScanSink", "TRANSFORMS",
+           "TRUE_TRANSFORMS", "Truth", "encode_png", "frame_entry", "load_dataset", "read_image", "true_entry",
+           "write_scan_index"]

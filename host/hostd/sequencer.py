@@ -8,7 +8,6 @@ MQTT itself (the rig client does), and it never deletes a frame already written.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import statistics
 import threading
@@ -19,7 +18,7 @@ from typing import Any, Callable
 
 from hostd.cameras.base import Camera, CameraError
 from hostd.config import RigConfig
-from hostd.dataset import sha256_file
+from hostd.dataset import ScanSink, sha256_file  # ScanSink: the scans' dataset sink, from here as before
 from hostd.errors import HostdError
 from hostd.geometry import Limits
 from hostd.jobs import FrameRow, Job, JobStore
@@ -365,46 +364,3 @@ class Sequencer:
         from hostd.planner import pose_time
 
         return pose_time(frm, to, self.limits) / self.cfg.time_scale
-
-
-class ScanSink:
-    """Writes a scan's frames into its folder: each PNG atomically, its sha256 returned for the
-    job store; ``finish`` writes the dataset index (transforms.json) last."""
-
-    def __init__(self, scan_dir: Path, camera: Camera, geometry: Any = None) -> None:
-        from hostd.geometry import RigGeometry
-
-        self.scan_dir = Path(scan_dir)
-        self.camera = camera
-        self.geometry = geometry or RigGeometry()
-
-
-    def add(self, pose: Pose, capture: Any, reported: tuple[float, float]
-            ) -> tuple[str, str, dict[str, Any]]:
-        from hostd.atomic import atomic_write_bytes
-        from hostd.dataset import IMAGE_DIR, MASK_DIR, encode_png
-
-        name = f"frame_{pose.index:05d}.png"
-        png = encode_png(capture.rgb)
-        info: dict[str, Any] = {
-            "index": pose.index, "holdout": pose.holdout,
-            "arc_cmd": pose.arc, "table_cmd": pose.table,
-            "arc": reported[0], "table": reported[1],
-            "captured_at": capture.info.get("time", time.time()),
-            "camera": capture.info.get("camera", self.camera.kind),
-        }
-        if capture.alpha is not None:
-            mask = encode_png(capture.alpha)
-            atomic_write_bytes(self.scan_dir / MASK_DIR / name, mask)
-            info["alpha_path"] = f"{MASK_DIR}/{name}"
-            info["alpha_sha256"] = hashlib.sha256(mask).hexdigest()
-        # The image last: once it is there (and the store says so) the frame counts.
-        atomic_write_bytes(self.scan_dir / IMAGE_DIR / name, png)
-        return f"{IMAGE_DIR}/{name}", hashlib.sha256(png).hexdigest(), info
-
-    def finish(self, rows: list[FrameRow]) -> Path:
-        """transforms.json, written last, with poses from the *reported* angles."""
-        from hostd.dataset import write_scan_index
-
-        return write_scan_index(self.scan_dir, self.camera.intrinsics, self.geometry, rows,
-                                meta={"camera": self.camera.kind, "source": "hostd", **self.camera.scene_info()})
