@@ -1,13 +1,17 @@
-"""A private mosquitto broker on loopback: hostd's embedded broker and the tests' broker.
+"""A private mosquitto broker on loopback (hostd's embedded broker, the tests' broker), and the
+locked-down config of a broker on the network (`arcscan broker init`): users, ACLs, TLS.
 
-It writes its own config in its own folder and never touches a system mosquitto service.
-It listens on 127.0.0.1 only; a broker reachable from the network is configured by the user.
+It writes configs in its own folders and never touches a system mosquitto service; the embedded
+broker listens on 127.0.0.1 only and never keeps root's privileges when it can do without them.
 """
 
 from __future__ import annotations
 
 import getpass
 import logging
+import os
+import pwd
+import secrets
 import shutil
 import signal
 import socket
@@ -16,12 +20,18 @@ import tempfile
 import time
 from pathlib import Path
 
-from hostd import process
+from dataclasses import dataclass, field
+
+from hostd import process, protocol
+from hostd.api import API_ROOT
 from hostd.errors import HostdError
 
 log = logging.getLogger(__name__)
 
 MOSQUITTO_CANDIDATES = ("/usr/sbin/mosquitto", "/usr/bin/mosquitto")
+# The unprivileged user Debian's mosquitto package creates; mosquitto switches to it by itself
+# when started as root without a `user` line.
+BROKER_USER = "mosquitto"
 
 
 def find_mosquitto() -> str:
@@ -49,6 +59,44 @@ def port_accepts(host: str, port: int, timeout: float = 0.2) -> bool:
         return False
 
 
+def reachable_by(user: pwd.struct_passwd, path: Path) -> bool:
+    """Whether `user` may enter every folder from / down to `path` (mode bits, not ACLs)."""
+    groups = {user.pw_gid} | {g.gr_gid for g in _groups_of(user.pw_name)}
+    for folder in [path, *path.parents]:
+        st = folder.stat()
+        if st.st_uid == user.pw_uid:
+            bit = 0o100
+        elif st.st_gid in groups:
+            bit = 0o010
+        else:
+            bit = 0o001
+        if not st.st_mode & bit:
+            return False
+    return True
+
+
+def _groups_of(name: str) -> list:
+    import grp
+
+    return [g for g in grp.getgrall() if name in g.gr_mem]
+
+
+def unprivileged_user(folder: Path) -> pwd.struct_passwd | None:
+    """The `mosquitto` user where it exists and can reach `folder`'s parent, else None."""
+    try:
+        user = pwd.getpwnam(BROKER_USER)
+    except KeyError:
+        return None
+    return user if reachable_by(user, folder.resolve().parent) else None
+
+
+def hand_over(folder: Path, user: pwd.struct_passwd) -> None:
+    """Give `folder` and what is in it (config, persistence, log) to `user`, closed to others."""
+    for path in [folder, *folder.rglob("*")]:
+        os.chown(path, user.pw_uid, user.pw_gid, follow_symlinks=False)
+    folder.chmod(0o700)
+
+
 class EmbeddedBroker:
     """mosquitto on 127.0.0.1:`port` with a generated config and persistence in `folder`.
 
@@ -57,12 +105,16 @@ class EmbeddedBroker:
     """
 
     def __init__(self, folder: Path | str | None = None, port: int | None = None,
-                 die_with_parent: bool = False) -> None:
+                 die_with_parent: bool = False, config: Path | str | None = None,
+                 host: str = "127.0.0.1") -> None:
         self._own_folder = folder is None
         self.folder = Path(folder) if folder else Path(tempfile.mkdtemp(prefix="arcscan-broker-"))
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.host = "127.0.0.1"
+        self.host = host
         self.port = port or free_loopback_port()
+        # A config written elsewhere (`arcscan broker init`) is run as it is; its listener must
+        # be host:port, which start() waits on.
+        self._given_config = Path(config) if config else None
         self.proc: subprocess.Popen | None = None
         # hostd's own broker ends with hostd (even on kill -9); it saves its retained messages
         # on SIGTERM, so a restarted hostd finds them again.
@@ -74,13 +126,15 @@ class EmbeddedBroker:
 
     @property
     def config_path(self) -> Path:
-        return self.folder / "mosquitto.conf"
+        return self._given_config or self.folder / "mosquitto.conf"
 
     @property
     def log_path(self) -> Path:
         return self.folder / "mosquitto.log"
 
     def write_config(self) -> Path:
+        if self._given_config:
+            return self._given_config
         lines = [
             f"listener {self.port} {self.host}",
             "allow_anonymous true",
@@ -94,12 +148,23 @@ class EmbeddedBroker:
             "log_type error",
             "log_type warning",
             "log_type notice",
-            # Running as root, mosquitto would otherwise switch to the `mosquitto` user and lose
-            # access to this folder.
-            f"user {getpass.getuser()}",
+            f"user {self._run_as()}",
         ]
         self.config_path.write_text("\n".join(lines) + "\n")
         return self.config_path
+
+    def _run_as(self) -> str:
+        """The user mosquitto runs as: the caller, or (called by root) the `mosquitto` user when
+        it can reach this folder, which is then handed to it; root only where it cannot."""
+        if os.geteuid() != 0:
+            return getpass.getuser()
+        user = unprivileged_user(self.folder)
+        if user is None:
+            log.warning("the embedded broker runs as root: no user %r, or it cannot reach %s "
+                        "(a parent folder is closed to others)", BROKER_USER, self.folder)
+            return "root"
+        hand_over(self.folder, user)
+        return user.pw_name
 
     def start(self, timeout: float = 10.0) -> "EmbeddedBroker":
         if self.running:
@@ -109,15 +174,20 @@ class EmbeddedBroker:
                 f"cannot start mosquitto: {self.address} is already in use by another program"
             )
         self.write_config()
+        # A given config logs to stderr: into the log file, so a chatty broker never fills a
+        # pipe nobody reads.
+        err = self.log_path.open("ab") if self._given_config else subprocess.PIPE
         self.proc = subprocess.Popen(
             [find_mosquitto(), "-c", str(self.config_path)],
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            stderr=err,
             preexec_fn=self._preexec,
             # Its own process group: a Ctrl-C at hostd's terminal is hostd's to handle (it
             # stops the broker last, after saying offline), not the broker's.
             start_new_session=True,
         )
+        if err is not subprocess.PIPE:
+            err.close()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -170,3 +240,226 @@ class EmbeddedBroker:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# A broker on the network, locked down (`arcscan broker init`).
+
+HOSTD_USER = "hostd"
+OPERATOR_USER = "operator"
+# What each rig may do: read only its own commands, write only its own reports.
+RIG_READS = ("cmd",)
+RIG_WRITES = ("status", "ack", "event", "state")
+
+
+@dataclass
+class LockedBroker:
+    """What `init_locked_broker` wrote: paths to hand to mosquitto, hostd, the rigs and users."""
+
+    folder: Path
+    config: Path
+    passwd: Path
+    acl: Path
+    listen: tuple[str, int]
+    tls_listen: tuple[str, int] | None
+    secrets: dict[str, Path] = field(default_factory=dict)  # user -> file holding the password
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    run_as: str | None = None
+
+
+def acl_text(rig_ids: list[str], operator: str = OPERATOR_USER,
+             operator_drives_rigs: bool = False) -> str:
+    """mosquitto ACL lines: each rig its own topics, hostd every rig's commands and the job API,
+    the operator the job API (and, if asked, the rigs' commands too). Nothing else is allowed."""
+    out = ["# Written by `arcscan broker init`: anything not granted here is refused.", ""]
+    for rig in rig_ids:
+        out.append(f"user {rig}")
+        out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_READS]
+        out += [f"topic write {protocol.topic(rig, n)}" for n in RIG_WRITES]
+        out.append("")
+    out += [f"user {HOSTD_USER}", f"topic readwrite {API_ROOT}/#"]
+    for rig in rig_ids:
+        out.append(f"topic write {protocol.topic(rig, 'cmd')}")
+        out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_WRITES]
+    out += ["", f"user {operator}", f"topic write {API_ROOT}/cmd", f"topic read {API_ROOT}/#"]
+    for rig in rig_ids:
+        if operator_drives_rigs:
+            out.append(f"topic write {protocol.topic(rig, 'cmd')}")
+            out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_WRITES]
+        else:
+            out += [f"topic read {protocol.topic(rig, n)}" for n in ("status", "state")]
+    return "\n".join(out) + "\n"
+
+
+def check_users(rig_ids: list[str], operator: str) -> None:
+    """Rig ids are topic levels and user names at once: refuse what would break either."""
+    if not rig_ids:
+        raise HostdError("broker init needs at least one --rig ID")
+    seen: set[str] = set()
+    for rig in rig_ids:
+        try:
+            protocol.topic(rig, "cmd")
+        except protocol.ProtocolError as exc:
+            raise HostdError(f"--rig {rig!r}: {exc.msg}") from None
+        if rig in (HOSTD_USER, operator):
+            raise HostdError(f"--rig {rig!r}: that name is taken by the {rig} user "
+                             f"(and arcscan/v1/hostd/ is the job API)")
+        if rig in seen:
+            raise HostdError(f"--rig {rig!r} is given twice")
+        seen.add(rig)
+    if not operator or not all(c.isalnum() or c in "-_" for c in operator) or \
+            operator == HOSTD_USER:
+        raise HostdError(f"--operator {operator!r}: a user name of letters, digits, - and _, "
+                         f"not {HOSTD_USER!r}")
+
+
+def hash_passwords(passwd: Path, users: dict[str, str]) -> None:
+    """A mosquitto password file with each user's password hashed by mosquitto_passwd.
+
+    The plain text goes to a 0600 file that `mosquitto_passwd -U` hashes in place, so no
+    password ever appears on a command line (where `ps` would show it).
+    """
+    tool = shutil.which("mosquitto_passwd") or "/usr/bin/mosquitto_passwd"
+    if not Path(tool).exists():
+        raise HostdError("mosquitto_passwd is not installed: run `make setup` "
+                         "(Debian package mosquitto)")
+    fd = os.open(passwd, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.writelines(f"{user}:{pw}\n" for user, pw in users.items())
+    out = subprocess.run([tool, "-U", str(passwd)], capture_output=True, text=True, timeout=60)
+    if out.returncode != 0 or any(":" not in line or "$" not in line
+                                  for line in passwd.read_text().splitlines()):
+        passwd.unlink(missing_ok=True)
+        raise HostdError(f"mosquitto_passwd could not hash {passwd}: "
+                         f"{(out.stderr or out.stdout).strip() or 'no hash written'}")
+
+
+def self_signed_pair(cert: Path, key: Path, names: list[str], days: int = 825) -> None:
+    """A self-signed server certificate for `names` (host names or IP addresses) with openssl."""
+    tool = shutil.which("openssl")
+    if not tool:
+        raise HostdError("openssl is not installed (Debian package openssl): it makes the "
+                         "self-signed pair; or give --tls-cert and --tls-key")
+    sans = ",".join(("IP:" if _is_ip(n) else "DNS:") + n for n in names)
+    out = subprocess.run(
+        [tool, "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+         "-nodes", "-days", str(days), "-subj", f"/CN={names[0]}", "-addext",
+         f"subjectAltName={sans}", "-keyout", str(key), "-out", str(cert)],
+        capture_output=True, text=True, timeout=60)
+    if out.returncode != 0:
+        raise HostdError(f"openssl could not make a certificate for {names}: "
+                         f"{out.stderr.strip().splitlines()[-1] if out.stderr.strip() else ''}")
+    key.chmod(0o600)
+
+
+def _user_exists(name: str) -> bool:
+    try:
+        pwd.getpwnam(name)
+        return True
+    except KeyError:
+        return False
+
+
+def _is_ip(name: str) -> bool:
+    try:
+        socket.inet_pton(socket.AF_INET6 if ":" in name else socket.AF_INET, name)
+        return True
+    except OSError:
+        return False
+
+
+def init_locked_broker(folder: Path | str, rig_ids: list[str], *,
+                       listen: tuple[str, int] = ("0.0.0.0", 1883),
+                       tls_listen: tuple[str, int] | None = None,
+                       tls_cert: Path | str | None = None, tls_key: Path | str | None = None,
+                       self_signed: list[str] | None = None, operator: str = OPERATOR_USER,
+                       operator_drives_rigs: bool = False, run_as: str | None = None,
+                       force: bool = False) -> LockedBroker:
+    """Write a mosquitto config with anonymous access off, a hashed password file, per-role
+    ACLs and (optionally) a TLS listener into `folder`, and one password file per user."""
+    folder = Path(folder).expanduser().resolve()
+    check_users(rig_ids, operator)
+    if tls_listen and not (self_signed or (tls_cert and tls_key)):
+        raise HostdError("--tls-listen needs --tls-cert and --tls-key, or --self-signed NAME")
+    if (tls_cert or tls_key or self_signed) and not tls_listen:
+        raise HostdError("a TLS certificate was given but no --tls-listen HOST:PORT")
+    if (folder / "mosquitto.conf").exists() and not force:
+        raise HostdError(f"{folder} already holds a broker config; --force writes a new one "
+                         "(and new passwords for every user)")
+    if run_as is None and os.geteuid() == 0 and _user_exists(BROKER_USER):
+        # mosquitto started as root drops to this user before it reads the password file.
+        run_as = BROKER_USER
+    user = None
+    if run_as:
+        try:
+            user = pwd.getpwnam(run_as)
+        except KeyError:
+            raise HostdError(f"--run-as {run_as!r}: no such user") from None
+    folder.mkdir(parents=True, exist_ok=True)
+    if user is not None and user.pw_uid != os.geteuid() and not reachable_by(user, folder.parent):
+        raise HostdError(f"mosquitto runs as user {run_as!r}, which cannot reach {folder} (a "
+                         f"parent folder is closed to it): pick a folder under e.g. /etc or "
+                         f"/var/lib, or --run-as another user")
+    folder.chmod(0o750 if user else 0o700)
+    (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
+    (folder / "data").mkdir(mode=0o700, exist_ok=True)
+    out = LockedBroker(folder, folder / "mosquitto.conf", folder / "passwd", folder / "acl",
+                       listen, tls_listen, run_as=run_as)
+
+    passwords = {name: secrets.token_urlsafe(24)
+                 for name in [HOSTD_USER, operator, *rig_ids]}
+    for name, pw in passwords.items():
+        path = folder / "secrets" / f"{name}.pw"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(pw + "\n")
+        out.secrets[name] = path
+    hash_passwords(out.passwd, passwords)
+    fd = os.open(out.acl, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(acl_text(rig_ids, operator, operator_drives_rigs))
+
+    if self_signed:
+        (folder / "tls").mkdir(mode=0o700, exist_ok=True)
+        out.tls_cert, out.tls_key = folder / "tls" / "server.crt", folder / "tls" / "server.key"
+        self_signed_pair(out.tls_cert, out.tls_key, self_signed)
+    elif tls_cert and tls_key:
+        out.tls_cert, out.tls_key = Path(tls_cert).resolve(), Path(tls_key).resolve()
+        for path in (out.tls_cert, out.tls_key):
+            if not path.is_file():
+                raise HostdError(f"TLS file {path} does not exist")
+
+    lines = [
+        "# Written by `arcscan broker init`. Start with: mosquitto -c " + str(out.config),
+        "per_listener_settings false",
+        "allow_anonymous false",
+        f"password_file {out.passwd}",
+        f"acl_file {out.acl}",
+        "set_tcp_nodelay true",
+        "persistence true",
+        f"persistence_location {folder / 'data'}/",
+        "log_dest stderr",
+        "log_type error",
+        "log_type warning",
+        "log_type notice",
+        "connection_messages true",
+    ]
+    if run_as:
+        lines.append(f"user {run_as}")
+    lines += ["", f"listener {listen[1]} {listen[0]}"]
+    if tls_listen:
+        lines += ["", f"listener {tls_listen[1]} {tls_listen[0]}",
+                  f"certfile {out.tls_cert}", f"keyfile {out.tls_key}",
+                  "tls_version tlsv1.2"]
+    out.config.write_text("\n".join(lines) + "\n")
+    out.config.chmod(0o600)
+    if user is not None:
+        # mosquitto reads its files again on a reload (SIGHUP), after it dropped to this user.
+        for path in [out.config, out.passwd, out.acl, folder / "data",
+                     *([out.tls_cert, out.tls_key] if self_signed else [])]:
+            os.chown(path, user.pw_uid, user.pw_gid)
+        os.chown(folder, 0 if os.geteuid() == 0 else -1, user.pw_gid)
+        if self_signed:
+            os.chown(folder / "tls", user.pw_uid, user.pw_gid)
+    return out

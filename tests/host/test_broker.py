@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import paho.mqtt.client as mqtt
 import pytest
@@ -117,3 +118,68 @@ def test_broker_tied_to_its_parent_ends_when_the_parent_is_killed(tmp_path):
             os.kill(broker_pid, signal.SIGKILL)
         except (OSError, UnboundLocalError):
             pass
+
+
+def _uid_of(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("Uid:"):
+            return int(line.split()[1])  # the real uid
+    raise AssertionError(f"no Uid line for {pid}")
+
+
+root_only = pytest.mark.skipif(os.geteuid() != 0, reason="only root has privileges to drop")
+
+
+@root_only
+def test_embedded_broker_started_by_root_runs_as_the_mosquitto_user():
+    import pwd
+    import shutil
+    import tempfile
+
+    try:
+        user = pwd.getpwnam("mosquitto")
+    except KeyError:
+        pytest.skip("no mosquitto user")
+    top = Path(tempfile.mkdtemp(prefix="arcscan-drop-"))
+    top.chmod(0o755)
+    broker = EmbeddedBroker(folder=top / "broker")
+    try:
+        broker.start()
+        assert "user mosquitto" in broker.config_path.read_text()
+        assert _uid_of(broker.proc.pid) == user.pw_uid
+        # Persistence still works as that user: a retained message survives a restart.
+        c = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
+        c.connect(broker.host, broker.port)
+        c.loop_start()
+        c.publish("t/keep", b"kept", qos=1, retain=True).wait_for_publish(5)
+        c.loop_stop()
+        c.disconnect()
+        broker.stop()
+        assert (top / "broker" / "mosquitto.db").stat().st_uid == user.pw_uid
+        broker.start()
+        got: list = []
+        c = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
+        c.on_message = lambda cl, u, m: got.append(m.payload)
+        c.connect(broker.host, broker.port)
+        c.subscribe("t/keep", 1)
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            c.loop(0.1)
+        c.disconnect()
+        assert got == [b"kept"]
+    finally:
+        broker.stop()
+        shutil.rmtree(top, ignore_errors=True)
+
+
+@root_only
+def test_embedded_broker_stays_root_with_a_warning_where_mosquitto_cannot_reach(tmp_path, caplog):
+    # pytest's tmp folders are 0700 root: the mosquitto user could not enter them.
+    broker = EmbeddedBroker(folder=tmp_path / "closed")
+    with caplog.at_level("WARNING", logger="hostd.broker"):
+        broker.start()
+    try:
+        assert "user root" in broker.config_path.read_text()
+        assert "runs as root" in caplog.text and str(tmp_path / "closed") in caplog.text
+    finally:
+        broker.stop()
