@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "hostd.commands.scan",
     "hostd.commands.job",
     "hostd.commands.preview",
+    "hostd.commands.broker",
 ]
 
 
