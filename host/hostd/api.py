@@ -338,7 +338,22 @@ class JobApi:
             return train  # resolve_training names what is wrong with it
         return {**(train if isinstance(train, dict) else {}), "mesh": request["mesh"]}
 
-    def _op_start(self, request: dict[str, Any]) -> dict[str, Any]:
+    def plan_start(self, request: Any) -> dict[str, Any]:
+        """What `start` would queue (its poses, ETA and training), after the same checks;
+        queues nothing. The web page's new-scan view draws it before the user starts."""
+        if isinstance(request, dict):
+            request = {**request, "op": "start"}
+        check_envelope(request)
+        _, plan, training, limits = self._start_plan(request)
+        return {"poses": [p.to_dict() for p in plan.poses], "kind": plan.kind,
+                "total": len(plan.poses), "holdout": plan.holdout_count,
+                "estimate_s": round(self._estimate(plan, limits), 1), "train": training}
+
+    def _estimate(self, plan: Any, limits: Any) -> float:
+        return estimate_seconds(plan.poses, limits, (limits.arc_min, 0.0), 0.05,
+                                self.config.rig.time_scale)
+
+    def _start_plan(self, request: dict[str, Any]) -> tuple[str | None, Any, Any, Any]:
         plan_keys = {"views", "arc", "table", "plan"} & set(request)
         if not plan_keys:
             raise ApiError("E_FIELD", "start needs views (N views spread evenly), arc/table "
@@ -355,6 +370,11 @@ class JobApi:
             plan = plan_scan(plan_req, limits, self.config.scan.arc_step, self.config.scan.table_step)
         except PlanError as exc:
             raise ApiError("E_PLAN", str(exc)) from None
+        return name, plan, training, limits
+
+    def _op_start(self, request: dict[str, Any]) -> dict[str, Any]:
+        name, plan, training, limits = self._start_plan(request)
+        plan_req = {k: v for k, v in request.items() if k in ("views", "holdout", "arc", "table")}
         job_id = new_job_id()
         scan_dir = self.config.scans_dir / (name or job_id)
         stored = plan_req | ({"name": name} if name else {}) | {"train": training}
@@ -370,8 +390,7 @@ class JobApi:
             job = self.store.create("scan", stored, scan_dir, plan.poses, job_id=job_id,
                                     stages=stages_for(training),
                                     run_dir=self.config.runs_dir / job_id if training else None)
-        estimate = estimate_seconds(plan.poses, limits, (limits.arc_min, 0.0), 0.05,
-                                    self.config.rig.time_scale)
+        estimate = self._estimate(plan, limits)
         _log.info("job %s queued: %d views (%d held out), about %.0fs%s", job.id, plan.train_count,
                  plan.holdout_count, estimate,
                  f", then {training['model']} training" if training else "")

@@ -482,6 +482,8 @@ class Service:
         self._last_progress[info["job"]] = info
         if self.api is not None:
             self.api.publish(api_topic("progress"), json.dumps(info), qos=1)
+        if self.web is not None:
+            self.web.on_progress(info)
         if info.get("state") == "running" and info.get("phase") in ("capture", "train"):
             log.info("job %s: %s %s/%s, eta %ss", info["job"], info["phase"], info.get("done"),
                      info.get("total"), info.get("eta_s"),
