@@ -1,8 +1,9 @@
 """The rig's web page: an HTTP + WebSocket server (Starlette on uvicorn) inside hostd's process.
 
 It is one more client: rig actions go through hostd's RigClient (the protocol's range checks,
-then the firmware's), job actions through the same JobApi as the MQTT API. It never moves the
-rig or changes a job any other way.
+then the firmware's), job actions (and the new-scan view's plan) through the same JobApi as the
+MQTT API. It never moves the rig or changes a job any other way, and serves only files of a
+job's own scan and run folders (images, by name inside them).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import math
 import secrets
 import socket
 import threading
+import time
 from http.cookies import SimpleCookie
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,8 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from hostd.api import ApiError
 from hostd.errors import HostdError
+from hostd.jobs import JobError
+from hostd.web.preview import RENDERERS, SIZE_RANGE, PreviewError, Previews, encode_jpeg
 from hostd.rig import RigError
 from hostd.rig.errors import RigOffline, RigRefused
 
@@ -38,6 +42,9 @@ COOKIE = "arcscan_token"
 RIG_OPS = ("home", "move", "jog", "stop", "estop", "reset")
 MOVING_OPS = ("home", "move", "jog")  # refused while a scan is capturing
 MAX_BODY = 16384
+IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}
+THUMB_RANGE = (16, 640)
+CURVE_POINTS = 400  # a training's curve as the page draws it: at most this many points
 
 
 class WebError(Exception):
@@ -84,12 +91,23 @@ class WebServer:
         self.port = self.sock.getsockname()[1]
         self.server = None
         self.thread: threading.Thread | None = None
+        self.previews = Previews(service.config.pipeline.threads or None)
+        self._camera_lock = threading.Lock()
+        self._sheets: dict[str, tuple[float, bytes]] = {}  # job -> (transforms.json mtime, PNG)
         self.app = Starlette(routes=[
             Route("/", self.index),
             Route("/api/state", self.state),
             Route("/api/rig/{op}", self.rig_op, methods=["POST"]),
             Route("/api/jobs", self.jobs_op, methods=["POST"]),
+            Route("/api/new-scan", self.new_scan),
+            Route("/api/plan", self.plan, methods=["POST"]),
+            Route("/api/jobs/{job}/frames", self.frames),
+            Route("/api/jobs/{job}/image/{root}/{path:path}", self.image),
+            Route("/api/jobs/{job}/contact.png", self.contact),
+            Route("/api/jobs/{job}/training", self.training),
+            Route("/api/camera.jpg", self.camera_frame),
             WebSocketRoute("/ws", self.ws),
+            WebSocketRoute("/ws/preview", self.preview_ws),
             Mount("/static", StaticFiles(directory=STATIC), name="static"),
         ])
 
@@ -281,6 +299,219 @@ class WebServer:
             return _error(409, "E_FAILED", str(exc))
         return JSONResponse({"ok": True, **result}, headers={"Cache-Control": "no-store"})
 
+    # ------------------------------------------------------------ new scan
+
+    async def new_scan(self, request: Request) -> Response:
+        """What the new-scan form offers: radiance's models and their options, the pipeline's
+        defaults, the rig's limits."""
+        try:
+            models = await run_in_threadpool(self.service._models)
+        except HostdError as exc:
+            return _error(503, "E_FAILED", str(exc))
+        p = self.service.config.pipeline
+        defaults = {k: getattr(p, k) for k in ("train", "model", "minutes", "downscale", "evaluate",
+                                                "export", "mesh")}
+        await run_in_threadpool(self.service._current_limits)
+        return JSONResponse({"models": models, "defaults": defaults, "limits": self.limits_view()})
+
+    async def plan(self, request: Request) -> Response:
+        """The poses (with their directions on the sphere), the ETA and the training a start
+        request would queue, through the job API's own checks; nothing is queued."""
+        from hostd.planner import direction
+
+        try:
+            body = await self._body(request)
+            out = await run_in_threadpool(self.service.jobs.plan_start, body)
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        except ApiError as exc:
+            return _error(400, exc.code, exc.msg)
+        except HostdError as exc:
+            return _error(409, "E_FAILED", str(exc))
+        for pose in out["poses"]:
+            pose["xyz"] = [round(v, 5) for v in direction(pose["arc"], pose["table"])]
+        return JSONResponse({"ok": True, **out})
+
+    # ------------------------------------------------------------ a job's files
+
+    def _job(self, job_id: str) -> Any:
+        try:
+            return self.service.store.get(job_id)
+        except JobError as exc:
+            raise WebError(404, "E_JOB", str(exc)) from None
+
+    async def frames(self, request: Request) -> Response:
+        """A scan's poses in order, each with its image's name once captured."""
+        try:
+            job = self._job(request.path_params["job"])
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        rows = await run_in_threadpool(self.service.store.frames, job.id)
+        return JSONResponse({"job": job.id, "total": job.total, "frames": [
+            {"index": r.index, "arc": r.arc, "table": r.table, "holdout": r.holdout,
+             "file": r.file if r.written else None} for r in rows]},
+            headers={"Cache-Control": "no-store"})
+
+    @staticmethod
+    def _inside(root: Path, rel: str) -> Path:
+        """`rel` as a file inside `root`, or WebError: no other file of the host is served."""
+        path = (root / rel).resolve()
+        base = root.resolve()
+        if path.suffix.lower() not in IMAGE_TYPES:
+            raise WebError(400, "E_FIELD", f"{rel!r} is not an image (.png, .jpg)")
+        if base not in path.parents:
+            raise WebError(400, "E_FIELD", f"{rel!r} is not inside the job's folder")
+        if not path.is_file():
+            raise WebError(404, "E_FILE", f"{rel!r}: no such file in {base}")
+        return path
+
+    async def image(self, request: Request) -> Response:
+        """An image of the job's scan (root "scan") or run ("run") folder; ?w=N scales it to N
+        pixels wide as a JPEG (the gallery's thumbnails)."""
+        try:
+            job = self._job(request.path_params["job"])
+            root = {"scan": job.scan_dir, "run": job.run_dir}.get(request.path_params["root"])
+            if root is None:
+                raise WebError(404, "E_FIELD", "image root must be scan or run (the job has no run "
+                               "folder)" if request.path_params["root"] == "run" else
+                               "image root must be scan or run")
+            path = self._inside(Path(root), request.path_params["path"])
+            width = request.query_params.get("w")
+            if width is None:
+                return FileResponse(path, media_type=IMAGE_TYPES[path.suffix.lower()])
+            if not width.isdigit() or not THUMB_RANGE[0] <= int(width) <= THUMB_RANGE[1]:
+                raise WebError(400, "E_FIELD", f"w must be a width of {THUMB_RANGE[0]}-"
+                               f"{THUMB_RANGE[1]} pixels, got {width!r}")
+            data = await run_in_threadpool(_thumbnail, path, int(width))
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+    async def contact(self, request: Request) -> Response:
+        """The scan's contact sheet (hostd.dataset.contact_sheet), once its dataset is written."""
+        try:
+            job = self._job(request.path_params["job"])
+            index = Path(job.scan_dir) / "transforms.json"
+            if not index.is_file():
+                raise WebError(409, "E_STATE", f"job {job.id}'s scan has no dataset yet "
+                               "(its capture writes transforms.json last)")
+            data = await run_in_threadpool(self._sheet, job.id, Path(job.scan_dir), index.stat().st_mtime)
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        except HostdError as exc:
+            return _error(409, "E_FAILED", str(exc))
+        return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    def _sheet(self, job_id: str, scan_dir: Path, mtime: float) -> bytes:
+        cached = self._sheets.get(job_id)
+        if cached and cached[0] == mtime:
+            return cached[1]
+        from hostd.dataset import contact_sheet, encode_png, load_dataset
+
+        data = encode_png(contact_sheet(load_dataset(scan_dir, check_images=False)))
+        self._sheets[job_id] = (mtime, data)
+        return data
+
+    async def training(self, request: Request) -> Response:
+        """A job's training as far as it went: the train-PSNR curve (RUN/metrics.jsonl), the
+        held-out figures (RUN/eval.json) and the evaluation's renders, and its ONNX previews."""
+        try:
+            job = self._job(request.path_params["job"])
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        if job.run_dir is None:
+            return _error(409, "E_STATE", f"job {job.id} does not train (a capture only)")
+        out = await run_in_threadpool(_training_files, Path(job.run_dir))
+        return JSONResponse({"job": job.id, **out}, headers={"Cache-Control": "no-store"})
+
+    # ------------------------------------------------------------ camera
+
+    async def camera_frame(self, request: Request) -> Response:
+        """The camera's view at the rig's current pose, as a JPEG (the page asks a few times a
+        second). Refused while a scan captures: the camera is the scan's then."""
+        try:
+            data = await run_in_threadpool(self._camera_jpeg)
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        except HostdError as exc:
+            return _error(503, "E_CAMERA", str(exc))
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+    def _camera_jpeg(self) -> bytes:
+        svc = self.service
+        with svc._lock:
+            capturing = [j for j, c in svc._claims.items() if c.stage == "capture"]
+        if capturing:
+            raise WebError(409, "E_BUSY", f"job {capturing[0]} is capturing with the camera; its "
+                           "frames show in Photos")
+        state = svc.rig.state
+        arc, table = (state.arc, state.table) if state is not None else (0.0, 0.0)
+        if not self._camera_lock.acquire(timeout=5):
+            raise WebError(503, "E_BUSY", "the camera is busy")
+        try:
+            frame = svc.camera.capture(arc, table)
+        finally:
+            self._camera_lock.release()
+        return encode_jpeg(frame.rgb)
+
+    # ------------------------------------------------------------ preview
+
+    async def preview_ws(self, websocket: WebSocket) -> None:
+        """Orbit views of a job's trained object: the page sends {"az", "el", "w", "h",
+        "renderer"}; each is answered by a text {"type": "frame", ...} and the JPEG as bytes.
+        Requests that pile up while one renders are dropped for the newest."""
+        await websocket.accept()
+        job_id = websocket.query_params.get("job", "")
+        try:
+            job = self._job(job_id)
+            if job.run_dir is None:
+                raise WebError(409, "E_STATE", f"job {job.id} has no run folder (a capture only)")
+        except WebError as exc:
+            await websocket.send_text(json.dumps({"type": "error", "err": exc.code, "msg": exc.msg}))
+            await websocket.close(code=4404)
+            return
+        latest: dict[str, Any] = {}
+        wake = asyncio.Event()
+
+        async def read() -> None:
+            while True:
+                text = await websocket.receive_text()
+                try:
+                    latest["req"] = _view_request(text)
+                except WebError as exc:
+                    await websocket.send_text(json.dumps({"type": "error", "err": exc.code, "msg": exc.msg}))
+                    continue
+                wake.set()
+
+        reader = asyncio.create_task(read())
+        try:
+            while not reader.done():
+                waiter = asyncio.create_task(wake.wait())
+                await asyncio.wait({reader, waiter}, return_when=asyncio.FIRST_COMPLETED)
+                waiter.cancel()
+                if reader.done():
+                    break
+                wake.clear()
+                req = latest.pop("req")
+                try:
+                    renderer = await run_in_threadpool(self.previews.get, Path(job.run_dir), req["renderer"])
+                    t = time.perf_counter()
+                    img, graph_s = await run_in_threadpool(renderer.frame, req["az"], req["el"], req["w"], req["h"])
+                    data = await run_in_threadpool(encode_jpeg, img)
+                    total_s = time.perf_counter() - t
+                except PreviewError as exc:
+                    await websocket.send_text(json.dumps({"type": "error", "err": "E_PREVIEW", "msg": str(exc)}))
+                    continue
+                await websocket.send_text(json.dumps({
+                    "type": "frame", "renderer": req["renderer"], "w": req["w"], "h": req["h"],
+                    "az": req["az"], "el": req["el"], "render_ms": round(graph_s * 1000, 1),
+                    "frame_ms": round(total_s * 1000, 1)}))
+                await websocket.send_bytes(data)
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            reader.cancel()
+
     # ------------------------------------------------------------ live
 
     def _on_rig(self, kind: str, obj: Any) -> None:
@@ -288,6 +519,11 @@ class WebServer:
             self.hub.publish(self.rig_view())
         elif kind == "event":
             self.hub.publish({"type": "event", "event": dict(obj.data)})
+
+    def on_progress(self, info: dict[str, Any]) -> None:
+        """A job's progress (a captured frame, a training step with its PSNR) to the page."""
+        if self.hub.queues:
+            self.hub.publish({"type": "progress", "progress": info})
 
     def _on_job(self, job: Any) -> None:
         if self.hub.queues:
@@ -305,3 +541,79 @@ class WebServer:
             pass
         finally:
             self.hub.queues.discard(queue)
+
+
+def _view_request(text: str) -> dict[str, Any]:
+    """One preview request, checked: azimuth and elevation in degrees, a size in range, a
+    renderer; WebError names the first bad value."""
+    try:
+        body = json.loads(text)
+    except ValueError as exc:
+        raise WebError(400, "E_PARSE", f"preview request is not JSON: {exc}") from None
+    if not isinstance(body, dict):
+        raise WebError(400, "E_PARSE", "preview request must be a JSON object")
+    extra = set(body) - {"az", "el", "w", "h", "renderer"}
+    if extra:
+        raise WebError(400, "E_FIELD", f"unknown field {sorted(extra)[0]!r} in a preview request")
+    out: dict[str, Any] = {"renderer": body.get("renderer", "raymarcher")}
+    if out["renderer"] not in RENDERERS:
+        raise WebError(400, "E_FIELD", f"renderer must be one of {', '.join(RENDERERS)}, got "
+                       f"{str(out['renderer'])[:40]!r}")
+    for key, default, lo, hi in (("az", 0.0, -1e6, 1e6), ("el", 30.0, -89.0, 89.0)):
+        value = body.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or not lo <= value <= hi:
+            raise WebError(400, "E_FIELD", f"{key} must be degrees in [{lo:g}, {hi:g}], got {str(value)[:40]}")
+        out[key] = float(value)
+    for key, default in (("w", 160), ("h", 120)):
+        value = body.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int) or not SIZE_RANGE[0] <= value <= SIZE_RANGE[1]:
+            raise WebError(400, "E_FIELD", f"{key} must be {SIZE_RANGE[0]}-{SIZE_RANGE[1]} pixels, "
+                           f"got {str(value)[:40]}")
+        out[key] = value
+    return out
+
+
+def _thumbnail(path: Path, width: int) -> bytes:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise WebError(415, "E_FILE", f"{path.name} is not a readable image")
+    h, w = img.shape[:2]
+    if width < w:
+        img = cv2.resize(img, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    if not ok:
+        raise WebError(500, "E_FILE", f"could not encode a thumbnail of {path.name}")
+    return buf.tobytes()
+
+
+def _training_files(run: Path) -> dict[str, Any]:
+    """The curve, held-out figures, render names and previews a run folder holds so far."""
+    curve: list[dict[str, float]] = []
+    try:
+        with open(run / "metrics.jsonl", encoding="utf-8") as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue  # a line being written
+                if isinstance(row, dict) and isinstance(row.get("psnr"), (int, float)):
+                    curve.append({"step": row.get("step"), "time": row.get("time"), "psnr": row["psnr"]})
+    except OSError:
+        pass
+    if len(curve) > CURVE_POINTS:
+        stride = math.ceil(len(curve) / CURVE_POINTS)
+        curve = curve[::stride] + ([curve[-1]] if (len(curve) - 1) % stride else [])
+    evaluation = None
+    try:
+        data = json.loads((run / "eval.json").read_text())
+        evaluation = {"psnr": data.get("psnr"), "ssim": data.get("ssim"), "n_views": data.get("n_views"),
+                      "views": [{k: v.get(k) for k in ("index", "name", "psnr", "ssim")}
+                                for v in data.get("views", []) if isinstance(v, dict)]}
+    except (OSError, ValueError, AttributeError):
+        pass
+    renders = sorted(p.name for p in (run / "renders").glob("*.png")) if (run / "renders").is_dir() else []
+    previews = [r for r in RENDERERS if (run / "onnx" / f"{r}.onnx").is_file()]
+    return {"curve": curve, "eval": evaluation, "renders": renders, "previews": previews}

@@ -1,35 +1,23 @@
 // The rig's web page: state from the WebSocket, every action a POST to hostd's own checks.
-const $ = (id) => document.getElementById(id);
-let rigState = null;
+import { $, fillJobPicker, getJson, jobs, onJob, post, progress, routeJob, setJob, showError, stage }
+  from "./core.js";
+import * as camera from "./camera.js";
+import * as newScan from "./newscan.js";
+import * as photos from "./photos.js";
+import * as training from "./training.js";
+import * as preview from "./preview.js";
 
-function showError(msg) {
-  const box = $("error");
-  box.textContent = msg || "";
-  box.hidden = !msg;
-}
-
-async function post(path, body) {
-  let res;
-  try {
-    res = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
-                              body: JSON.stringify(body || {}), credentials: "same-origin" });
-  } catch (err) {
-    showError(`hostd did not answer: ${err}`);
-    return null;
-  }
-  const out = await res.json().catch(() => ({ ok: false, err: "E_PARSE", msg: res.statusText }));
-  showError(out.ok ? "" : `${out.err}: ${out.msg}`);
-  return out.ok ? out : null;
-}
+const VIEWS = ["rig", "camera", "new", "scans", "photos", "training", "preview"];
+const views = { camera, new: newScan, photos, training, preview };
+let current = null;
 
 const rig = (op, body) => post(`/api/rig/${op}`, body);
-const jobs = (body) => post("/api/jobs", body);
+const jobOp = (body) => post("/api/jobs", body);
 
 function fmt(v) { return typeof v === "number" ? v.toFixed(2) : "–"; }
 
 function showRig(r) {
   const st = r.state;
-  rigState = st;
   const status = $("rig-status");
   status.textContent = r.online ? "online" : (r.status || "unknown");
   status.className = r.online ? "online" : "offline";
@@ -44,6 +32,7 @@ function showRig(r) {
 function showLimits(l) {
   $("lim-arc").textContent = `[${l.arc_min}, ${l.arc_max}]`;
   $("lim-table").textContent = `[${l.table_min}, ${l.table_max}]`;
+  newScan.setLimits(l);
 }
 
 const jobRows = new Map();
@@ -56,21 +45,31 @@ function jobActions(job) {
   return acts;
 }
 
+function figures(job) {
+  if (typeof job.psnr !== "number") return typeof job.train_psnr === "number" ? `train ${job.train_psnr.toFixed(2)} dB` : "";
+  return `${job.psnr.toFixed(2)} dB / ${typeof job.ssim === "number" ? job.ssim.toFixed(3) : "–"}`;
+}
+
 function showJob(job) {
   let row = jobRows.get(job.job);
   if (!row) {
     row = document.createElement("tr");
     row.dataset.job = job.job;
-    for (let i = 0; i < 5; i++) row.append(document.createElement("td"));
+    for (let i = 0; i < 7; i++) row.append(document.createElement("td"));
     row.children[1].className = "state";
+    row.children[6].className = "folder";
     $("jobs").tBodies[0].prepend(row);
     jobRows.set(job.job, row);
   }
   const stages = (job.stages || []).filter((s) => s.state !== "skipped")
     .map((s) => `${s.name} ${s.state}`).join(", ");
+  const folder = job.run_dir ? `${job.scan_dir}\n${job.run_dir}` : job.scan_dir;
   const cells = [job.job, job.state, `${job.done ?? 0}/${job.total ?? 0}`, stages];
   // Only what changed: a button being clicked must not be replaced under the pointer.
   cells.forEach((text, i) => { if (row.children[i].textContent !== text) row.children[i].textContent = text; });
+  for (const [i, text] of [[5, figures(job)], [6, folder]]) {
+    if (row.children[i].textContent !== text) row.children[i].textContent = text;
+  }
   const acts = jobActions(job).join(" ");
   const td = row.children[4];
   if (td.dataset.acts !== acts) {
@@ -81,11 +80,40 @@ function showJob(job) {
       b.type = "button";
       b.textContent = op;
       b.setAttribute("aria-label", `${op} ${job.job}`);
-      b.addEventListener("click", () => jobs({ op, job: job.job }));
+      b.addEventListener("click", () => jobOp({ op, job: job.job }));
       td.append(b);
     }
   }
 }
+
+// The contact sheet of the chosen scan, once its capture has written the dataset.
+let sheetShown = null;
+function showSheet(force = false) {
+  const id = $("sheet-job").value;
+  const job = jobs.get(id);
+  const img = $("sheet");
+  if (!job) { img.hidden = true; $("sheet-note").textContent = "no scans yet"; return; }
+  const capture = stage(job, "capture");
+  const ready = capture && capture.state === "done";
+  const key = `${id}:${ready}`;
+  if (!force && key === sheetShown) return;
+  sheetShown = key;
+  if (!ready) {
+    img.hidden = true;
+    $("sheet-note").textContent = `${id}: the contact sheet comes when the capture is done (${capture ? capture.state : "no capture"})`;
+    return;
+  }
+  $("sheet-note").textContent = "";
+  img.src = `/api/jobs/${encodeURIComponent(id)}/contact.png?t=${job.updated}`;
+  img.hidden = false;
+}
+
+onJob((job) => {
+  showJob(job);
+  fillJobPicker($("sheet-job"), (j) => j.kind === "scan");
+  if (current === "scans") showSheet();
+});
+$("sheet-job").addEventListener("change", () => showSheet(true));
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
@@ -97,19 +125,26 @@ function connect() {
     if (m.type === "state") {
       showRig(m.rig);
       showLimits(m.limits);
-      m.jobs.slice().reverse().forEach(showJob);
+      m.jobs.slice().reverse().forEach(setJob);
     } else if (m.type === "rig") showRig(m);
-    else if (m.type === "job") showJob(m.job);
+    else if (m.type === "job") setJob(m.job);
+    else if (m.type === "progress") progress(m.progress);
   };
 }
 
 function route() {
-  const view = location.hash === "#scans" ? "scans" : "rig";
-  for (const v of ["rig", "scans"]) {
+  const name = location.hash.slice(1).split("/")[0];
+  const view = VIEWS.includes(name) ? name : "rig";
+  for (const v of VIEWS) {
     $(`view-${v}`).hidden = v !== view;
-    $(`nav-${v}`).toggleAttribute("aria-current", v === view);
-    if (v === view) $(`nav-${v}`).setAttribute("aria-current", "page");
+    const link = $(`nav-${v}`);
+    if (v === view) link.setAttribute("aria-current", "page");
+    else link.removeAttribute("aria-current");
   }
+  if (current !== view && current && views[current] && views[current].hide) views[current].hide();
+  current = view;
+  if (views[view] && views[view].show) views[view].show(routeJob());
+  if (view === "scans") showSheet();
 }
 
 function step() { return Number($("step").value); }
@@ -133,10 +168,11 @@ $("goto").addEventListener("submit", (e) => {
 });
 $("new-scan").addEventListener("submit", async (e) => {
   e.preventDefault();
-  const out = await jobs({ op: "start", views: Number($("views").value),
-                           holdout: Number($("holdout").value), train: $("train").checked });
+  const out = await jobOp({ op: "start", views: Number($("views").value),
+                            holdout: Number($("holdout").value), train: $("train").checked });
   if (out) showError("");
 });
 window.addEventListener("hashchange", route);
+newScan.init();
 route();
 connect();

@@ -1,0 +1,248 @@
+"""The web page's new-scan, photos, scans and camera views in a real headless chromium, against a
+real `hostd run` (embedded broker, rig-sim, simulated camera): the planned poses on the sphere
+with their ETA, a 12-view scan started from the form filling the gallery, the contact sheet, the
+camera's live view, and refusals of bad requests that change nothing.
+
+Set ARCSCAN_SCREENSHOTS=DIR to also write each view's screenshot there (docs/ for the README)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from hostd.config import read_runtime
+from hostd_proc import HostdProc
+
+playwright_api = pytest.importorskip("playwright.sync_api")
+CHROMIUM = shutil.which("chromium")
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make setup)")
+SIZE = ["--size", "64x48"]
+WAIT_MS = 20000
+
+
+@pytest.fixture(scope="module")
+def hostd(tmp_path_factory):
+    h = HostdProc(tmp_path_factory.mktemp("webviews") / "data",
+                  ["--http", "127.0.0.1:0", "--time-scale", "8", *SIZE]).start()
+    yield h
+    h.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with playwright_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
+        yield b
+        b.close()
+
+
+def url_of(hostd: HostdProc) -> str:
+    info = read_runtime(hostd.data_dir)
+    assert info and info.get("http"), f"hostd wrote no web address: {info}"
+    return info["http"]
+
+
+@pytest.fixture
+def page(browser, hostd):
+    context = browser.new_context(viewport={"width": 1000, "height": 900})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda exc: errors.append(str(exc)))
+    pg.goto(url_of(hostd))
+    pg.locator("#link").get_by_text("live").wait_for(timeout=WAIT_MS)
+    yield pg
+    context.close()
+    assert not errors, f"the page threw: {errors}"
+
+
+def expect():
+    return playwright_api.expect
+
+
+def shot(page, tmp_path: Path, name: str) -> None:
+    page.screenshot(path=str(tmp_path / f"{name}.png"), full_page=True)
+    out = os.environ.get("ARCSCAN_SCREENSHOTS")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        shutil.copy(tmp_path / f"{name}.png", Path(out) / f"web-{name}.png")
+
+
+def jobs_listed(hostd: HostdProc) -> int:
+    api = hostd.api()
+    try:
+        return len(api.request("list")["jobs"])
+    finally:
+        api.close()
+
+
+def sphere_colours(page) -> dict[str, int]:
+    """Pixels of the sphere canvas in the training-view blue and the held-out red."""
+    return page.evaluate("""() => {
+        const c = document.getElementById('sphere');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let blue = 0, red = 0;
+        for (let i = 0; i < d.length; i += 4) {
+            if (d[i] < 60 && d[i + 1] > 70 && d[i + 1] < 120 && d[i + 2] > 180) blue++;
+            if (d[i] > 190 && d[i + 1] < 40 && d[i + 2] < 40) red++;
+        }
+        return {blue, red};
+    }""")
+
+
+def test_new_scan_view_draws_the_plan_and_a_bad_value_is_refused_without_queueing(page, hostd, tmp_path):
+    page.click("#nav-new")
+    expect()(page.locator("#view-new")).to_be_visible()
+    page.fill("#plan-views", "10")
+    page.fill("#plan-holdout", "2")
+    expect()(page.locator("#plan-total")).to_have_text("12", timeout=WAIT_MS)
+    expect()(page.locator("#plan-held")).to_have_text("2")
+    expect()(page.locator("#plan-eta")).to_contain_text("about")
+    colours = sphere_colours(page)
+    assert colours["blue"] > 50 and colours["red"] > 10, colours
+    # Turning the sphere moves the poses on it.
+    before = page.evaluate("document.getElementById('sphere').toDataURL()")
+    page.locator("#sphere").focus()
+    page.keyboard.press("ArrowRight")
+    assert page.evaluate("document.getElementById('sphere').toDataURL()") != before
+    # A grid plan out of the rig's limits: the planner's own error, the start button off.
+    page.select_option("#plan-kind", "grid")
+    page.fill("#grid-arc-max", "500")
+    expect()(page.locator("#plan-eta")).to_contain_text("E_PLAN", timeout=WAIT_MS)
+    expect()(page.locator("#plan-eta")).to_contain_text("outside the rig's limits")
+    expect()(page.locator("#plan-start")).to_be_disabled()
+    page.fill("#grid-arc-max", "60")
+    expect()(page.locator("#plan-total")).not_to_have_text("–", timeout=WAIT_MS)
+    # Training settings are checked by the job API too.
+    page.select_option("#plan-kind", "even")
+    page.check("#plan-train")
+    page.fill("#plan-downscale", "0")
+    expect()(page.locator("#plan-eta")).to_contain_text("train.downscale must be at least 1", timeout=WAIT_MS)
+    page.fill("#plan-downscale", "4")
+    expect()(page.locator("#plan-train-eta")).to_contain_text("fast", timeout=WAIT_MS)
+    shot(page, tmp_path, "new-scan")
+    assert jobs_listed(hostd) == 0
+
+
+def test_a_12_view_scan_from_the_form_fills_the_gallery_with_held_out_views_marked(page, hostd, tmp_path):
+    page.click("#nav-new")
+    page.fill("#plan-views", "10")
+    page.fill("#plan-holdout", "2")
+    page.uncheck("#plan-train")
+    page.fill("#plan-name", "web-gallery")
+    expect()(page.locator("#plan-total")).to_have_text("12", timeout=WAIT_MS)
+    page.click("#plan-start")
+    expect()(page.locator("#view-photos")).to_be_visible(timeout=WAIT_MS)
+    job = page.evaluate("decodeURIComponent(location.hash.split('/')[1])")
+    expect()(page.locator("#photos-job")).to_have_value(job)
+    tiles = page.locator("#gallery li")
+    # The gallery fills while the capture runs, not only at its end.
+    expect()(tiles.first).to_be_visible(timeout=WAIT_MS)
+    api = hostd.api()
+    try:
+        seen_while_running = api.request("status", job=job)["job"]["state"]
+    finally:
+        api.close()
+    expect()(tiles).to_have_count(12, timeout=60000)
+    expect()(page.locator("#photos-count")).to_have_text("12 of 12 frames")
+    expect()(page.locator("#gallery li.holdout")).to_have_count(2)
+    expect()(page.locator("#gallery li.holdout").first).to_contain_text("held out")
+    assert seen_while_running in ("queued", "running", "done")
+    page.wait_for_function("[...document.querySelectorAll('#gallery img')].every(i => i.complete && i.naturalWidth > 0)")
+    shot(page, tmp_path, "photos")
+    page.locator("#gallery li button").first.click()
+    expect()(page.locator("#photo-dialog")).to_be_visible()
+    page.wait_for_function("document.getElementById('photo-full').naturalWidth > 0")
+    assert page.evaluate("document.getElementById('photo-full').naturalWidth") == 64  # full size
+    expect()(page.locator("#photo-caption")).to_contain_text("arc")
+    page.keyboard.press("Escape")
+    expect()(page.locator("#photo-dialog")).to_be_hidden()
+
+    # The scans view: the job's folder, and its contact sheet once the capture is done.
+    page.click("#nav-scans")
+    row = page.locator(f"#jobs tbody tr[data-job='{job}']")
+    expect()(row.locator("td.state")).to_have_text("done", timeout=60000)
+    expect()(row.locator("td.folder")).to_contain_text("web-gallery")
+    page.select_option("#sheet-job", job)
+    page.wait_for_function("document.getElementById('sheet').naturalWidth > 0", timeout=WAIT_MS)
+    assert page.evaluate("document.getElementById('sheet').naturalWidth") == 6 * 160  # six columns
+    shot(page, tmp_path, "scans")
+
+
+def test_camera_view_streams_the_simulated_camera_at_a_few_fps(page, tmp_path):
+    page.click("#nav-camera")
+    page.wait_for_function("Number(document.getElementById('camera-img').dataset.frames || 0) >= 4",
+                           timeout=WAIT_MS)
+    assert page.evaluate("document.getElementById('camera-img').naturalWidth") == 64
+    expect()(page.locator("#camera-fps")).to_contain_text("fps")
+    shot(page, tmp_path, "camera")
+    page.uncheck("#camera-live")
+    page.wait_for_timeout(600)
+    frames = page.evaluate("Number(document.getElementById('camera-img').dataset.frames)")
+    page.wait_for_timeout(1000)
+    assert page.evaluate("Number(document.getElementById('camera-img').dataset.frames)") == frames
+
+
+def _get(url: str) -> tuple[int, dict]:
+    try:
+        with urllib.request.urlopen(url, timeout=10) as res:
+            return res.status, {}
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
+
+
+def _post(url: str, data: bytes) -> tuple[int, dict]:
+    req = urllib.request.Request(url, data=data, method="POST", headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as res:
+            return res.status, json.loads(res.read())
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
+
+
+def test_bad_requests_to_the_new_views_get_clear_errors_and_serve_nothing_else(hostd, browser):
+    base = url_of(hostd)
+    count = jobs_listed(hostd)
+    code, body = _post(base + "api/plan", b"{not json")
+    assert code == 400 and body["err"] == "E_PARSE"
+    code, body = _post(base + "api/plan", json.dumps({"views": 5, "holdout": -1}).encode())
+    assert code == 400 and body["err"] == "E_PLAN" and "holdout" in body["msg"]
+    code, body = _post(base + "api/plan", json.dumps({"views": 5, "speed": 3}).encode())
+    assert code == 400 and body["err"] == "E_FIELD" and "'speed'" in body["msg"]
+    code, body = _post(base + "api/plan", json.dumps({"views": 5, "train": False}).encode())
+    assert code == 200 and body["total"] == 5 and len(body["poses"][0]["xyz"]) == 3
+    assert jobs_listed(hostd) == count  # a plan queues nothing
+    code, body = _get(base + "api/jobs/nope/frames")
+    assert code == 404 and body["err"] == "E_JOB"
+    api = hostd.api()
+    try:
+        job = api.request("start", views=2, train=False)["job"]
+    finally:
+        api.close()
+    # Only images inside the job's own folders: no other file of the host.
+    (hostd.data_dir / "secret.png").write_bytes(b"x")
+    for path, err in (("scan/..%2f..%2fsecret.png", "E_FIELD"), ("scan/transforms.json", "E_FIELD"),
+                      ("scan/images/none.png", "E_FILE"), ("disk/x.png", "E_FIELD")):
+        code, body = _get(f"{base}api/jobs/{job}/image/{path}")
+        assert code in (400, 404) and body["err"] == err, (path, code, body)
+    code, body = _get(f"{base}api/jobs/{job}/image/scan/images/frame_00000.png?w=99999")
+    assert code in (400, 404) and body["err"] in ("E_FIELD", "E_FILE")
+    code, body = _get(f"{base}api/jobs/{job}/training")
+    assert code == 409 and body["err"] == "E_STATE"
+    # The preview socket names a bad request and stays open for the next.
+    context = browser.new_context()
+    pg = context.new_page()
+    pg.goto(base)
+    messages = pg.evaluate("""(job) => new Promise((done) => {
+        const ws = new WebSocket(`ws://${location.host}/ws/preview?job=${job}`);
+        const got = [];
+        ws.onmessage = (m) => { got.push(m.data); if (got.length === 1) done(got); };
+        ws.onclose = () => done(got);
+    })""", job)
+    context.close()
+    assert json.loads(messages[0])["err"] == "E_STATE"  # a capture-only job has no previews
