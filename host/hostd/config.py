@@ -113,6 +113,15 @@ class CameraConfig:
 
 
 @dataclass
+class SimConfig:
+    """The simulated rig: ``true_geometry`` (an error-set name such as ``"hobby"`` or a TOML
+    file with a ``[true_geometry]`` table, hostd.geometry.RigErrors) makes the sim camera see an
+    imperfect rig; scans then keep its truth in transforms_true.json. Empty: a perfect rig."""
+
+    true_geometry: str = ""
+
+
+@dataclass
 class ScanConfig:
     arc_step: float = 30.0
     table_step: float = 30.0
@@ -195,6 +204,7 @@ class Config:
     scan: ScanConfig = field(default_factory=ScanConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     http: HttpConfig = field(default_factory=HttpConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
     # Rig geometry and camera calibration, as hostd.geometry.RigGeometry.from_dict reads it.
     geometry: dict[str, Any] = field(default_factory=dict)
     log_format: str = "text"  # "text" or "json"
@@ -291,6 +301,15 @@ def check(config: Config) -> Config:
         raise ConfigError(f"rig.time_scale {config.rig.time_scale} must be > 0")
     if config.camera.width < 16 or config.camera.height < 16:
         raise ConfigError(f"camera size {config.camera.width}x{config.camera.height} is too small")
+    if config.sim.true_geometry:
+        if config.camera.kind != "sim":
+            raise ConfigError(f"sim.true_geometry needs camera.kind 'sim', not {config.camera.kind!r}")
+        from hostd.geometry import GeometryError, load_rig_errors
+
+        try:
+            load_rig_errors(config.sim.true_geometry)
+        except GeometryError as exc:
+            raise ConfigError(f"sim.true_geometry: {exc}") from None
     if config.log_format not in ("text", "json"):
         raise ConfigError(f"log_format {config.log_format!r} must be 'text' or 'json'")
     if not config.broker.embedded:

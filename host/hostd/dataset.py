@@ -231,13 +231,15 @@ class DatasetWriter:
                   arc_cmd: float | None = None, table_cmd: float | None = None,
                   captured_at: datetime | float | str | None = None, holdout: bool = False,
                   alpha: np.ndarray | None = None, extra: dict[str, Any] | None = None,
-                  true_c2w: np.ndarray | None = None, flush: bool = True) -> dict[str, Any]:
+                  true_c2w: np.ndarray | None = None, true_angles: dict[str, float] | None = None,
+                  flush: bool = True) -> dict[str, Any]:
         """Write one frame (alpha, then image, then transforms.json when `flush`) and return its entry.
 
         `arc`/`table` are the angles the rig reported (the pose was computed from them);
         `arc_cmd`/`table_cmd` what was commanded (default: the same). `true_c2w` is where the
         camera really was (a simulated imperfect rig): required when the dataset records the
-        truth (opened with `truth`), refused otherwise; it goes to transforms_true.json only.
+        truth (opened with `truth`), refused otherwise; it goes to transforms_true.json only,
+        with `true_angles` (the true `arc`/`table`).
         """
         if self.meta.get("complete"):
             raise DatasetError(f"{self.folder}: the dataset is complete; frames cannot be added to it")
@@ -253,7 +255,7 @@ class DatasetWriter:
                             captured_at=captured_at, holdout=holdout, extra=extra)
         self._frames.append(entry)
         if self.truth is not None:
-            self.truth.frames.append(true_entry(entry, truth))
+            self.truth.frames.append(true_entry(entry, truth, true_angles))
         self._next = index + 1
         if flush:
             self.flush()
@@ -577,13 +579,24 @@ def _check_frame(folder: Path, path: Path, i: int, entry: Any, cam: Intrinsics, 
     return FrameRecord(file_path, pose, bool(block.get("holdout", False)), entry)
 
 
-def load_dataset(folder: Path | str, check_images: bool = True) -> Dataset:
+def load_truth(folder: Path | str, check_images: bool = True) -> Dataset:
+    """A dataset's transforms_true.json (a simulated imperfect rig's true intrinsics and poses,
+    same frames), checked like `load_dataset`; its `meta` holds the `errors` and `true_geometry`.
+    For evaluation: trainers read transforms.json only."""
+    folder = Path(folder)
+    if not (folder / TRUE_TRANSFORMS).is_file():
+        raise DatasetError(f"{folder / TRUE_TRANSFORMS}: file is missing (the dataset was not made on a simulated "
+                           f"rig with a true geometry)")
+    return load_dataset(folder, check_images, name=TRUE_TRANSFORMS)
+
+
+def load_dataset(folder: Path | str, check_images: bool = True, name: str = TRANSFORMS) -> Dataset:
     """Read and check a dataset folder (or its transforms.json); raise DatasetError at the first
     problem, naming the file and what is wrong."""
     folder = Path(folder)
-    if folder.name == TRANSFORMS:
+    if folder.name == name:
         folder = folder.parent
-    path = folder / TRANSFORMS
+    path = folder / name
     if not folder.is_dir():
         raise DatasetError(f"{folder}: no such dataset folder")
     data = _read_json(path)
@@ -697,5 +710,5 @@ def read_image(dataset: Dataset, frame: FrameRecord) -> np.ndarray:
 
 
 __all__ = ["CAMERA_MODELS", "Dataset", "DatasetError", "DatasetWriter", "FrameRecord", "ScanSink", "TRANSFORMS",
-           "TRUE_TRANSFORMS", "Truth", "encode_png", "frame_entry", "load_dataset", "read_image", "true_entry",
+           "TRUE_TRANSFORMS", "Truth", "encode_png", "frame_entry", "load_dataset", "load_truth", "read_image", "true_entry",
            "write_scan_index"]

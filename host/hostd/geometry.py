@@ -367,3 +367,190 @@ def rig_angles_for_view(azimuth_deg: float, polar_deg: float, geometry: RigGeome
     if found is None:
         raise GeometryError(f"no (arc, table) inside the limits reaches azimuth {az:g}, polar {polar:g} degrees")
     return found[0] - g.arc_zero_deg, found[1] - g.table_zero_deg
+
+
+# ---------------------------------------------------------------------------------------------
+# The imperfect rig: how a real rig differs from its configured geometry (a simulated rig's truth)
+# ---------------------------------------------------------------------------------------------
+
+_ERROR_KEYS = {
+    "": ("arc_radius_mm", "arc_centre_mm", "table_axis_mm", "arc_zero_deg", "table_zero_deg", "arc_backlash_deg"),
+    "servo": ("gain", "curve_deg", "backlash_deg"),
+    "camera": ("focal_error", "cx_px", "cy_px", "k1", "k2", "p1", "p2"),
+}
+
+
+@dataclass(frozen=True)
+class RigErrors:
+    """What the rig really is, as differences from its configured (believed) geometry; lengths in
+    mm, angles in degrees. A `[true_geometry]` table of a TOML file sets them (every key optional,
+    0 = as configured):
+
+    * `arc_radius_mm`: true radius minus the configured one.
+    * `arc_centre_mm`: [x, y, z] of the arc's true pivot minus the configured pivot.
+    * `table_axis_mm`: [x, y] of the turntable's true axis against where the config puts it
+      (world frame at table 0). The world origin is on the true axis, so it moves the arc centre
+      by the opposite amount: physically one parameter with `arc_centre_mm`'s x/y.
+    * `arc_zero_deg`, `table_zero_deg`: added to the configured zeros (endstop, servo horn).
+    * `arc_backlash_deg`: the arc's lost motion; the arc stops half of it short of the target in
+      the direction it last moved.
+    * `[servo]` the turntable servo's response: `gain` (fractional travel error: 0.03 turns 180
+      commanded degrees into 185.4), `curve_deg` (a bow across the travel: + curve_deg *
+      sin(pi * (t - min) / (max - min))), `backlash_deg` (as the arc's).
+    * `[camera]` the lens: `focal_error` (fractional: fl_x and fl_y times 1 + it), `cx_px`,
+      `cy_px` (principal point shift in pixels at the configured size), `k1 k2 p1 p2` (OpenCV
+      distortion, added to the configured).
+    """
+
+    arc_radius_mm: float = 0.0
+    arc_centre_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    table_axis_mm: tuple[float, float] = (0.0, 0.0)
+    arc_zero_deg: float = 0.0
+    table_zero_deg: float = 0.0
+    arc_backlash_deg: float = 0.0
+    servo_gain: float = 0.0
+    servo_curve_deg: float = 0.0
+    servo_backlash_deg: float = 0.0
+    focal_error: float = 0.0
+    cx_px: float = 0.0
+    cy_px: float = 0.0
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:  # float(True) is 1.0: a TOML `true` is a typo, not 1
+            value = getattr(self, name)
+            if isinstance(value, bool) or (isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value)):
+                raise GeometryError(f"true_geometry.{_error_key(name)} must be a number, got {value!r}")
+        for name, size in (("arc_centre_mm", 3), ("table_axis_mm", 2)):
+            where = f"true_geometry.{name}"
+            value = getattr(self, name)
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != size:
+                raise GeometryError(f"{where} must be a list of {size} numbers, got {value!r}")
+            object.__setattr__(self, name, tuple(_finite(where, v) for v in value))
+        for name in self.__dataclass_fields__:
+            if name in ("arc_centre_mm", "table_axis_mm"):
+                continue
+            object.__setattr__(self, name, _finite(f"true_geometry.{_error_key(name)}", getattr(self, name)))
+        for name in ("arc_backlash_deg", "servo_backlash_deg"):
+            if getattr(self, name) < 0:
+                raise GeometryError(f"true_geometry.{_error_key(name)} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("servo_gain", "focal_error"):
+            if not -0.5 < getattr(self, name) < 0.5:
+                raise GeometryError(f"true_geometry.{_error_key(name)} is a fraction and must be within "
+                                    f"(-0.5, 0.5), got {getattr(self, name)!r}")
+
+    @classmethod
+    def from_dict(cls, table: Mapping[str, Any]) -> "RigErrors":
+        """From a `[true_geometry]` table; unknown keys are refused, naming the key."""
+        table = dict(table)
+        _refuse_unknown("true_geometry", table, {*_ERROR_KEYS[""], "servo", "camera"})
+        kwargs: dict[str, Any] = {k: table[k] for k in _ERROR_KEYS[""] if k in table}
+        for sub, prefix in (("servo", "servo_"), ("camera", "")):
+            inner = table.get(sub, {})
+            if not isinstance(inner, Mapping):
+                raise GeometryError(f"true_geometry.{sub} must be a table [true_geometry.{sub}], got {inner!r}")
+            _refuse_unknown(f"true_geometry.{sub}", inner, set(_ERROR_KEYS[sub]))
+            kwargs.update({prefix + k: v for k, v in inner.items()})
+        return cls(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The `[true_geometry]` table that `from_dict` reads back to equal errors."""
+        out: dict[str, Any] = {k: (list(v) if isinstance(v, tuple) else v)
+                               for k, v in ((k, getattr(self, k)) for k in _ERROR_KEYS[""])}
+        out["servo"] = {k: getattr(self, "servo_" + k) for k in _ERROR_KEYS["servo"]}
+        out["camera"] = {k: getattr(self, k) for k in _ERROR_KEYS["camera"]}
+        return out
+
+    def apply(self, believed: RigGeometry) -> RigGeometry:
+        """The true geometry (radius, pivot, zeros, intrinsics) of a rig configured as `believed`;
+        the servo and backlash are angle effects, which `TrueRig` applies."""
+        cam = believed.camera
+        f = 1.0 + self.focal_error
+        camera = replace(cam, fl_x=cam.fl_x * f, fl_y=cam.fl_y * f, cx=cam.cx + self.cx_px, cy=cam.cy + self.cy_px,
+                         k1=cam.k1 + self.k1, k2=cam.k2 + self.k2, p1=cam.p1 + self.p1, p2=cam.p2 + self.p2)
+        centre = tuple(c + d - a for c, d, a in zip(believed.arc_centre_mm, self.arc_centre_mm,
+                                                     (*self.table_axis_mm, 0.0)))
+        return replace(believed, arc_radius_mm=believed.arc_radius_mm + self.arc_radius_mm, arc_centre_mm=centre,
+                       arc_zero_deg=believed.arc_zero_deg + self.arc_zero_deg,
+                       table_zero_deg=believed.table_zero_deg + self.table_zero_deg, camera=camera)
+
+
+def _error_key(field_name: str) -> str:
+    """The `[true_geometry]` key of a RigErrors field (servo_gain -> servo.gain)."""
+    if field_name.startswith("servo_"):
+        return "servo." + field_name[len("servo_"):]
+    if field_name in _ERROR_KEYS["camera"]:
+        return "camera." + field_name
+    return field_name
+
+
+def load_rig_errors(path: Path | str) -> RigErrors:
+    """The `[true_geometry]` table of a TOML file (ERROR_SETS names the files in the repo);
+    every problem names the file and the key."""
+    path = Path(ERROR_SETS.get(str(path), path))
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise GeometryError(f"{path}: true geometry file is missing (or give one of: "
+                            f"{', '.join(sorted(ERROR_SETS))})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise GeometryError(f"{path}: not valid TOML ({exc})") from None
+    if "true_geometry" not in data:
+        raise GeometryError(f"{path}: no [true_geometry] table (the errors of the simulated rig)")
+    try:
+        return RigErrors.from_dict(data["true_geometry"])
+    except (GeometryError, TypeError) as exc:
+        raise GeometryError(f"{path}: {exc}") from None
+
+
+# Error sets kept in the repo, by name: `--true-geometry hobby` is the default hobby-rig set.
+ERROR_SETS = {"hobby": Path(__file__).parent / "simworld" / "hobby_rig_errors.toml"}
+
+
+class TrueRig:
+    """A simulated imperfect rig: where its camera really is when the rig reports (arc, table).
+
+    The rig reports what it commanded (its stepper counts and servo pulses), never where it
+    got to, so the errors show only in the images. Backlash depends on the direction each axis
+    last moved, so `pose` must see the rig's reported angles in the order it visits them (the
+    first move counts as upward). Not thread-safe: one camera, one TrueRig.
+    """
+
+    def __init__(self, believed: RigGeometry, errors: RigErrors) -> None:
+        self.believed = believed
+        self.errors = errors
+        self.geometry = errors.apply(believed)
+        self._last: list[float | None] = [None, None]
+        self._direction = [1.0, 1.0]
+
+    def _backlash(self, axis: int, value: float, lash: float) -> float:
+        last = self._last[axis]
+        if last is not None and abs(value - last) > 1e-9:
+            self._direction[axis] = 1.0 if value > last else -1.0
+        self._last[axis] = value
+        return -0.5 * lash * self._direction[axis]
+
+    def angles(self, arc_deg: float, table_deg: float) -> tuple[float, float]:
+        """The angles the true geometry's kinematics take (its zeros not yet added) for the
+        reported (arc, table): the servo's response and each axis's backlash applied."""
+        e, lim = self.errors, self.believed.limits
+        arc = arc_deg + self._backlash(0, arc_deg, e.arc_backlash_deg)
+        span = lim.table_max - lim.table_min
+        table = table_deg * (1.0 + e.servo_gain) \
+            + e.servo_curve_deg * math.sin(math.pi * (table_deg - lim.table_min) / span) \
+            + self._backlash(1, table_deg, e.servo_backlash_deg)
+        return arc, table
+
+    def pose(self, arc_deg: float, table_deg: float) -> tuple[np.ndarray, dict[str, float]]:
+        """(true camera-to-world, the true angles: `arc` from vertical and `table` from the true
+        home, zeros included) with the rig at the reported (arc, table)."""
+        arc, table = self.angles(arc_deg, table_deg)
+        c2w = camera_to_world(arc, table, self.geometry, check_limits=False)
+        return c2w, {"arc": arc + self.geometry.arc_zero_deg, "table": table + self.geometry.table_zero_deg}
+
+    def record(self) -> dict[str, Any]:
+        """What a dataset's truth file records of the rig: the errors and the true geometry."""
+        return {"errors": self.errors.to_dict(), "true_geometry": self.geometry.to_dict()}

@@ -152,7 +152,7 @@ class Service:
                              retries=cfg.rig.retries, keepalive=cfg.broker.keepalive)
         self.rig.start(timeout=0)
         self.geometry = self._geometry()
-        self.camera = make_camera(cfg.camera, self.geometry).open()
+        self.camera = make_camera(cfg.camera, self.geometry, cfg.sim).open()
         self.sequencer = Sequencer(self.store, self.rig, self.camera,
                                    lambda job, cam: ScanSink(job.scan_dir, cam, self.geometry),
                                    cfg.rig, progress=self._publish_progress)

@@ -9,13 +9,19 @@ from hostd.cameras.base import Camera, CameraError, Capture
 from hostd.config import CameraConfig
 
 
-def make_camera(config: CameraConfig, geometry=None) -> Camera:
-    """The camera the config names, not yet opened."""
+def make_camera(config: CameraConfig, geometry=None, sim=None) -> Camera:
+    """The camera the config names, not yet opened; `sim` (the config's [sim]) may make the
+    simulated rig imperfect (`true_geometry`: an error-set name or a TOML file)."""
     if config.kind == "sim":
         from hostd.cameras.sim import SimCamera
 
+        errors = None
+        if sim is not None and sim.true_geometry:
+            from hostd.geometry import load_rig_errors
+
+            errors = load_rig_errors(sim.true_geometry)
         return SimCamera(config.width, config.height, seed=config.seed, noise=config.noise,
-                         geometry=geometry, object_name=config.object)
+                         geometry=geometry, object_name=config.object, true_errors=errors)
     if config.kind == "usb":
         from hostd.cameras.usb import UsbCamera
 

@@ -1,7 +1,11 @@
 """The simulated camera: renders a simulated object (the gear by default) from the pose the rig *reports*.
 
 Using the reported angles (not the commanded ones) means a rig that stops short shows up in the
-images exactly as a real camera would show it. It never moves the rig and never writes files.
+images exactly as a real camera would show it. With `true_errors` it is an imperfect rig: the
+images come from where the camera really is (hostd.geometry.TrueRig: the true radius, pivot,
+zeros, servo response, backlash and lens), while `intrinsics` stays the configured camera; each
+capture's info carries the truth (`truth`) for the dataset's transforms_true.json. It never
+moves the rig and never writes files.
 """
 
 from __future__ import annotations
@@ -10,22 +14,24 @@ import time
 from typing import Any
 
 from hostd.cameras.base import Camera, Capture
-from hostd.geometry import Intrinsics, RigGeometry, camera_to_world
+from hostd.geometry import Intrinsics, RigErrors, RigGeometry, TrueRig, camera_to_world
 
 
 class SimCamera(Camera):
     """``object_name`` picks the simulated object and ``seed`` its member of the family;
-    ``noise`` adds read noise like a real sensor."""
+    ``noise`` adds read noise like a real sensor; ``true_errors`` makes the rig imperfect."""
 
     kind = "sim"
 
     def __init__(self, width: int = 640, height: int = 480, seed: int = 0, noise: bool = True,
-                 geometry: RigGeometry | None = None, object_name: str = "gear") -> None:
+                 geometry: RigGeometry | None = None, object_name: str = "gear",
+                 true_errors: RigErrors | None = None) -> None:
         from hostd.simworld.objects import make_object
 
         self.width, self.height, self.seed, self.noise = width, height, seed, noise
         self.object = make_object(object_name, seed)  # an unknown name fails here, before any capture
         self.geometry = geometry or RigGeometry()
+        self.true_rig = None if true_errors is None else TrueRig(self.geometry, true_errors)
         self._world = None
         self._frames = 0
 
@@ -41,12 +47,26 @@ class SimCamera(Camera):
 
         self.open()
         # The reported pose can sit a hair outside the soft limits (step rounding).
-        c2w = camera_to_world(arc, table, self.geometry, check_limits=False)
+        info: dict[str, Any] = {"camera": "sim", "seed": self.seed}
+        if self.true_rig is None:
+            c2w, intrinsics = camera_to_world(arc, table, self.geometry, check_limits=False), self.intrinsics
+        else:
+            c2w, angles = self.true_rig.pose(arc, table)
+            intrinsics = self.true_rig.geometry.camera.scaled(self.width, self.height)
+            info["truth"] = {"transform_matrix": c2w.tolist(), **angles}
         options = RenderOptions(noise_sigma=1.5 if self.noise else 0.0)
         self._frames += 1
-        t = time.time()
-        frame = self._world.render(c2w, self.intrinsics, options, seed=self.seed * 100003 + self._frames)
-        return Capture(frame.rgb, frame.alpha, {"camera": "sim", "time": t, "seed": self.seed})
+        info["time"] = time.time()
+        frame = self._world.render(c2w, intrinsics, options, seed=self.seed * 100003 + self._frames)
+        return Capture(frame.rgb, frame.alpha, info)
+
+    def truth(self) -> Any:
+        """A hostd.dataset.Truth (no frames yet) when the rig is imperfect, else None."""
+        if self.true_rig is None:
+            return None
+        from hostd.dataset import Truth
+
+        return Truth(self.true_rig.geometry.camera.scaled(self.width, self.height), self.true_rig.record())
 
     def scene_info(self) -> dict[str, Any]:
         from hostd.simworld.scene import SimWorld

@@ -54,6 +54,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--holdout", type=_positive, default=0, help="extra held-out views for evaluation")
     synth.add_argument("--noise", type=float, default=1.0, help="sensor read noise, 8-bit levels (default 1)")
     synth.add_argument("--geometry", default=None, help="TOML file with a [geometry] section (default: the research rig)")
+    synth.add_argument("--true-geometry", default=None, metavar="FILE",
+                       help="an imperfect rig: a TOML file with a [true_geometry] table of its errors, or 'hobby' "
+                            "(the default error set); images come from the true poses, transforms.json keeps the "
+                            "configured ones and transforms_true.json the truth (for evaluation only)")
     synth.set_defaults(func=run_synth)
 
     dataset = subparsers.add_parser("dataset", help="inspect datasets on disk")
@@ -70,8 +74,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from hostd.dataset import DatasetWriter
-    from hostd.geometry import camera_to_world, load_geometry
+    from hostd.dataset import DatasetWriter, Truth
+    from hostd.geometry import TrueRig, camera_to_world, load_geometry, load_rig_errors
     from hostd.simworld import RenderOptions, SimWorld
     from hostd.simworld.objects import make_object
     from hostd.planner import ring_holdouts, ring_poses
@@ -83,12 +87,19 @@ def run_synth(args: argparse.Namespace) -> int:
     held = ring_holdouts(args.holdout, geometry, n_grid=args.views)
     plan = [(a, t, False) for a, t in grid] + [(a, t, True) for a, t in held]
     obj = make_object(args.object, args.seed)
+    true_rig = truth = None
+    if args.true_geometry:
+        true_rig = TrueRig(geometry, load_rig_errors(args.true_geometry))
+        truth = Truth(true_rig.geometry.camera.scaled(width, height), true_rig.record())
+    # The true poses of the whole plan, in the order the rig would visit it (backlash depends on
+    # the last move), so a resumed synth gives every frame the pose the first run would have.
+    true_poses = [true_rig.pose(a, t) if true_rig else None for a, t, _ in plan]
     source = {"kind": "synth", "seed": args.seed, "views": args.views, "holdout": args.holdout,
               "noise": args.noise}
     # The gear's datasets keep their `gear` block; every object records its name and dimensions.
     source.update({"gear": obj.params} if obj.name == "gear" else {"object": obj.name, "params": obj.params})
     writer = DatasetWriter.open(args.out, intrinsics, {
-        "source": source, "geometry": geometry.to_dict(), **SimWorld.dataset_info(obj)})
+        "source": source, "geometry": geometry.to_dict(), **SimWorld.dataset_info(obj)}, truth=truth)
     done = {(f["arcscan"]["arc_cmd"], f["arcscan"]["table_cmd"], f["arcscan"]["holdout"]) for f in writer.frames}
     todo = [(i, *p) for i, p in enumerate(plan) if p not in done]
     if done:
@@ -100,9 +111,11 @@ def run_synth(args: argparse.Namespace) -> int:
               dynamic_ncols=True, mininterval=0.5) as bar:
         for index, arc, table, holdout in todo:
             c2w = camera_to_world(arc, table, geometry)
-            frame = world.render(c2w, intrinsics, options, seed=args.seed * 100003 + index)
+            true_c2w, true_angles = true_poses[index] or (None, None)
+            frame = world.render(c2w if truth is None else true_c2w, intrinsics if truth is None else truth.intrinsics,
+                                 options, seed=args.seed * 100003 + index)
             writer.add_frame(frame.rgb, c2w, arc=arc, table=table, holdout=holdout, alpha=frame.alpha,
-                             extra={"exposure": frame.exposure})
+                             extra={"exposure": frame.exposure}, true_c2w=true_c2w, true_angles=true_angles)
             bar.update(1)
     writer.finish()
     from hostd.atomic import atomic_write_bytes
@@ -110,7 +123,8 @@ def run_synth(args: argparse.Namespace) -> int:
 
     sheet = atomic_write_bytes(writer.folder / SHEET, encode_png(contact_sheet(load_dataset(writer.folder))))
     print(f"wrote {len(plan)} views ({len(held)} held out) at {width}x{height} to {args.out} "
-          f"in {time.monotonic() - t0:.1f} s; object {obj.name} seed {obj.seed}; contact sheet {sheet}")
+          f"in {time.monotonic() - t0:.1f} s; object {obj.name} seed {obj.seed}; contact sheet {sheet}"
+          + ("" if truth is None else f"; true poses in {writer.folder / 'transforms_true.json'}"))
     return 0
 
 
