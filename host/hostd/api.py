@@ -87,11 +87,18 @@ def decode_request(payload: bytes) -> Any:
     if len(payload) > MAX_REQUEST_BYTES:
         raise ApiError("E_PARSE", f"request is {len(payload)} bytes; at most {MAX_REQUEST_BYTES}")
     try:
-        return json.loads(payload)
+        request = json.loads(payload)
+        # A lone surrogate ("\ud800") is valid JSON but no text: it would fail deep inside
+        # (SQLite, a file name) instead of here.
+        json.dumps(request, ensure_ascii=False).encode("utf-8")
     except RecursionError:
         raise ApiError("E_PARSE", "request is nested too deeply") from None
+    except UnicodeEncodeError:
+        raise ApiError("E_PARSE", "request holds an unpaired UTF-16 surrogate "
+                       "(\\ud800-\\udfff)") from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise ApiError("E_PARSE", f"request is not JSON: {exc}") from None
+    return request
 
 
 def request_id(request: Any) -> str | None:
@@ -314,6 +321,8 @@ class JobApi:
             return None
         if not isinstance(job_id, str):
             raise ApiError("E_FIELD", f"{field_name} must be a job id string")
+        if len(job_id) > MAX_ID_CHARS:  # no job has such an id; never echo it whole
+            raise ApiError("E_JOB", f"no job {shown(job_id)}")
         try:
             return self.store.get(job_id)
         except JobError as exc:

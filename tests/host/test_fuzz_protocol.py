@@ -9,7 +9,7 @@ import json
 import threading
 
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from hostd import protocol
@@ -21,13 +21,14 @@ HOSTILE_TEXT = st.one_of(
     st.sampled_from(["../", "../../etc/passwd", "\x00", "a\x00b", "\u202e", "\ud800", "é☃😀",
                      "%s%n", "\\", '"', "x" * 600, "x" * 10_000, " ", "", "NaN", "1e999"]),
 )
-NUMBERS = st.one_of(st.integers(min_value=-(10 ** 30), max_value=10 ** 30),
+NUMBERS = st.one_of(st.integers(min_value=-(10 ** 30), max_value=10 ** 30), st.integers(-200, 400),
                     st.floats(allow_nan=False, allow_infinity=False), st.just(1e308))
 SCALARS = st.one_of(st.none(), st.booleans(), NUMBERS, HOSTILE_TEXT)
 JSON = st.recursive(SCALARS, lambda inner: st.one_of(
     st.lists(inner, max_size=6), st.dictionaries(HOSTILE_TEXT, inner, max_size=6)),
     max_leaves=30)
 FIELD_NAMES = st.sampled_from(["arc", "table", "speed", "config", "id", "op", "x"])
+GOOD_IDS = st.text(alphabet="abcXYZ019_.-", min_size=1, max_size=16)
 IDS = st.one_of(st.text(alphabet="abcXYZ019_.-", min_size=1, max_size=16), HOSTILE_TEXT,
                 st.integers(), st.none())
 CONFIG = st.dictionaries(st.one_of(st.sampled_from(sorted(protocol.CONFIG_KEYS)), HOSTILE_TEXT),
@@ -36,12 +37,16 @@ CONFIG = st.dictionaries(st.one_of(st.sampled_from(sorted(protocol.CONFIG_KEYS))
 
 @st.composite
 def commands(draw) -> dict:
-    """Command-shaped objects: mostly right keys, values of any type or range."""
-    body: dict = {"id": draw(IDS)}
-    body["op"] = draw(st.one_of(st.sampled_from(OPS), HOSTILE_TEXT))
-    for name in draw(st.lists(FIELD_NAMES, max_size=3, unique=True)):
+    """Command-shaped objects, mostly one wrong thing deep: a good id and a known op most of the
+    time, the op's own fields (now and then others), values of any type or range."""
+    roll = draw(st.integers(0, 9))
+    body: dict = {"id": draw(IDS) if roll == 0 else draw(GOOD_IDS)}
+    body["op"] = draw(HOSTILE_TEXT) if roll == 1 else draw(st.sampled_from(OPS))
+    own = sorted(protocol._OP_FIELDS.get(body["op"], ()))
+    names = FIELD_NAMES if roll == 2 or not own else st.sampled_from(own)
+    for name in draw(st.lists(names, max_size=3, unique=True)):
         body[name] = draw(CONFIG if name == "config" else st.one_of(NUMBERS, JSON))
-    if draw(st.booleans()):
+    if roll == 3:
         body.pop("id", None)
     return body
 
@@ -53,6 +58,8 @@ def _as_bytes(body: object) -> bytes:
 PAYLOADS = st.one_of(
     st.binary(max_size=700),
     JSON.map(_as_bytes),
+    commands().map(_as_bytes),
+    commands().map(_as_bytes),
     commands().map(_as_bytes),
     st.binary(min_size=1, max_size=40).map(lambda b: b'{"id":"a","op":"ping"' + b),
     st.integers(min_value=1, max_value=20_000).map(lambda n: b"[" * n + b"]" * n),
@@ -154,6 +161,7 @@ def test_rig_sim_answers_any_payload_as_the_codec_does_and_keeps_its_state(rig, 
     assume(verdict.get("id") is None or verdict["id"] not in log.used)
     if verdict.get("id"):
         log.used.add(verdict["id"])
+    event("ok" if verdict["ok"] else verdict["err"])
     acks = log.acks_for(payload)
     if verdict.get("err") == "E_TOO_LONG":
         # Over the rig's buffer the broker may cut the packet short of the rig: one refusal or none.
