@@ -1,0 +1,440 @@
+"""Soak: real hostd, mosquitto and rig-sim scanning job after job for a while, under random
+faults from a seeded schedule; then every job and every frame is checked, and a table printed.
+
+    .venv/bin/python bench/soak.py --seconds 600 --seed 1            # about 8 rig-hours at 50x
+    .venv/bin/python bench/soak.py --seconds 30 --seed 3 --json       # the short one in make test
+
+Faults: hostd kill -9 and SIGTERM, hostd frozen (SIGSTOP), broker restart and broker frozen,
+rig-sim kill -9 (power cut), reboot (clean stop) and frozen (a stalled socket: past its
+keepalive the broker drops it), and an e-stop from another client. After the run: each job in a
+named final state; every frame the store says is written is on disk once with its sha256, no
+image the store does not know; done scans load as verified datasets; no temp file; no process
+left. The soak only restarts what it broke and resumes what an operator would (after an e-stop:
+reset, then resume); it never touches the data dir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+from hostd import protocol
+from hostd.api import ApiClient
+from hostd.broker import EmbeddedBroker
+from hostd.config import read_runtime
+from hostd.dataset import DatasetError, load_dataset, sha256_file
+from hostd.jobs import JobStore
+from hostd.mqttclient import new_client
+from hostd.rig.sim import RigSim
+
+VENV_BIN = Path(sys.executable).parent
+FINAL = ("done", "failed", "cancelled")
+FAULTS = ("hostd_kill9", "hostd_sigterm", "hostd_freeze", "broker_restart", "broker_freeze",
+          "rig_kill9", "rig_reboot", "rig_freeze", "estop")
+LABELS = {
+    "hostd_kill9": "hostd kill -9", "hostd_sigterm": "hostd SIGTERM",
+    "hostd_freeze": "hostd frozen 0.2-2 s", "broker_restart": "broker restart",
+    "broker_freeze": "broker frozen 0.2-2 s", "rig_kill9": "rig-sim kill -9 (power cut)",
+    "rig_reboot": "rig-sim reboot (clean)", "rig_freeze": "rig-sim frozen 0.2-4 s (stalled link)",
+    "estop": "e-stop, then reset + resume",
+}
+
+
+class Hostd:
+    """`hostd run` on the soak's broker and rig; started and waited on until its API answers."""
+
+    def __init__(self, data: Path, broker: str, rig_id: str, time_scale: float) -> None:
+        self.data, self.broker = data, broker
+        self.args = [str(VENV_BIN / "hostd"), "run", "--data-dir", str(data), "--broker", broker,
+                     "--rig", "mqtt", "--rig-id", rig_id, "--time-scale", f"{time_scale:g}",
+                     "--size", "160x120", "--http", "off"]
+        self.proc: subprocess.Popen | None = None
+        self.starts = 0
+
+    def start(self, timeout: float = 90.0) -> None:
+        self.data.mkdir(parents=True, exist_ok=True)
+        (self.data / "hostd.toml").write_text("[pipeline]\ntrain = false\n")
+        with (self.data / "hostd-soak.log").open("ab") as log:
+            self.proc = subprocess.Popen(self.args, stdout=log, stderr=subprocess.STDOUT,
+                                         start_new_session=True)
+        self.starts += 1
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"hostd exited with {self.proc.returncode}; see "
+                                   f"{self.data / 'hostd-soak.log'}")
+            info = read_runtime(self.data)
+            if info and info.get("pid") == self.proc.pid:
+                return
+            time.sleep(0.1)
+        raise RuntimeError(f"hostd did not come up in {timeout}s")
+
+    def signal(self, sig: int) -> None:
+        if self.proc and self.proc.poll() is None:
+            os.kill(self.proc.pid, sig)
+
+    def stop(self, timeout: float = 60.0) -> int:
+        if self.proc is None or self.proc.poll() is not None:
+            return self.proc.returncode if self.proc else 0
+        self.proc.send_signal(signal.SIGCONT)
+        self.proc.terminate()
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+class RigWatch:
+    """The rig's retained state and status, and a way to send it a command as another client."""
+
+    def __init__(self, broker: EmbeddedBroker, rig_id: str) -> None:
+        self.rig_id, self.mode, self.status = rig_id, None, None
+        self.acks: dict[str, dict] = {}
+        self.cond = threading.Condition()
+        self.n = 0
+        self.c = new_client(f"soak-watch-{os.getpid()}")
+        self.c.on_connect = lambda c, u, f, rc, p: c.subscribe(
+            [(protocol.topic(rig_id, n), 1) for n in ("state", "status", "ack")])
+        self.c.on_message = self._on_message
+        self.c.reconnect_delay_set(0.1, 1.0)
+        self.c.connect(broker.host, broker.port, keepalive=10)
+        self.c.loop_start()
+
+    def _on_message(self, c, userdata, msg) -> None:
+        name = msg.topic.rsplit("/", 1)[-1]
+        with self.cond:
+            if name == "status":
+                self.status = msg.payload.decode(errors="replace")
+            elif name == "state":
+                try:
+                    self.mode = json.loads(msg.payload).get("mode")
+                except ValueError:
+                    pass
+            elif name == "ack":
+                try:
+                    body = json.loads(msg.payload)
+                    self.acks[str(body.get("id"))] = body
+                except ValueError:
+                    pass
+            self.cond.notify_all()
+
+    def send(self, op: str, timeout: float = 5.0) -> dict | None:
+        self.n += 1
+        cid = f"soak{self.n}"
+        self.c.publish(protocol.topic(self.rig_id, "cmd"), protocol.encode_command(op, cid), qos=1)
+        with self.cond:
+            self.cond.wait_for(lambda: cid in self.acks, timeout)
+            return self.acks.get(cid)
+
+    def close(self) -> None:
+        self.c.loop_stop()
+        self.c.disconnect()
+
+
+class Soak:
+    def __init__(self, args: argparse.Namespace, work: Path) -> None:
+        self.args, self.work = args, work
+        self.rng = random.Random(args.seed)
+        self.rig_id = f"soak-{args.seed}-{os.getpid()}"[:32]
+        self.broker = EmbeddedBroker(folder=work / "broker")
+        self.faults = Counter()
+        self.recovery: dict[str, list[float]] = defaultdict(list)
+        self.pending: list[tuple[str, float]] = []  # faults waiting for the next frame
+        self.notes: list[str] = []
+        self.submitted: list[str] = []
+        self.resumes = Counter()
+        self.api: ApiClient | None = None
+        self.frames_seen = 0
+
+    # ------------------------------------------------------------------ processes
+    def start(self) -> None:
+        self.broker.start()
+        self.sim = RigSim(self.broker.address, self.rig_id, self.args.time_scale,
+                          log_path=self.work / "rig-sim.log")
+        self.sim.start()
+        self.hostd = Hostd(self.work / "data", self.broker.address, self.rig_id,
+                           self.args.time_scale)
+        self.hostd.start()
+        self.watch = RigWatch(self.broker, self.rig_id)
+
+    def _api(self) -> ApiClient | None:
+        if self.api is None:
+            try:
+                self.api = ApiClient(self.broker.host, self.broker.port).connect(timeout=2)
+            except Exception:
+                self.api = None
+        return self.api
+
+    def request(self, op: str, **fields) -> dict | None:
+        api = self._api()
+        if api is None:
+            return None
+        try:
+            return api.request(op, timeout=3, **fields)
+        except Exception:
+            return None
+
+    # ------------------------------------------------------------------ faults
+    def inject(self, kind: str) -> None:
+        rng = self.rng
+        if kind == "hostd_kill9":
+            self.hostd.signal(signal.SIGKILL)
+            self.hostd.proc.wait()
+            self.hostd.start()
+        elif kind == "hostd_sigterm":
+            code = self.hostd.stop()
+            if code != 0:
+                self.notes.append(f"hostd exited {code} on SIGTERM")
+            self.hostd.start()
+        elif kind == "hostd_freeze":
+            self._freeze(self.hostd.proc.pid, rng.uniform(0.2, 2.0))
+        elif kind == "broker_restart":
+            self.broker.stop()
+            time.sleep(rng.uniform(0.1, 1.5))
+            self.broker.start()
+        elif kind == "broker_freeze":
+            self._freeze(self.broker.proc.pid, rng.uniform(0.2, 2.0))
+        elif kind == "rig_kill9":
+            self.sim.kill()
+            time.sleep(rng.uniform(0.1, 1.0))
+            self.sim.start()
+        elif kind == "rig_reboot":
+            self.sim.stop()
+            self.sim.start()
+        elif kind == "rig_freeze":
+            self._freeze(self.sim.proc.pid, rng.uniform(0.2, 4.0))
+        elif kind == "estop":
+            self.watch.send("estop")
+        self.faults[kind] += 1
+        self.pending.append((kind, time.monotonic()))
+
+    @staticmethod
+    def _freeze(pid: int, seconds: float) -> None:
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            time.sleep(seconds)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+
+    # ------------------------------------------------------------------ the operator
+    def tend(self, submit: bool) -> list[dict]:
+        """Resume what stopped, keep the queue full, note progress; the job records."""
+        for proc, name in ((self.hostd.proc, "hostd"), (self.sim.proc, "rig-sim"),
+                           (self.broker.proc, "broker")):
+            if proc is None or proc.poll() is not None:
+                self.notes.append(f"{name} exited on its own ({proc and proc.returncode})")
+                {"hostd": self.hostd.start, "rig-sim": self.sim.start,
+                 "broker": self.broker.start}[name]()
+        listed = self.request("list", limit=1000)
+        if listed is None:
+            return []
+        jobs = listed.get("jobs", [])
+        frames = sum(j.get("done", 0) for j in jobs)
+        if frames > self.frames_seen:
+            now = time.monotonic()
+            for kind, at in self.pending:
+                self.recovery[kind].append(now - at)
+            self.pending.clear()
+            self.frames_seen = frames
+        stuck = [j for j in jobs if j["state"] in ("stopped", "paused")]
+        if stuck and self.watch.mode in ("estop", "fault"):
+            self.watch.send("reset")
+        for j in stuck:
+            if self.request("resume", job=j["job"]) is not None:
+                self.resumes[j["state"]] += 1
+        active = [j for j in jobs if j["state"] not in FINAL]
+        if submit and len(active) < self.args.depth:
+            n = len(self.submitted)
+            ack = self.request("start", views=self.args.views, name=f"soak-{n:04d}", train=False)
+            if ack and ack.get("job"):
+                self.submitted.append(ack["job"])
+        return jobs
+
+    def run(self) -> dict:
+        t0 = time.monotonic()
+        end = t0 + self.args.seconds
+        kinds = self.args.faults
+        # Every kind once first (in a seeded order), so a short run still meets each of them.
+        first = self.rng.sample(kinds, len(kinds))
+        next_fault = t0 + self.rng.expovariate(1 / self.args.mean_gap)
+        while time.monotonic() < end:
+            self.tend(submit=True)
+            if time.monotonic() >= next_fault:
+                self.inject(first.pop(0) if first else self.rng.choice(kinds))
+                next_fault = time.monotonic() + self.rng.expovariate(1 / self.args.mean_gap)
+            time.sleep(0.2)
+        # Drain: no new jobs, no new faults; resume until every job has ended.
+        drain_end = time.monotonic() + self.args.drain
+        jobs: list[dict] = []
+        while time.monotonic() < drain_end:
+            jobs = self.tend(submit=False)
+            if jobs and len(jobs) >= len(self.submitted) and all(j["state"] in FINAL for j in jobs):
+                break
+            time.sleep(0.2)
+        wall = time.monotonic() - t0
+        if self.api:
+            self.api.close()
+        self.watch.close()
+        code = self.hostd.stop()
+        if code != 0:
+            self.notes.append(f"hostd exited {code} at the end")
+        self.sim.stop()
+        self.broker.stop()
+        return self.check(wall)
+
+    # ------------------------------------------------------------------ the verdict
+    def check(self, wall: float) -> dict:
+        data = self.work / "data"
+        store = JobStore(data / "jobs.sqlite")
+        jobs = store.list(limit=100_000)
+        states = Counter(j.state for j in jobs)
+        frames = lost = duplicated = inconsistent = bad_datasets = 0
+        problems: list[str] = []
+        for job in jobs:
+            rows = [r for r in store.frames(job.id) if r.written]
+            files = [r.file for r in rows]
+            if len(set(files)) != len(files) or len({r.index for r in rows}) != len(rows):
+                duplicated += len(files) - len(set(files))
+                problems.append(f"{job.id}: a frame recorded twice")
+            if job.written != len(rows):
+                inconsistent += 1
+                problems.append(f"{job.id}: written {job.written} but {len(rows)} frame rows")
+            for r in rows:
+                path = job.scan_dir / r.file
+                if not path.is_file() or sha256_file(path) != r.sha256:
+                    lost += 1
+                    problems.append(f"{job.id}: {r.file} missing or changed")
+            images = job.scan_dir / "images"
+            on_disk = {p.name for p in images.iterdir()} if images.is_dir() else set()
+            stray = on_disk - {Path(f).name for f in files}
+            duplicated += len(stray)
+            if stray:
+                problems.append(f"{job.id}: images the store does not know: {sorted(stray)[:3]}")
+            frames += len(rows)
+            if job.state == "done":
+                try:
+                    ds = load_dataset(job.scan_dir)
+                    if not ds.complete or len(ds.frames) != job.total:
+                        raise DatasetError(f"{len(ds.frames)} of {job.total} frames")
+                except DatasetError as exc:
+                    bad_datasets += 1
+                    problems.append(f"{job.id}: dataset does not verify: {exc}")
+        temp = [str(p) for p in data.rglob("*.tmp")]
+        orphans = _processes_naming(str(data), str(self.work / "broker"), self.rig_id)
+        unfinished = sum(n for s, n in states.items() if s not in FINAL)
+        return {
+            "seed": self.args.seed, "wall_s": round(wall, 1), "time_scale": self.args.time_scale,
+            "rig_hours": round(wall * self.args.time_scale / 3600, 2),
+            "faults": dict(self.faults), "faults_total": sum(self.faults.values()),
+            "recovery_s": {k: {"median": round(statistics.median(v), 2),
+                               "max": round(max(v), 2), "n": len(v)}
+                           for k, v in self.recovery.items()},
+            "unrecovered_at_end": len(self.pending),
+            "jobs": dict(states), "jobs_total": len(jobs), "unfinished": unfinished,
+            "resumes": dict(self.resumes), "frames": frames, "lost": lost,
+            "duplicated": duplicated, "inconsistent": inconsistent, "bad_datasets": bad_datasets,
+            "temp_files": len(temp), "orphans": len(orphans), "hostd_starts": self.hostd.starts,
+            "notes": self.notes, "problems": problems[:20],
+            "ok": not (lost or duplicated or inconsistent or bad_datasets or temp or orphans
+                       or unfinished or self.notes),
+        }
+
+
+def _processes_naming(*needles: str) -> list[int]:
+    """Live processes whose command line holds one of `needles` (ours: nobody else's has them),
+    the soak itself and whatever started it left out."""
+    ours, pid = set(), os.getpid()
+    while pid > 1:
+        ours.add(pid)
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            break
+    out = []
+    for task in Path("/proc").glob("[0-9]*"):
+        try:
+            cmd = (task / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (task / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        if int(task.name) not in ours and state != "Z" and any(n in cmd for n in needles):
+            out.append(int(task.name))
+    return out
+
+
+def print_table(r: dict) -> None:
+    print(f"soak: seed {r['seed']}, {r['wall_s']:.0f} s at time scale {r['time_scale']:g} = "
+          f"{r['rig_hours']} rig-hours, {r['faults_total']} faults, hostd started "
+          f"{r['hostd_starts']} times")
+    print(f"| fault | injected | recovered (next frame) median / max s |")
+    print("| --- | --- | --- |")
+    for kind in FAULTS:
+        if kind not in r["faults"]:
+            continue
+        rec = r["recovery_s"].get(kind)
+        shown = f"{rec['median']} / {rec['max']} ({rec['n']})" if rec else "-"
+        print(f"| {LABELS[kind]} | {r['faults'][kind]} | {shown} |")
+    jobs = ", ".join(f"{n} {s}" for s, n in sorted(r["jobs"].items()))
+    print(f"jobs: {r['jobs_total']} ({jobs}); resumed {sum(r['resumes'].values())} times; "
+          f"frames {r['frames']}")
+    print(f"lost {r['lost']}, duplicated {r['duplicated']}, store inconsistent {r['inconsistent']}, "
+          f"datasets failing {r['bad_datasets']}, unfinished {r['unfinished']}, "
+          f"temp files {r['temp_files']}, orphan processes {r['orphans']}")
+    for line in r["notes"] + r["problems"]:
+        print(f"  ! {line}")
+    print("PASS" if r["ok"] else "FAIL")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=600.0, help="wall time with faults")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--time-scale", type=float, default=50.0)
+    p.add_argument("--views", type=int, default=12, help="views per scan")
+    p.add_argument("--depth", type=int, default=2, help="jobs kept queued or running")
+    p.add_argument("--mean-gap", type=float, default=2.5, help="mean seconds between faults")
+    p.add_argument("--faults", default=",".join(FAULTS), help="kinds to draw from")
+    p.add_argument("--drain", type=float, default=120.0, help="seconds for jobs to end after")
+    p.add_argument("--work", help="folder for the run (default: a temp folder, removed)")
+    p.add_argument("--keep", action="store_true", help="keep the temp folder")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    args = p.parse_args(argv)
+    args.faults = [f.strip() for f in args.faults.split(",") if f.strip()]
+    unknown = sorted(set(args.faults) - set(FAULTS))
+    if unknown:
+        p.error(f"unknown fault {unknown[0]!r}; known: {', '.join(FAULTS)}")
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="arcscan-soak-"))
+    soak = Soak(args, work)
+    try:
+        soak.start()
+        result = soak.run()
+    finally:
+        for stop in (lambda: soak.hostd.stop(), lambda: soak.sim.stop(), soak.broker.stop):
+            try:
+                stop()
+            except Exception:
+                pass
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print_table(result)
+    if not args.work and not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0 if result["ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

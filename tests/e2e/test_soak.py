@@ -1,0 +1,30 @@
+"""The soak, short: bench/soak.py for 25 s of faults (each kind at least once) drawn from a fixed seed (hostd, broker and
+rig-sim killed, frozen and restarted, an e-stop), then every job must have ended with every
+frame on disk once, nothing left behind."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+SOAK = Path(__file__).resolve().parents[2] / "bench" / "soak.py"
+sys.path.insert(0, str(SOAK.parent))
+
+
+def test_short_soak_survives_every_fault_kind_with_nothing_lost(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(SOAK), "--seconds", "25", "--seed", "7", "--mean-gap", "1.0",
+         "--views", "8", "--drain", "30", "--work", str(tmp_path / "soak"), "--json"],
+        capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip(), out.stderr[-2000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    from soak import FAULTS
+
+    assert set(r["faults"]) == set(FAULTS), r  # each kind at least once
+    assert r["jobs"].get("done", 0) >= 1 and r["unfinished"] == 0, r
+    assert (r["lost"], r["duplicated"], r["inconsistent"], r["bad_datasets"]) == (0, 0, 0, 0), r
+    assert (r["temp_files"], r["orphans"]) == (0, 0), r
+    assert r["notes"] == [] and r["ok"], r
+    assert out.returncode == 0
