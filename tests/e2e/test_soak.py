@@ -11,6 +11,7 @@ from pathlib import Path
 
 SOAK = Path(__file__).resolve().parents[2] / "bench" / "soak.py"
 sys.path.insert(0, str(SOAK.parent))
+from soak import FAULTS  # noqa: E402  (bench/ is not a package)
 
 
 def test_short_soak_survives_every_fault_kind_with_nothing_lost(tmp_path):
@@ -20,8 +21,6 @@ def test_short_soak_survives_every_fault_kind_with_nothing_lost(tmp_path):
         capture_output=True, text=True, timeout=120)
     assert out.stdout.strip(), out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    from soak import FAULTS
-
     assert set(r["faults"]) == set(FAULTS), r  # each kind at least once
     assert r["jobs"].get("done", 0) >= 1 and r["unfinished"] == 0, r
     assert (r["lost"], r["duplicated"], r["inconsistent"], r["bad_datasets"]) == (0, 0, 0, 0), r

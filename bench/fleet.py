@@ -1,0 +1,218 @@
+"""Fleet: many rig-sims on one mosquitto, each driven through a scan-like loop (home, then a grid
+of moves with pings between) by its own client process, as one hostd per rig would. Prints ack
+latency per rig against a single rig alone, measured in the same run, and any cross-talk.
+
+    .venv/bin/python bench/fleet.py --rigs 50 --seconds 20
+    .venv/bin/python bench/fleet.py --rigs 3 --seconds 5 --json      # the e2e test's run
+
+Why rig-level drivers and not 50 hostds: hostd drives one rig, and its job API lives on fixed
+topics (arcscan/v1/hostd/...), so two hostds on one broker would both take every request.
+Rig topics are per rig id; that is what a fleet on one broker shares, and what this measures.
+A spy on arcscan/v1/+/ack and +/event counts any message on one rig's topics that answers
+another rig's command (cross-talk); a driver counts any ack or event it did not ask for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from hostd import protocol as p
+from hostd.broker import EmbeddedBroker
+from hostd.mqttclient import new_client
+from hostd.rig.sim import RigSim
+
+GRID = [(arc, table) for arc in (-60.0, -30.0, 0.0, 30.0, 60.0) for table in (0.0, 90.0, 180.0)]
+
+
+def percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, math.ceil(q * len(ordered)) - 1)]
+
+
+# ---------------------------------------------------------------- one rig's driver (a process)
+
+def drive(broker: str, rig_id: str, seconds: float, pings_per_pose: int) -> dict:
+    """Home the rig, then move through GRID (pinging between moves) until `seconds` pass."""
+    host, port = broker.rsplit(":", 1)
+    inbox: queue.Queue = queue.Queue()
+    client = new_client(f"fleet-{rig_id}")
+    client.on_message = lambda c, u, m: inbox.put((time.perf_counter(), m.topic, m.payload))
+    subscribed = threading.Event()
+    client.on_connect = lambda c, u, f, rc, pr: c.subscribe(
+        [(p.topic(rig_id, n), 1) for n in ("ack", "event")])
+    client.on_subscribe = lambda c, u, mid, rcs, pr: subscribed.set()
+    client.connect(host, int(port), keepalive=10)
+    client.loop_start()
+    subscribed.wait(10)
+    sent: dict[str, float] = {}
+    latencies: list[float] = []
+    stray = 0
+    n = 0
+
+    def command(op: str, wait_event: str | None = None, **fields) -> None:
+        nonlocal n, stray
+        n += 1
+        cid = f"{rig_id[-6:]}.{n}"
+        sent[cid] = time.perf_counter()
+        client.publish(p.topic(rig_id, "cmd"), p.encode_command(op, cid, **fields), qos=1)
+        acked = False
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                t, topic, payload = inbox.get(timeout=1)
+            except queue.Empty:
+                continue
+            body = json.loads(payload)
+            if body.get("id") not in sent and body.get("ev") not in ("boot", "estop", "fault"):
+                stray += 1
+                continue
+            if topic.endswith("/ack") and body.get("id") == cid:
+                latencies.append((t - sent[cid]) * 1000)
+                if not body.get("ok"):
+                    raise SystemExit(f"{rig_id}: {op} refused: {body}")
+                acked = True
+                if wait_event is None:
+                    return
+            elif topic.endswith("/event") and body.get("id") == cid and body.get("ev") == wait_event:
+                if acked:
+                    return
+        raise SystemExit(f"{rig_id}: no answer to {op} in 120 s")
+
+    command("home", "homed")
+    end = time.monotonic() + seconds
+    poses = 0
+    while time.monotonic() < end:
+        arc, table = GRID[poses % len(GRID)]
+        command("move", "arrived", arc=arc, table=table)
+        poses += 1
+        for _ in range(pings_per_pose):
+            command("ping")
+    client.loop_stop()
+    client.disconnect()
+    return {"rig": rig_id, "latencies_ms": latencies, "poses": poses, "stray": stray}
+
+
+# ---------------------------------------------------------------- the run
+
+class Spy:
+    """Every ack and event of every rig: each must answer a command of the rig it names."""
+
+    def __init__(self, broker: EmbeddedBroker) -> None:
+        self.crossed = 0
+        self.seen = 0
+        self.lock = threading.Lock()
+        self.client = new_client("fleet-spy")
+        self.client.on_message = self._on_message
+        done = threading.Event()
+        self.client.on_connect = lambda c, u, f, rc, pr: c.subscribe(
+            [("arcscan/v1/+/ack", 1), ("arcscan/v1/+/event", 1)])
+        self.client.on_subscribe = lambda c, u, mid, rcs, pr: done.set()
+        self.client.connect(broker.host, broker.port, keepalive=10)
+        self.client.loop_start()
+        done.wait(10)
+
+    def _on_message(self, c, u, msg) -> None:
+        rig = msg.topic.split("/")[2]
+        cid = json.loads(msg.payload).get("id")
+        with self.lock:
+            self.seen += 1
+            if cid is not None and str(cid).split(".")[0] != rig[-6:]:
+                self.crossed += 1
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path) -> list[dict]:
+    sims = [RigSim(broker.address, rid, args.time_scale, log_path=work / f"{rid}.log").start()
+            for rid in rig_ids]
+    try:
+        drivers = [subprocess.Popen([sys.executable, __file__, "--driver", rid, "--broker",
+                                     broker.address, "--seconds", str(args.seconds),
+                                     "--pings", str(args.pings)],
+                                    stdout=subprocess.PIPE, text=True) for rid in rig_ids]
+        results = []
+        for d in drivers:
+            out, _ = d.communicate(timeout=args.seconds + 300)
+            if d.returncode != 0:
+                raise SystemExit(f"fleet: a driver failed ({d.returncode}): {out[-500:]}")
+            results.append(json.loads(out.strip().splitlines()[-1]))
+        return results
+    finally:
+        for sim in sims:
+            sim.stop()
+
+
+def summary(results: list[dict]) -> dict:
+    every = [x for r in results for x in r["latencies_ms"]]
+    per_rig = [(statistics.median(r["latencies_ms"]), percentile(r["latencies_ms"], 0.99))
+               for r in results]
+    return {"rigs": len(results), "acks": len(every), "poses": sum(r["poses"] for r in results),
+            "median_ms": round(statistics.median(every), 3),
+            "p99_ms": round(percentile(every, 0.99), 3),
+            "rig_median_ms_worst": round(max(m for m, _ in per_rig), 3),
+            "rig_p99_ms_median": round(statistics.median(q for _, q in per_rig), 3),
+            "rig_p99_ms_worst": round(max(q for _, q in per_rig), 3),
+            "stray": sum(r["stray"] for r in results)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rigs", type=int, default=50)
+    ap.add_argument("--seconds", type=float, default=20.0, help="scanning time per phase")
+    ap.add_argument("--time-scale", type=float, default=50.0)
+    ap.add_argument("--pings", type=int, default=3, help="pings after each move")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--driver", help=argparse.SUPPRESS)
+    ap.add_argument("--broker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.driver:
+        print(json.dumps(drive(args.broker, args.driver, args.seconds, args.pings)))
+        return 0
+    if args.rigs < 1:
+        ap.error("--rigs must be at least 1")
+    work = Path(tempfile.mkdtemp(prefix="arcscan-fleet-"))
+    work.chmod(0o755)  # run by root, mosquitto drops to its own user, which must get in
+    broker = EmbeddedBroker(folder=work / "broker").start()
+    spy = Spy(broker)
+    try:
+        single = summary(run_phase(broker, ["solo"], args, work))
+        ids = [f"fleet-{i:03d}" for i in range(args.rigs)]
+        fleet = summary(run_phase(broker, ids, args, work))
+    finally:
+        spy.close()
+        broker.close()
+        shutil.rmtree(work, ignore_errors=True)
+    result = {"single": single, "fleet": fleet, "crossed": spy.crossed, "spied": spy.seen,
+              "p99_ratio": round(fleet["p99_ms"] / single["p99_ms"], 2),
+              "time_scale": args.time_scale, "seconds": args.seconds, "cpus": os.cpu_count()}
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"fleet: {args.rigs} rig-sims on one mosquitto, {args.seconds:g} s of scanning each "
+          f"phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs")
+    print("| run | rigs | acks | poses | ack median ms | ack p99 ms | worst rig's p99 ms | stray |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, s in (("single rig alone", single), ("fleet", fleet)):
+        print(f"| {name} | {s['rigs']} | {s['acks']} | {s['poses']} | {s['median_ms']} | "
+              f"{s['p99_ms']} | {s['rig_p99_ms_worst']} | {s['stray']} |")
+    print(f"p99 fleet / single: {result['p99_ratio']}x (target 2x); cross-talk: {spy.crossed} "
+          f"of {spy.seen} acks and events")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
