@@ -9,6 +9,8 @@ Layout of a dataset folder::
     transforms.json      intrinsics, frames, split lists, the `arcscan` block
     images/frame_00000.png ...
     masks/frame_00000.png ...    alpha (255 = object), when the camera provides one
+    transforms_true.json the true intrinsics and poses of a simulated imperfect rig
+                         (evaluation only; trainers read transforms.json)
 
 `transform_matrix` is camera-to-world in the OpenGL convention, in metres, world origin at the
 turntable centre (see hostd.geometry). Held-out views are marked `"holdout": true` in their
@@ -459,7 +461,7 @@ class ScanSink:
         self.scan_dir = Path(scan_dir)
         self.camera = camera
         self.geometry = geometry or RigGeometry()
-        self.truth: Truth | None = getattr(camera, "truth", lambda: None)()
+        self.truth: Truth | None = camera.truth()
         self._writer = DatasetWriter(self.scan_dir, camera.intrinsics, [], {}, 0)
 
     def add(self, pose: Any, capture: Any, reported: tuple[float, float]) -> tuple[str, str, dict[str, Any]]:

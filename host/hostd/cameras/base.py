@@ -46,6 +46,11 @@ class Camera:
         empty space by) and the object's box (`scene_aabb`); a real camera knows neither."""
         return {}
 
+    def truth(self) -> Any:
+        """Where a simulated imperfect rig's camera really is (a hostd.dataset.Truth without
+        frames; each capture's info then has `truth`), or None: a real camera cannot know."""
+        return None
+
     @property
     def intrinsics(self) -> Any:
         """A hostd.geometry.Intrinsics at the size this camera delivers."""
