@@ -98,6 +98,7 @@ def sphere_colours(page) -> dict[str, int]:
 def test_new_scan_view_draws_the_plan_and_a_bad_value_is_refused_without_queueing(page, hostd, tmp_path):
     page.click("#nav-new")
     expect()(page.locator("#view-new")).to_be_visible()
+    page.wait_for_selector("#plan-form[data-ready]", timeout=90000)  # radiance's model list
     page.fill("#plan-views", "10")
     page.fill("#plan-holdout", "2")
     expect()(page.locator("#plan-total")).to_have_text("12", timeout=WAIT_MS)
@@ -131,6 +132,7 @@ def test_new_scan_view_draws_the_plan_and_a_bad_value_is_refused_without_queuein
 
 def test_a_12_view_scan_from_the_form_fills_the_gallery_with_held_out_views_marked(page, hostd, tmp_path):
     page.click("#nav-new")
+    page.wait_for_selector("#plan-form[data-ready]", timeout=90000)
     page.fill("#plan-views", "10")
     page.fill("#plan-holdout", "2")
     page.uncheck("#plan-train")
@@ -246,3 +248,25 @@ def test_bad_requests_to_the_new_views_get_clear_errors_and_serve_nothing_else(h
     })""", job)
     context.close()
     assert json.loads(messages[0])["err"] == "E_STATE"  # a capture-only job has no previews
+
+
+def test_every_view_fits_a_phone_and_keeps_the_estop_in_view(browser, hostd, tmp_path):
+    context = browser.new_context(viewport={"width": 375, "height": 667}, is_mobile=True)
+    try:
+        pg = context.new_page()
+        pg.goto(url_of(hostd))
+        pg.locator("#link").get_by_text("live").wait_for(timeout=WAIT_MS)
+        for view in ("camera", "new", "scans", "photos", "training", "preview"):
+            pg.goto(url_of(hostd) + f"#{view}")
+            expect()(pg.locator(f"#view-{view}")).to_be_visible()
+            pg.wait_for_timeout(300)
+            expect()(pg.locator("#estop")).to_be_in_viewport()
+            width = pg.evaluate("document.documentElement.scrollWidth")
+            assert width <= 375, f"{view} is {width} px wide on a 375 px phone"
+            pg.mouse.wheel(0, 3000)
+            expect()(pg.locator("#estop")).to_be_in_viewport()
+        pg.goto(url_of(hostd) + "#new")
+        expect()(pg.locator("#plan-total")).not_to_have_text("–", timeout=WAIT_MS)
+        shot(pg, tmp_path, "phone-new-scan")
+    finally:
+        context.close()

@@ -39,6 +39,10 @@ def session_options(threads: int | None) -> Any:
     opts.intra_op_num_threads = int(threads or os.cpu_count() or 1)
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
+    # No busy-waiting between frames: hostd shares the cores with the rig link and a training
+    # child, and spinning threads lose more than they win there (measured: 649 -> 444 ms a
+    # Raymarcher frame at 160x120 on a loaded 2-core machine).
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return opts
 
 

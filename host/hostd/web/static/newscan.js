@@ -182,10 +182,15 @@ function dragToTurn(canvas) {
   });
 }
 
-let loaded = false;
+let loaded = false, loading = false;
 async function loadOptions() {
+  loading = true;
   const out = await getJson("/api/new-scan", true);
-  if (!out) return;
+  if (!out) {
+    setTimeout(loadOptions, 2000);  // radiance's model list is not ready yet
+    return;
+  }
+  loading = false;
   loaded = true;
   const d = out.defaults;
   $("plan-model").replaceChildren(...Object.entries(out.models).map(([name, m]) => {
@@ -208,6 +213,8 @@ async function loadOptions() {
     $("grid-table-min").value = limits.table_min;
     $("grid-table-max").value = limits.table_max;
   }
+  $("train-fields").disabled = false;
+  $("plan-form").dataset.ready = "1";  // the training settings are radiance's own now
   showTrainOpts();
   schedule();
 }
@@ -230,6 +237,6 @@ export function init() {
 }
 
 export function show() {
-  if (!loaded) loadOptions();
+  if (!loaded && !loading) loadOptions();
   else schedule();
 }

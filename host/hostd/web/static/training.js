@@ -15,7 +15,7 @@ function draw() {
   const canvas = $("curve");
   const ctx = canvas.getContext("2d");
   const w = canvas.width, h = canvas.height;
-  const pad = { l: 44, r: 10, t: 10, b: 28 };
+  const pad = { l: 52, r: 16, t: 10, b: 34 };
   ctx.fillStyle = "#fff";
   ctx.fillRect(0, 0, w, h);
   ctx.strokeStyle = "#999";
@@ -34,11 +34,15 @@ function draw() {
   const Y = (v) => h - pad.b - (v - y0) / (y1 - y0) * (h - pad.t - pad.b);
   for (let k = 0; k <= 4; k++) {
     const v = y0 + (y1 - y0) * k / 4;
-    ctx.fillText(v.toFixed(0), 4, Y(v) + 4);
-    ctx.fillText(Math.round(x0 + (x1 - x0) * k / 4), X(x0 + (x1 - x0) * k / 4) - 8, h - 10);
+    ctx.fillText(v.toFixed(0), 24, Y(v) + 4);
+    ctx.fillText(Math.round(x0 + (x1 - x0) * k / 4), X(x0 + (x1 - x0) * k / 4) - 8, h - 18);
   }
-  ctx.fillText("dB", 4, pad.t + 10);
-  ctx.fillText("step", w - pad.r - 28, h - 10);
+  ctx.save();
+  ctx.translate(12, pad.t + (h - pad.t - pad.b) / 2);
+  ctx.rotate(-Math.PI / 2);
+  ctx.fillText("train PSNR (dB)", -40, 0);
+  ctx.restore();
+  ctx.fillText("step", pad.l + (w - pad.l - pad.r) / 2 - 12, h - 1);
   ctx.strokeStyle = "#1f5fd0";
   ctx.lineWidth = 2;
   ctx.beginPath();
