@@ -46,3 +46,18 @@ def fsync_dir(folder: Path | str) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def remove_stale_temps(folder: Path | str) -> list[Path]:
+    """Remove the temporary files of atomic writes that a kill cut short under `folder`.
+
+    Only for a folder no one writes into right now (hostd calls it at start, before its
+    workers): a temp file is never the data itself, the rename is.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    stale = [p for p in folder.rglob(".*.tmp") if p.is_file()]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale

@@ -28,7 +28,7 @@ import paho.mqtt.client as mqtt
 from hostd import config as cfgmod
 from hostd.api import (API_ROOT, CHANGING_OPS, REMEMBERED_ACKS, ApiError, JobApi, api_topic,
                        decode_request, request_id)
-from hostd.atomic import atomic_write_text
+from hostd.atomic import atomic_write_text, remove_stale_temps
 from hostd.broker import EmbeddedBroker, port_accepts
 from hostd.cameras import make_camera
 from hostd.config import Config
@@ -172,6 +172,10 @@ class Service:
             stage = job.next_stage()
             log.info("job %s will resume at %s (%d of %d frames written)", job.id,
                      stage.name if stage else "its end", job.written, job.total)
+            for folder in (job.scan_dir, job.run_dir):
+                for stale in remove_stale_temps(folder) if folder else ():
+                    log.warning("job %s: removed %s, a write cut short by the last exit",
+                                job.id, stale)
         # Each worker starts its radiance children and lives as long as they do, so the
         # children's parent-death signal (sent when the starting thread ends) only comes with
         # hostd's own end.
