@@ -319,7 +319,9 @@ class Soak:
                     problems.append(f"{job.id}: {r.file} missing or changed")
             images = job.scan_dir / "images"
             on_disk = {p.name for p in images.iterdir()} if images.is_dir() else set()
-            stray = on_disk - {Path(f).name for f in files}
+            # A leftover temp file is counted once, below, not as a stray image too.
+            stray = {n for n in on_disk - {Path(f).name for f in files}
+                     if not (n.startswith(".") and n.endswith(".tmp"))}
             duplicated += len(stray)
             if stray:
                 problems.append(f"{job.id}: images the store does not know: {sorted(stray)[:3]}")
