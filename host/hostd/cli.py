@@ -15,6 +15,7 @@ from hostd.errors import HostdError
 # Command-group modules; each exposes `register(subparsers)` and sets `func` on its parsers.
 COMMAND_MODULES = [
     "hostd.commands.dataset",
+    "hostd.commands.poses",
     "hostd.commands.rig",
     "hostd.commands.scan",
     "hostd.commands.job",

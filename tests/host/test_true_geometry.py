@@ -306,3 +306,56 @@ def test_a_partial_dataset_resumes_only_with_the_truth_it_was_started_with(tmp_p
         plain.add_frame(rgb, pose, true_c2w=pose)
     with pytest.raises(DatasetError, match="not made on a simulated rig"):
         load_truth(tmp_path / "plain")
+
+
+# --- arcscan poses error: the measure of a pose set against the truth ---------------------------
+
+
+def test_umeyama_recovers_a_similarity_and_refuses_collinear_centres():
+    from hostd.commands.poses import umeyama
+    from hostd.errors import HostdError
+
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(20, 3))
+    rot = camera_to_world(30.0, 70.0, check_limits=False)[:3, :3]
+    dst = 1.7 * src @ rot.T + np.array([0.1, -2.0, 0.5])
+    scale, r, t = umeyama(src, dst)
+    assert scale == pytest.approx(1.7) and np.allclose(r, rot) and np.allclose(t, [0.1, -2.0, 0.5])
+    with pytest.raises(HostdError, match="not all on one line"):
+        umeyama(np.outer(np.arange(5.0), [1.0, 2.0, 3.0]), np.outer(np.arange(5.0), [1.0, 0.0, 0.0]))
+    with pytest.raises(HostdError, match="at least 3 points"):
+        umeyama(src[:2], dst[:2])
+
+
+def test_poses_error_measures_the_set_amounts_raw_and_after_alignment(tmp_path, capsys):
+    # A table zero error is one rotation of the whole rig about the turntable axis: the raw
+    # error is that rotation, and a similarity alignment takes all of it away.
+    zero = _synth(tmp_path, _write(tmp_path, "[true_geometry]\ntable_zero_deg = -1.5", "zero.toml"), out="zero")
+    capsys.readouterr()
+    assert arcscan(["poses", "error", str(zero), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["frames"] == 10
+    assert report["raw"]["rotation_deg"]["median"] == pytest.approx(1.5, abs=1e-6)
+    assert report["aligned"]["rotation_deg"]["max"] < 1e-6 and report["aligned"]["centre_mm"]["max"] < 1e-6
+    # A table axis offset moves each camera its own way: no alignment hides it.
+    axis = _synth(tmp_path, _write(tmp_path, "[true_geometry]\ntable_axis_mm = [1.2, -0.8]", "axis.toml"), out="axis")
+    capsys.readouterr()
+    assert arcscan(["poses", "error", str(axis), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["raw"]["centre_mm"]["max"] == pytest.approx(math.hypot(1.2, 0.8), abs=1e-6)
+    assert report["aligned"]["centre_mm"]["median"] > 0.3
+    # The truth against itself is no error; the table names both files.
+    assert arcscan(["poses", "error", str(axis), "--poses", str(axis / TRUE_TRANSFORMS)]) == 0
+    out = capsys.readouterr().out
+    assert str(axis / TRUE_TRANSFORMS) in out.splitlines()[0]
+    rows = {line[:30].strip(): line[30:].split() for line in out.splitlines()[2:6]}
+    assert rows["raw camera centre, mm"] == rows["aligned rotation, deg"] == ["0.000", "0.000", "0.000"]
+
+
+def test_poses_error_on_a_dataset_without_truth_is_one_line_naming_the_file(tmp_path, capsys):
+    folder = tmp_path / "plain"
+    assert arcscan(["synth", "--views", "4", "--size", "32x24", "--out", str(folder)]) == 0
+    capsys.readouterr()
+    assert arcscan(["poses", "error", str(folder)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(folder / TRUE_TRANSFORMS) in err and "file is missing" in err
