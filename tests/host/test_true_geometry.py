@@ -359,3 +359,20 @@ def test_poses_error_on_a_dataset_without_truth_is_one_line_naming_the_file(tmp_
     assert arcscan(["poses", "error", str(folder)]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(folder / TRUE_TRANSFORMS) in err and "file is missing" in err
+
+
+def test_training_reads_the_believed_poses_never_the_truth(tmp_path):
+    """radiance, given the dataset folder, trains on transforms.json: the configured rig's
+    camera and poses, whatever transforms_true.json beside it says."""
+    from radiance.data.loader import load_dataset as radiance_load
+
+    folder = _synth(tmp_path, "hobby", views=6, holdout=1)
+    believed = load_dataset(folder)
+    data = radiance_load(folder)
+    assert len(data.names) == len(believed.frames)
+    by_name = {f.file_path: f.transform_matrix for f in believed.frames}
+    truth = {f.file_path: f.transform_matrix for f in load_truth(folder).frames}
+    for name, c2w in zip(data.names, data.c2w):
+        np.testing.assert_allclose(c2w, by_name[name][:3], atol=1e-6)
+        assert not np.allclose(c2w, truth[name][:3], atol=1e-4)
+    assert data.intrinsics[0, 0] == pytest.approx(believed.intrinsics.fl_x)
