@@ -156,6 +156,12 @@ def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path) -> l
             sim.stop()
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def summary(results: list[dict]) -> dict:
     every = [x for r in results for x in r["latencies_ms"]]
     per_rig = [(statistics.median(r["latencies_ms"]), percentile(r["latencies_ms"], 0.99))
@@ -189,9 +195,15 @@ def main(argv: list[str] | None = None) -> int:
     broker = EmbeddedBroker(folder=work / "broker").start()
     spy = Spy(broker)
     try:
-        single = summary(run_phase(broker, ["solo"], args, work))
-        ids = [f"fleet-{i:03d}" for i in range(args.rigs)]
-        fleet = summary(run_phase(broker, ids, args, work))
+        phases = []
+        for ids in (["solo"], [f"fleet-{i:03d}" for i in range(args.rigs)]):
+            cpu0, t0 = cpu_seconds(broker.proc.pid), time.monotonic()
+            phase = summary(run_phase(broker, ids, args, work))
+            # Is the broker the bottleneck? Its share of one CPU while the phase ran.
+            phase["broker_cpu"] = round((cpu_seconds(broker.proc.pid) - cpu0)
+                                        / (time.monotonic() - t0), 3)
+            phases.append(phase)
+        single, fleet = phases
     finally:
         spy.close()
         broker.close()
@@ -204,11 +216,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"fleet: {args.rigs} rig-sims on one mosquitto, {args.seconds:g} s of scanning each "
           f"phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs")
-    print("| run | rigs | acks | poses | ack median ms | ack p99 ms | worst rig's p99 ms | stray |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| run | rigs | acks | poses | ack median ms | ack p99 ms | worst rig's p99 ms | stray "
+          "| broker CPU |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, s in (("single rig alone", single), ("fleet", fleet)):
         print(f"| {name} | {s['rigs']} | {s['acks']} | {s['poses']} | {s['median_ms']} | "
-              f"{s['p99_ms']} | {s['rig_p99_ms_worst']} | {s['stray']} |")
+              f"{s['p99_ms']} | {s['rig_p99_ms_worst']} | {s['stray']} | "
+              f"{s['broker_cpu'] * 100:.0f} % |")
     print(f"p99 fleet / single: {result['p99_ratio']}x (target 2x); cross-talk: {spy.crossed} "
           f"of {spy.seen} acks and events")
     return 0
