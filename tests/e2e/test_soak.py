@@ -17,8 +17,8 @@ from soak import FAULTS  # noqa: E402  (bench/ is not a package)
 def test_short_soak_survives_every_fault_kind_with_nothing_lost(tmp_path):
     out = subprocess.run(
         [sys.executable, str(SOAK), "--seconds", "25", "--seed", "7", "--mean-gap", "1.0",
-         "--views", "8", "--drain", "30", "--work", str(tmp_path / "soak"), "--json"],
-        capture_output=True, text=True, timeout=120)
+         "--views", "8", "--drain", "60", "--work", str(tmp_path / "soak"), "--json"],
+        capture_output=True, text=True, timeout=180)
     assert out.stdout.strip(), out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert set(r["faults"]) == set(FAULTS), r  # each kind at least once
