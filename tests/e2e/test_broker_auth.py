@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import pwd
 import shutil
 import ssl
 import subprocess
@@ -197,7 +198,7 @@ def test_tls_listener_takes_tls_and_refuses_plain_clients(locked):
 def test_init_refuses_bad_rig_ids_and_an_existing_config(tmp_path):
     def init(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([ARCSCAN, "broker", "init", str(tmp_path / "b"), *args,
-                               "--run-as", os.environ.get("USER", "root")],
+                               "--run-as", pwd.getpwuid(os.geteuid()).pw_name],
                               capture_output=True, text=True, timeout=60)
 
     for bad, said in [("../x", "[a-z0-9-]"), ("rig/+", "[a-z0-9-]"), ("hostd", "job API"),
