@@ -4,20 +4,16 @@ its embedded broker and rig-sim: rig view, scans view, e-stop, the token, a phon
 from __future__ import annotations
 
 import json
-import shutil
 import urllib.error
 import urllib.request
 
 import pytest
 
-from hostd.config import read_runtime
 from hostd_proc import HostdProc
+from test_web_common import WAIT_MS, browser, expect, live_page, needs_chromium, url_of  # noqa: F401
 
-playwright_api = pytest.importorskip("playwright.sync_api")
-CHROMIUM = shutil.which("chromium")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make setup)")
+pytestmark = needs_chromium
 SIZE = ["--size", "64x48"]
-WAIT_MS = 15000
 
 
 @pytest.fixture(scope="module")
@@ -28,32 +24,10 @@ def hostd(tmp_path_factory):
     h.stop()
 
 
-@pytest.fixture(scope="module")
-def browser():
-    with playwright_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
-        yield b
-        b.close()
-
-
-def url_of(hostd: HostdProc) -> str:
-    info = read_runtime(hostd.data_dir)
-    assert info and info.get("http"), f"hostd wrote no web address: {info}"
-    return info["http"]
-
-
 @pytest.fixture
-def page(browser, hostd, tmp_path):
-    context = browser.new_context(viewport={"width": 1000, "height": 800})
-    pg = context.new_page()
-    pg.goto(url_of(hostd))
-    pg.locator("#link").get_by_text("live").wait_for(timeout=WAIT_MS)
-    yield pg
-    context.close()
-
-
-def expect():
-    return playwright_api.expect
+def page(browser, hostd):
+    with live_page(browser, hostd, viewport={"width": 1000, "height": 800}) as pg:
+        yield pg
 
 
 def test_page_loads_with_the_rig_online(page, tmp_path):
@@ -105,6 +79,8 @@ def test_a_scan_started_from_the_form_shows_in_the_list_and_cancels(page, tmp_pa
 
 
 def test_estop_from_the_page_stops_a_running_move(page, tmp_path):
+    if page.locator("#rig-homed").inner_text() != "yes":  # on its own, without the homing test
+        page.click("#home")
     expect()(page.locator("#rig-homed")).to_have_text("yes", timeout=WAIT_MS)
     expect()(page.locator("#rig-mode")).to_have_text("idle", timeout=WAIT_MS)
     page.fill("#goto-arc", "-80")

@@ -3,28 +3,23 @@ real `hostd run` captures, trains, evaluates and exports (radiance children, tin
 train-PSNR curve grows while the training runs, the held-out figures and evaluation renders come
 after, and the preview's frames (rendered by hostd with onnxruntime) change when dragged.
 
-Set ARCSCAN_SCREENSHOTS=DIR to also write each view's screenshot there (docs/ for the README)."""
+ARCSCAN_SCREENSHOTS=DIR also writes each view's screenshot there (docs/ for the README)."""
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
 from pathlib import Path
 
 import pytest
 
-from hostd.config import read_runtime
 from hostd_proc import TEST_PIPELINE, HostdProc, wait_job
+from test_web_common import WAIT_MS, browser, expect, live_page, needs_chromium, shot, url_of  # noqa: F401
 
-playwright_api = pytest.importorskip("playwright.sync_api")
-CHROMIUM = shutil.which("chromium")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make setup)")
+pytestmark = needs_chromium
 SCAN = ["--time-scale", "50", "--size", "96x72"]
 PIPELINE = {**TEST_PIPELINE, "downscale": 1}
 STEPS = 300
-WAIT_MS = 30000
 
 
 @pytest.fixture(scope="module")
@@ -36,14 +31,6 @@ def hostd(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def browser():
-    with playwright_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
-        yield b
-        b.close()
-
-
-@pytest.fixture(scope="module")
 def job(hostd):
     api = hostd.api()
     try:
@@ -52,35 +39,10 @@ def job(hostd):
         api.close()
 
 
-def url_of(hostd: HostdProc) -> str:
-    info = read_runtime(hostd.data_dir)
-    assert info and info.get("http"), f"hostd wrote no web address: {info}"
-    return info["http"]
-
-
 @pytest.fixture
 def page(browser, hostd):
-    context = browser.new_context(viewport={"width": 1000, "height": 900})
-    pg = context.new_page()
-    errors: list[str] = []
-    pg.on("pageerror", lambda exc: errors.append(str(exc)))
-    pg.goto(url_of(hostd))
-    pg.locator("#link").get_by_text("live").wait_for(timeout=WAIT_MS)
-    yield pg
-    context.close()
-    assert not errors, f"the page threw: {errors}"
-
-
-def expect():
-    return playwright_api.expect
-
-
-def shot(page, tmp_path: Path, name: str) -> None:
-    page.screenshot(path=str(tmp_path / f"{name}.png"), full_page=True)
-    out = os.environ.get("ARCSCAN_SCREENSHOTS")
-    if out:
-        Path(out).mkdir(parents=True, exist_ok=True)
-        shutil.copy(tmp_path / f"{name}.png", Path(out) / f"web-{name}.png")
+    with live_page(browser, hostd, wait_ms=30000) as pg:
+        yield pg
 
 
 def _record(hostd: HostdProc, job: str) -> dict:

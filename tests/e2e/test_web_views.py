@@ -8,22 +8,16 @@ Set ARCSCAN_SCREENSHOTS=DIR to also write each view's screenshot there (docs/ fo
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import urllib.error
 import urllib.request
-from pathlib import Path
 
 import pytest
 
-from hostd.config import read_runtime
 from hostd_proc import HostdProc
+from test_web_common import WAIT_MS, browser, expect, live_page, needs_chromium, shot, url_of  # noqa: F401
 
-playwright_api = pytest.importorskip("playwright.sync_api")
-CHROMIUM = shutil.which("chromium")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make setup)")
+pytestmark = needs_chromium
 SIZE = ["--size", "64x48"]
-WAIT_MS = 20000
 
 
 @pytest.fixture(scope="module")
@@ -34,43 +28,10 @@ def hostd(tmp_path_factory):
     h.stop()
 
 
-@pytest.fixture(scope="module")
-def browser():
-    with playwright_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
-        yield b
-        b.close()
-
-
-def url_of(hostd: HostdProc) -> str:
-    info = read_runtime(hostd.data_dir)
-    assert info and info.get("http"), f"hostd wrote no web address: {info}"
-    return info["http"]
-
-
 @pytest.fixture
 def page(browser, hostd):
-    context = browser.new_context(viewport={"width": 1000, "height": 900})
-    pg = context.new_page()
-    errors: list[str] = []
-    pg.on("pageerror", lambda exc: errors.append(str(exc)))
-    pg.goto(url_of(hostd))
-    pg.locator("#link").get_by_text("live").wait_for(timeout=WAIT_MS)
-    yield pg
-    context.close()
-    assert not errors, f"the page threw: {errors}"
-
-
-def expect():
-    return playwright_api.expect
-
-
-def shot(page, tmp_path: Path, name: str) -> None:
-    page.screenshot(path=str(tmp_path / f"{name}.png"), full_page=True)
-    out = os.environ.get("ARCSCAN_SCREENSHOTS")
-    if out:
-        Path(out).mkdir(parents=True, exist_ok=True)
-        shutil.copy(tmp_path / f"{name}.png", Path(out) / f"web-{name}.png")
+    with live_page(browser, hostd) as pg:
+        yield pg
 
 
 def jobs_listed(hostd: HostdProc) -> int:
@@ -237,25 +198,18 @@ def test_bad_requests_to_the_new_views_get_clear_errors_and_serve_nothing_else(h
     code, body = _get(f"{base}api/jobs/{job}/training")
     assert code == 409 and body["err"] == "E_STATE"
     # The preview socket names a bad request and stays open for the next.
-    context = browser.new_context()
-    pg = context.new_page()
-    pg.goto(base)
-    messages = pg.evaluate("""(job) => new Promise((done) => {
-        const ws = new WebSocket(`ws://${location.host}/ws/preview?job=${job}`);
-        const got = [];
-        ws.onmessage = (m) => { got.push(m.data); if (got.length === 1) done(got); };
-        ws.onclose = () => done(got);
-    })""", job)
-    context.close()
+    with live_page(browser, hostd) as pg:
+        messages = pg.evaluate("""(job) => new Promise((done) => {
+            const ws = new WebSocket(`ws://${location.host}/ws/preview?job=${job}`);
+            const got = [];
+            ws.onmessage = (m) => { got.push(m.data); if (got.length === 1) done(got); };
+            ws.onclose = () => done(got);
+        })""", job)
     assert json.loads(messages[0])["err"] == "E_STATE"  # a capture-only job has no previews
 
 
 def test_every_view_fits_a_phone_and_keeps_the_estop_in_view(browser, hostd, tmp_path):
-    context = browser.new_context(viewport={"width": 375, "height": 667}, is_mobile=True)
-    try:
-        pg = context.new_page()
-        pg.goto(url_of(hostd))
-        pg.locator("#link").get_by_text("live").wait_for(timeout=WAIT_MS)
+    with live_page(browser, hostd, viewport={"width": 375, "height": 667}, is_mobile=True) as pg:
         for view in ("camera", "new", "scans", "photos", "training", "preview"):
             pg.goto(url_of(hostd) + f"#{view}")
             expect()(pg.locator(f"#view-{view}")).to_be_visible()
@@ -267,6 +221,4 @@ def test_every_view_fits_a_phone_and_keeps_the_estop_in_view(browser, hostd, tmp
             expect()(pg.locator("#estop")).to_be_in_viewport()
         pg.goto(url_of(hostd) + "#new")
         expect()(pg.locator("#plan-total")).not_to_have_text("–", timeout=WAIT_MS)
-        shot(pg, tmp_path, "phone-new-scan")
-    finally:
-        context.close()
+        shot(pg, tmp_path, "phone-new-scan", full_page=False)

@@ -13,6 +13,7 @@ import math
 import os
 import threading
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -132,12 +133,13 @@ class Renderer:
 
 
 class Previews:
-    """The renderers of the runs the page has opened, loaded once each (a session costs ~1 s)."""
+    """The renderers of the runs the page has opened, loaded once each (a session costs ~1 s);
+    the `keep` most recently used stay open."""
 
-    def __init__(self, threads: int | None = None) -> None:
-        self.threads = threads
+    def __init__(self, threads: int | None = None, keep: int = 6) -> None:
+        self.threads, self.keep = threads, keep
         self._lock = threading.Lock()
-        self._loaded: dict[tuple[str, str], Renderer] = {}
+        self._loaded: OrderedDict[tuple[str, str], Renderer] = OrderedDict()
 
     def get(self, run_dir: Path, renderer: str) -> Renderer:
         if renderer not in RENDERERS:
@@ -146,6 +148,9 @@ class Previews:
         with self._lock:
             if key not in self._loaded:
                 self._loaded[key] = Renderer(Path(run_dir) / "onnx" / f"{renderer}.onnx", self.threads)
+                while len(self._loaded) > self.keep:
+                    self._loaded.popitem(last=False)
+            self._loaded.move_to_end(key)
             return self._loaded[key]
 
 
