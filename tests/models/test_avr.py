@@ -91,8 +91,29 @@ def test_a_filled_window_that_misses_the_surface_takes_the_raymarchers_colour(sp
         rm = render_raymarcher(sphere_field, marcher, o, d, bg)
         fg = rm["opacity"] > 0.5
         narrow = dict(samples=2, delta=1e-4)
-        plain = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow))
+        plain = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow, fill=False))
         filled = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow, fill=True))
     assert float(plain["opacity"][fg].mean()) < 0.2  # the window holds little of the surface
     assert _psnr(filled["rgb"][fg], rm["rgb"][fg]) > _psnr(plain["rgb"][fg], rm["rgb"][fg]) + 10.0
     assert torch.all(filled["opacity"] >= plain["opacity"])
+
+
+def test_the_fill_blends_in_the_raymarcher_by_the_share_of_light_the_window_misses(sphere_field, fitted):
+    """Per ray, filled = (1 - share) window + share Raymarcher, share = the part of the march's
+    opacity the window does not hold: zero where the window holds it all, so those rays are the
+    window's own render; rays whose window holds nothing are the Raymarcher's."""
+    from radiance.renderers.raymarcher import render_raymarcher
+
+    marcher, _ = fitted
+    o, d, _ = orbit_rays(2, 32, 24, seed=12)
+    bg = torch.ones(3)
+    with torch.no_grad():
+        plain = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(fill=False))
+        filled = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(fill=True))
+        rm = render_raymarcher(sphere_field, marcher, o, d, bg)
+    expected = rm["opacity"]
+    share = torch.clamp((expected - plain["opacity"]) / torch.clamp(expected, min=1e-3), 0.0, 1.0)
+    want = (1 - share).unsqueeze(-1) * plain["rgb"] + share.unsqueeze(-1) * rm["rgb"]
+    assert torch.allclose(filled["rgb"], want, atol=1e-5)
+    held = plain["opacity"] >= expected
+    assert int(held.sum()) > 0 and torch.allclose(filled["rgb"][held], plain["rgb"][held], atol=1e-6)

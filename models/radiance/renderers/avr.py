@@ -28,15 +28,20 @@ class AVRConfig:
     (~0.01 box sides) over a window that holds the weight: +0.02 and -0.17 dB on the same two runs
     (README, Previews).
 
-    fill: the light the window leaves that the march says the ray loses (its opacity above the
-    window's) takes the Raymarcher's colour at the march's point instead of the background's. A
-    surface the field renders as low density spread along the ray (a pale turntable, a fog the
-    window sees only a slice of) then no longer turns to background. One more field evaluation
-    per ray."""
+    fill: where the window holds less light than the march says the ray loses, that share of the
+    pixel comes from the Raymarcher's own render (its colour copy at the march's point, its
+    opacity): lambda = (march opacity - window opacity) / march opacity, clamped to [0, 1], and
+    rgb = (1 - lambda) window + lambda Raymarcher. A surface the field renders as low density
+    spread along the ray (a pale turntable, a fog the window sees only a slice of) then no longer
+    turns to background, and where the window holds what the march expects it is the window alone.
+    Torch, 3 held-out views at 160x120, dPSNR against the 96-sample baseline: cup -3.88 -> -0.13,
+    spokes -0.67 -> -0.02, gear +0.04 -> +0.10; adding the whole gap in the Raymarcher's colour
+    instead (no blend) gave -0.77, -0.29, -0.73 (README, Previews). One more field evaluation per
+    ray (the colour copy's)."""
 
     samples: int = 16
     delta: float = 0.08
-    fill: bool = False
+    fill: bool = True
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -105,10 +110,17 @@ def render_avr(
         if config.fill:
             colour = marcher.colour if marcher.colour is not None else field
             _, c_march = colour.query(o + pick(m["t"]).unsqueeze(-1) * d, d)
-            rest = torch.clamp(pick(m["opacity"]) - out["opacity"], min=0.0).unsqueeze(-1)
+            expected = pick(m["opacity"])
+            share = torch.clamp((expected - out["opacity"]) / torch.clamp(expected, min=1e-3), 0.0, 1.0)
+            keep = (1.0 - share).unsqueeze(-1)
             bg = torch.as_tensor(background, dtype=o.dtype)
-            out = {**out, "rgb": out["rgb"] + rest * (c_march - bg),
-                   "opacity": torch.maximum(out["opacity"], pick(m["opacity"]))}
+            march_rgb = expected.unsqueeze(-1) * c_march + (1.0 - expected.unsqueeze(-1)) * bg
+            opacity = (1.0 - share) * out["opacity"] + share * expected
+            # Depth blends the same way, weighted by each part's light, so it stays defined where
+            # the window holds nothing.
+            depth = ((1.0 - share) * out["opacity"] * out["depth"] + share * expected * pick(m["t"])) \
+                / torch.clamp(opacity, min=1e-10)
+            out = {**out, "rgb": keep * out["rgb"] + (1.0 - keep) * march_rgb, "opacity": opacity, "depth": depth}
         return out
 
     if skip_empty:
