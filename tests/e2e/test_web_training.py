@@ -143,3 +143,23 @@ def test_preview_image_changes_when_dragged_and_the_renderer_can_be_switched(pag
                                timeout=60000)
         expect()(page.locator("#preview-fps")).to_contain_text(renderer)
     assert not page.locator("#error").is_visible()
+    # Bad view requests are named and the socket goes on with the next good one.
+    replies = page.evaluate("""(job) => new Promise((done) => {
+        const ws = new WebSocket(`ws://${location.host}/ws/preview?job=${job}`);
+        const got = [];
+        ws.onopen = () => {
+            for (const bad of ['{"w": 5000}', '{"renderer": "nerf"}', '{"el": 120}', '{"az": 1, "zoom": 2}', 'nope'])
+                ws.send(bad);
+            ws.send(JSON.stringify({az: 10, w: 32, h: 24}));
+        };
+        ws.onmessage = (m) => {
+            got.push(typeof m.data === 'string' ? JSON.parse(m.data) : {bytes: m.data.size});
+            if (got.length === 7) { ws.close(); done(got); }
+        };
+    })""", job)
+    errors = [r.get("msg", "") for r in replies[:5]]
+    assert [r.get("err") for r in replies[:5]] == ["E_FIELD"] * 4 + ["E_PARSE"], replies
+    assert "w must be 16-640 pixels" in errors[0] and "renderer must be one of" in errors[1]
+    assert "el must be degrees in [-89, 89]" in errors[2] and "'zoom'" in errors[3]
+    assert replies[5]["type"] == "frame" and (replies[5]["w"], replies[5]["h"]) == (32, 24)
+    assert replies[6]["bytes"] > 0
