@@ -51,7 +51,8 @@ def trained_steps(run: Path) -> int:
 
 def depth_figures(run: Path, views: int, threads: int) -> dict:
     """The march's depth against the baseline's on the first held-out views (DepthAgreement)."""
-    from radiance.distill import PREVIEWS_FILE, as_point_field, load_raymarcher
+    from radiance.distill import as_point_field, load_raymarcher
+    from radiance.rundir import RunDir
     from radiance.data.rays import image_rays
     from radiance.evaluation import load_run
     from radiance.preview_depth import depth_agreement
@@ -60,7 +61,7 @@ def depth_figures(run: Path, views: int, threads: int) -> dict:
     torch.set_num_threads(threads)
     model, dataset, _ = load_run(run)
     field = as_point_field(model.eval())
-    marcher, _ = load_raymarcher(run / PREVIEWS_FILE, field)
+    marcher, _ = load_raymarcher(RunDir(run).raymarcher_fit, field)
     meta = json.loads((run / "bench" / "previews.json").read_text())
     samples = int(meta.get("baseline", {}).get("samples") or 96)
     rays = [image_rays(dataset, int(i)) for i in list(dataset.test_indices)[:views]]

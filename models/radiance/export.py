@@ -22,6 +22,7 @@ from radiance.atomic import atomic_write_bytes
 from radiance.errors import RadianceError
 from radiance.renderers.avr import AVRConfig, render_avr, render_volume_uniform
 from radiance.renderers.raymarcher import PointField, Raymarcher, render_raymarcher
+from radiance.rundir import RunDir
 from radiance.scene import SceneBox
 
 log = logging.getLogger(__name__)
@@ -193,7 +194,6 @@ def export_previews(spec: PreviewSpec, out_dir: Path, renderers: tuple[str, ...]
 
 # -- run directories ---------------------------------------------------------------------------
 
-ONNX_DIR = "onnx"
 BASELINE_CANDIDATES = (32, 64, 96, 128, 192, 256)
 # The baseline is the cheapest uniform sample count whose held-out PSNR is within this of the
 # field's own (occupancy-grid) renderer, i.e. of the PSNR the run reports.
@@ -285,13 +285,14 @@ def export_run(
     phase (teacher_s, volume_s, march_s, polish_s when it fits; baseline_s, graphs_s, total_s)."""
     from radiance.data.rays import RayBatcher
     from radiance.distill import (
-        PREVIEWS_FILE, FitConfig, as_point_field, fit_config_dict, fit_raymarcher, load_raymarcher,
+        FitConfig, as_point_field, fit_config_dict, fit_raymarcher, load_raymarcher,
         save_raymarcher,
     )
     from radiance.evaluation import load_run
     from radiance.renderers.raymarcher import RaymarcherConfig
 
     run_dir = Path(run_dir)
+    layout = RunDir(run_dir)
     model, dataset, ckpt = load_run(run_dir)
     model.eval()
     for p in model.parameters():
@@ -299,7 +300,7 @@ def export_run(
     point_field = as_point_field(model)
     bg = torch.tensor(dataset.background, dtype=torch.float32)
     fit = fit or FitConfig()
-    marcher_path = run_dir / PREVIEWS_FILE
+    marcher_path = layout.raymarcher_fit
     t_export = time.monotonic()
     timings: dict[str, float] = {}
     if marcher_path.is_file() and not refit:
@@ -334,7 +335,7 @@ def export_run(
     }
     spec = PreviewSpec(point_field, marcher, dataset.scene, tuple(dataset.background), int(baseline["samples"]), avr, info)
     t = time.monotonic()
-    paths = export_previews(spec, run_dir / ONNX_DIR, renderers)
+    paths = export_previews(spec, layout.onnx_dir, renderers)
     timings = {**timings, "graphs_s": round(time.monotonic() - t, 1), "total_s": round(time.monotonic() - t_export, 1)}
     log.info("export of %s: %s", run_dir, ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items()))
     if timings_out is not None:

@@ -20,6 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from radiance.errors import RadianceError
+from radiance.rundir import RunDir
 
 log = logging.getLogger(__name__)
 
@@ -197,7 +198,7 @@ def load_previews(run_dir: Path | str, renderers: Sequence[str] = RENDERERS, thr
     for r in renderers:
         if r not in RENDERERS:
             raise RadianceError(f"unknown renderer {r!r}; choose one of: {', '.join(RENDERERS)}")
-        out[r] = PreviewModel(run_dir / "onnx" / f"{r}.onnx", renderer=r, threads=threads)
+        out[r] = PreviewModel(RunDir(run_dir).onnx(r), renderer=r, threads=threads)
     return out
 
 

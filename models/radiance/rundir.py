@@ -25,6 +25,7 @@ EVAL_FILE = "eval.json"
 RENDER_DIR = "renders"
 ONNX_DIR = "onnx"
 PREVIEWS_DIR = "previews"
+RAYMARCHER_FIT = "raymarcher.pt"  # the fitted Raymarcher (march, feature volume, colour copy)
 ONNX_RENDERERS = ("volume", "raymarcher", "avr")
 
 
@@ -82,6 +83,10 @@ class RunDir:
     @property
     def previews(self) -> Path:
         return self.path / PREVIEWS_DIR
+
+    @property
+    def raymarcher_fit(self) -> Path:
+        return self.previews / RAYMARCHER_FIT
 
     def is_run(self) -> bool:
         return self.config.is_file()

@@ -176,6 +176,50 @@ def test_pause_and_kill_9_during_training_resume_from_its_checkpoint_to_the_same
         hostd.stop()
 
 
+def test_kill_9_during_export_restarts_the_export_and_keeps_the_training(tmp_path):
+    """The export is not resumable: after kill -9 of hostd mid-export, the next start runs the
+    export stage again, from the trained run that is already on disk (the training is not run
+    again), and the job ends with three ONNX files onnxruntime opens."""
+    import onnxruntime as ort
+
+    steps = 30
+    data = tmp_path / "data"
+    pipeline = {**PIPELINE, "evaluate": False, "mesh": False}
+    hostd = HostdProc(data, SCAN, pipeline=pipeline).start()
+    api = hostd.api()
+    try:
+        ack = api.request("start", views=8, holdout=1, train={"steps": steps})
+        job, run = ack["job"], Path(ack["run_dir"])
+
+        def exporting():
+            record = api.request("status", job=job)["job"]
+            if record["state"] in ("done", "failed"):
+                raise AssertionError(f"the job ended before its export could be interrupted: {record}")
+            children = [c for c in radiance_children(hostd.proc.pid)
+                        if b"export" in Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")]
+            return children if _stage(record, "export")["state"] == "running" else None
+
+        (exporter,) = _wait(exporting, 400, "the export stage running in a child")
+        trained = (run / "checkpoint.pt").stat().st_mtime_ns
+        api.close()
+        hostd.kill9()
+        _wait(lambda: not alive(exporter), 10, "the export child ending with hostd")
+        hostd.start()
+        api = hostd.api()
+        done = wait_job(api, job, ("done", "failed"), timeout=400)
+        assert done["state"] == "done", done
+        assert [s["state"] for s in done["stages"]] == ["done", "done", "skipped", "done"]
+        assert _stage(done, "train")["result"]["step"] == steps
+        assert (run / "checkpoint.pt").stat().st_mtime_ns == trained  # the training did not run again
+        assert set(done["onnx"]) == {"volume", "raymarcher", "avr"}
+        for name, path in done["onnx"].items():
+            session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+            assert [o.name for o in session.get_outputs()][:2] == ["rgb", "depth"], name
+    finally:
+        api.close()
+        hostd.stop()
+
+
 def test_second_capture_overlaps_the_first_training_cancel_ends_it_and_a_failed_stage_says_why(tmp_path):
     data = tmp_path / "data"
     hostd = HostdProc(data, SCAN, pipeline=TRAIN_ONLY).start()
