@@ -8,6 +8,7 @@ broker listens on 127.0.0.1 only and never keeps root's privileges when it can d
 from __future__ import annotations
 
 import getpass
+import grp
 import logging
 import os
 import pwd
@@ -18,9 +19,8 @@ import socket
 import subprocess
 import tempfile
 import time
-from pathlib import Path
-
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from hostd import process, protocol
 from hostd.api import API_ROOT
@@ -76,8 +76,6 @@ def reachable_by(user: pwd.struct_passwd, path: Path) -> bool:
 
 
 def _groups_of(name: str) -> list:
-    import grp
-
     return [g for g in grp.getgrall() if name in g.gr_mem]
 
 

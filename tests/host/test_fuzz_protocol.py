@@ -6,7 +6,6 @@ own verdict (none for a payload over the rig's buffer), and the rig's state neve
 from __future__ import annotations
 
 import json
-import threading
 
 import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
