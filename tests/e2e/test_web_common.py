@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -30,10 +31,15 @@ def browser():
         b.close()
 
 
-def url_of(hostd: HostdProc) -> str:
-    info = read_runtime(hostd.data_dir)
-    assert info and info.get("http"), f"hostd wrote no web address: {info}"
-    return info["http"]
+def url_of(hostd: HostdProc, timeout: float = 30.0) -> str:
+    """The page's address; hostd writes it just after its job API answers, so it may come later."""
+    deadline = time.monotonic() + timeout
+    while True:
+        info = read_runtime(hostd.data_dir)
+        if info and info.get("http"):
+            return info["http"]
+        assert time.monotonic() < deadline, f"hostd wrote no web address in {timeout:g}s: {info}"
+        time.sleep(0.1)
 
 
 def expect():

@@ -118,15 +118,23 @@ def test_token_protected_listener_refuses_a_request_without_the_token(browser, t
     h = HostdProc(tmp_path / "data", ["--config", str(config), "--http", "127.0.0.1:0", *SIZE]).start()
     try:
         base = url_of(h)
-        for path in ("", "api/state", "static/app.js"):
+        for path in ("", "api/state", "static/app.js", "api/camera.jpg", "api/new-scan", "api/jobs/x/frames"):
             with pytest.raises(urllib.error.HTTPError) as err:
                 urllib.request.urlopen(base + path, timeout=10)
             assert err.value.code == 401
             assert json.loads(err.value.read())["err"] == "E_AUTH"
-        req = urllib.request.Request(base + "api/rig/estop", data=b"{}", method="POST")
-        with pytest.raises(urllib.error.HTTPError) as err:
-            urllib.request.urlopen(req, timeout=10)
-        assert err.value.code == 401
+        for path in ("api/rig/estop", "api/plan", "api/jobs"):
+            req = urllib.request.Request(base + path, data=b'{"views": 4}', method="POST")
+            with pytest.raises(urllib.error.HTTPError) as err:
+                urllib.request.urlopen(req, timeout=10)
+            assert err.value.code == 401
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        ws_base = base.replace("http", "ws", 1)
+        for path in ("ws", "ws/preview?job=x", "ws/preview?job=x&token=wrong"):
+            with pytest.raises(InvalidStatus):
+                connect(ws_base + path, open_timeout=10).close()
         context = browser.new_context()
         pg = context.new_page()
         pg.goto(base + "?token=wrong")

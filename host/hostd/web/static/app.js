@@ -1,5 +1,5 @@
 // The rig's web page: state from the WebSocket, every action a POST to hostd's own checks.
-import { $, fillJobPicker, getJson, jobs, onJob, post, progress, routeJob, setJob, showError, stage }
+import { $, fillJobPicker, fmtSeconds, jobs, onJob, post, progress, routeJob, setJob, showError, stage }
   from "./core.js";
 import * as camera from "./camera.js";
 import * as newScan from "./newscan.js";
@@ -64,7 +64,8 @@ function showJob(job) {
   const stages = (job.stages || []).filter((s) => s.state !== "skipped")
     .map((s) => `${s.name} ${s.state}`).join(", ");
   const folder = job.run_dir ? `${job.scan_dir}\n${job.run_dir}` : job.scan_dir;
-  const cells = [job.job, job.state, `${job.done ?? 0}/${job.total ?? 0}`, stages];
+  const eta = job.state === "running" && typeof job.eta_s === "number" ? `, about ${fmtSeconds(job.eta_s)} left` : "";
+  const cells = [job.job, job.state, `${job.done ?? 0}/${job.total ?? 0}${eta}`, stages];
   // Only what changed: a button being clicked must not be replaced under the pointer.
   cells.forEach((text, i) => { if (row.children[i].textContent !== text) row.children[i].textContent = text; });
   for (const [i, text] of [[5, figures(job)], [6, folder]]) {
