@@ -2,11 +2,14 @@
 graph on onnxruntime, the JPEG), per renderer and size, on a run's exported previews.
 
     python bench/web_preview.py --run RUN [--threads 2] [--frames 20] [--sizes 160x120,320x240]
-    python bench/web_preview.py --url http://127.0.0.1:8080/ --job JOB   # through hostd's socket
+    python bench/web_preview.py --run RUN --serve [--screenshots docs]
+    python bench/web_preview.py --url http://127.0.0.1:8080/ --job JOB
 
-The first form runs hostd.web.preview in this process (the work alone); the second drives a
-running hostd's /ws/preview like the page does, one view in flight at a time, and counts the
-frames that come back (the work plus the socket). Prints a table; exits 1 when the Raymarcher at
+The first form runs hostd.web.preview in this process (the work alone). The others drive a
+hostd's /ws/preview like the page does, one view in flight at a time, and count the frames that
+come back (the work plus the socket): --serve starts a hostd on a scratch data dir whose job
+store records RUN as a finished training job (and --screenshots writes its training and preview
+views with chromium); --url uses a running hostd. Prints a table; exits 1 when the Raymarcher at
 160x120 is under --target fps.
 """
 
@@ -15,8 +18,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import shutil
+import signal
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -71,12 +78,82 @@ async def remote(url: str, job: str, renderer: str, size: tuple[int, int], frame
             "p90_ms": 1000 * sorted(total)[int(0.9 * (len(total) - 1))], "fps": frames / wall}
 
 
+def serve(run: Path, data: Path) -> tuple[subprocess.Popen, str, str]:
+    """`hostd run` on `data`, whose job store holds RUN as a finished training job; returns
+    the process, its page's address and the job's id."""
+    from hostd.config import read_runtime
+    from hostd.jobs import JobStore
+
+    run = run.resolve()
+    config = json.loads((run / "config.json").read_text())
+    evaluation = json.loads((run / "eval.json").read_text()) if (run / "eval.json").is_file() else {}
+    data.mkdir(parents=True)
+    (data / "hostd.toml").write_text("[pipeline]\ntrain = false\n")
+    store = JobStore(data / "jobs.sqlite")
+    job = store.create("train", {"scan": "bench", "train": {"model": config.get("model", "fast")}},
+                       Path(config.get("data", run)), [], job_id="bench-preview",
+                       stages={"capture": "skipped", "train": "pending", "evaluate": "pending",
+                               "export": "pending"}, run_dir=run)
+    for name, result in (("train", {"step": evaluation.get("step")}),
+                         ("evaluate", {k: evaluation.get(k) for k in ("psnr", "ssim")}),
+                         ("export", {"onnx": str(run / "onnx")})):
+        store.stage_start(job.id, name)
+        store.stage_end(job.id, name, "done", None, result)
+    store.close()
+    hostd = Path(sys.executable).parent / "hostd"
+    proc = subprocess.Popen([str(hostd), "run", "--data-dir", str(data), "--http", "127.0.0.1:0",
+                             "--size", "64x48"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        info = read_runtime(data)
+        if info and info.get("pid") == proc.pid and info.get("http"):
+            return proc, info["http"], job.id
+        if proc.poll() is not None:
+            break
+        time.sleep(0.2)
+    proc.kill()
+    raise SystemExit(f"hostd on {data} did not serve its page in 60 s")
+
+
+def screenshots(url: str, job: str, out: Path) -> None:
+    """The training and preview views of `job`, after a short drag, as out/web-*.png."""
+    from playwright.sync_api import sync_playwright
+
+    out.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=shutil.which("chromium"), headless=True,
+                                    args=["--no-sandbox"])
+        page = browser.new_context(viewport={"width": 1000, "height": 900}).new_page()
+        page.goto(f"{url}#training/{job}")
+        page.wait_for_function("Number(document.getElementById('curve').dataset.points || 0) > 1",
+                               timeout=60000)
+        page.wait_for_function("[...document.querySelectorAll('#renders img')]"
+                               ".every(i => i.complete && i.naturalWidth > 0)")
+        page.screenshot(path=str(out / "web-training.png"))
+        page.goto(f"{url}#preview/{job}")
+        page.wait_for_function("Number(document.getElementById('preview').dataset.frames || 0) >= 1",
+                               timeout=60000)
+        box = page.locator("#preview").bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        page.mouse.move(x, y)
+        page.mouse.down()
+        for k in range(1, 11):
+            page.mouse.move(x + 10 * k, y - 3 * k)
+        page.mouse.up()
+        page.wait_for_timeout(3000)
+        page.screenshot(path=str(out / "web-preview.png"))
+        browser.close()
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--run", type=Path, help="run folder with onnx/<renderer>.onnx")
     where.add_argument("--url", help="a running hostd's web page, e.g. http://127.0.0.1:8080/")
     p.add_argument("--job", help="with --url: the job whose previews to drive")
+    p.add_argument("--serve", action="store_true", help="with --run: through a hostd started on RUN")
+    p.add_argument("--screenshots", type=Path, help="with --serve: write the training and preview views here")
     p.add_argument("--renderers", default=",".join(RENDERERS))
     p.add_argument("--sizes", default="160x120,320x240")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (local only)")
@@ -85,6 +162,24 @@ def main() -> int:
     args = p.parse_args()
     if args.url and not args.job:
         p.error("--url needs --job")
+    if args.screenshots and not args.serve:
+        p.error("--screenshots needs --serve")
+    proc, scratch = None, None
+    if args.serve:
+        scratch = Path(tempfile.mkdtemp(prefix="web-preview-"))
+        proc, args.url, args.job = serve(args.run, scratch / "data")
+    try:
+        return measure(args)
+    finally:
+        if proc is not None:
+            if args.screenshots:
+                screenshots(args.url, args.job, args.screenshots)
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(30)
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+def measure(args: argparse.Namespace) -> int:
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     renderers = args.renderers.split(",")
     rows = []

@@ -7,7 +7,8 @@ let ws = null, wsJob = null;
 let view = { az: 0, el: 30 };
 let inFlight = false, dirty = false;
 let meta = null;
-const times = [];  // arrival times of the last frames, for the fps shown
+const trips = [];  // ms from asking for a view to drawing it, the last few: the fps a drag gets
+let sentAt = 0;
 
 function picker() {
   return fillJobPicker($("preview-job"), (j) => {
@@ -26,6 +27,7 @@ function send() {
   if (inFlight) { dirty = true; return; }
   inFlight = true;
   dirty = false;
+  sentAt = performance.now();
   ws.send(JSON.stringify({ az: view.az, el: view.el, renderer: $("preview-renderer").value, ...size() }));
 }
 
@@ -60,10 +62,10 @@ function connect() {
     const ctx = canvas.getContext("2d");
     ctx.imageSmoothingEnabled = true;
     ctx.drawImage(bitmap, 0, 0, canvas.width, canvas.height);
-    const now = performance.now();
-    times.push(now);
-    while (times.length && now - times[0] > 2000) times.shift();
-    const fps = times.length > 1 ? (times.length - 1) / ((now - times[0]) / 1000) : 0;
+    trips.push(performance.now() - sentAt);
+    if (trips.length > 10) trips.shift();
+    const trip = [...trips].sort((a, b) => a - b)[Math.floor(trips.length / 2)];
+    const fps = 1000 / Math.max(trip, 1);
     if (meta) {
       $("preview-fps").textContent = `${meta.renderer} ${meta.w}×${meta.h}: ${meta.render_ms.toFixed(0)} ms a frame` +
         ` (${(1000 / Math.max(meta.frame_ms, 1)).toFixed(1)} fps on the host), ${fps.toFixed(1)} fps here`;

@@ -35,7 +35,9 @@ function draw() {
   for (let k = 0; k <= 4; k++) {
     const v = y0 + (y1 - y0) * k / 4;
     ctx.fillText(v.toFixed(0), 24, Y(v) + 4);
-    ctx.fillText(Math.round(x0 + (x1 - x0) * k / 4), X(x0 + (x1 - x0) * k / 4) - 8, h - 18);
+    ctx.textAlign = k === 4 ? "right" : k === 0 ? "left" : "center";
+    ctx.fillText(Math.round(x0 + (x1 - x0) * k / 4), X(x0 + (x1 - x0) * k / 4), h - 18);
+    ctx.textAlign = "left";
   }
   ctx.save();
   ctx.translate(12, pad.t + (h - pad.t - pad.b) / 2);
