@@ -632,10 +632,12 @@ def load_dataset(folder: Path | str, check_images: bool = True, name: str = TRAN
     return Dataset(folder, cam, data.get("camera_model", "OPENCV"), frames, meta)
 
 
-def colmap_rotations(dataset: Dataset, workdir: Path | str, threads: int = 1) -> dict[str, np.ndarray]:
-    """World-to-camera rotations (OpenCV camera) that COLMAP finds for the dataset's images, by
-    file_path: pycolmap SIFT, exhaustive matching and incremental mapping with the dataset's
-    intrinsics held fixed; the largest model wins. Views it could not register are absent."""
+def colmap_features(dataset: Dataset, workdir: Path | str, threads: int = 1, mask_path: Path | None = None,
+                    match: bool = True, camera_model: str = "OPENCV") -> Path:
+    """A COLMAP database of the dataset's images in `workdir` (made afresh): pycolmap SIFT with the
+    dataset's intrinsics as one camera (OPENCV, or RADIAL: one focal length, k1, k2), features only
+    where the masks in `mask_path` (COLMAP's layout: `<file_path>.png`, black = ignore) allow, and
+    exhaustive matching unless `match` is False."""
     import pycolmap
 
     workdir = Path(workdir)
@@ -646,21 +648,47 @@ def colmap_rotations(dataset: Dataset, workdir: Path | str, threads: int = 1) ->
     db = workdir / "database.db"
     db.unlink(missing_ok=True)
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "OPENCV"
-    reader.camera_params = ",".join(f"{v!r}" for v in (cam.fl_x, cam.fl_y, cam.cx, cam.cy, cam.k1, cam.k2, cam.p1, cam.p2))
+    params = {"OPENCV": (cam.fl_x, cam.fl_y, cam.cx, cam.cy, cam.k1, cam.k2, cam.p1, cam.p2),
+              "RADIAL": ((cam.fl_x + cam.fl_y) / 2.0, cam.cx, cam.cy, cam.k1, cam.k2)}[camera_model]
+    reader.camera_model = camera_model
+    reader.camera_params = ",".join(f"{v!r}" for v in params)
+    if mask_path is not None:
+        reader.mask_path = str(mask_path)
     extract = pycolmap.FeatureExtractionOptions()
     extract.num_threads = threads
     names = [f.file_path for f in dataset.frames]
     pycolmap.extract_features(db, dataset.folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extract, device=pycolmap.Device.cpu)
-    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    if match:
+        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    return db
+
+
+def colmap_model(dataset: Dataset, workdir: Path | str, threads: int = 1, mask_path: Path | None = None,
+                 refine_focal_length: bool = False) -> Any:
+    """COLMAP's own reconstruction (pycolmap.Reconstruction) of the dataset's images, or None when
+    it makes none: `colmap_features`, then incremental mapping with the dataset's intrinsics held
+    fixed (but the focal length where asked); the model with most registered views wins."""
+    import pycolmap
+
+    workdir = Path(workdir)
+    db = colmap_features(dataset, workdir, threads, mask_path=mask_path)
     mapper = pycolmap.IncrementalPipelineOptions()
     mapper.num_threads = threads
-    mapper.ba_refine_focal_length = mapper.ba_refine_principal_point = mapper.ba_refine_extra_params = False
+    mapper.ba_refine_principal_point = mapper.ba_refine_extra_params = False
+    mapper.ba_refine_focal_length = refine_focal_length
     models = pycolmap.incremental_mapping(db, dataset.folder, workdir, options=mapper)
     if not models:
+        return None
+    return max(models.values(), key=lambda m: m.num_reg_images())
+
+
+def colmap_rotations(dataset: Dataset, workdir: Path | str, threads: int = 1) -> dict[str, np.ndarray]:
+    """World-to-camera rotations (OpenCV camera) that COLMAP finds for the dataset's images, by
+    file_path (`colmap_model`). Views it could not register are absent."""
+    best = colmap_model(dataset, workdir, threads)
+    if best is None:
         return {}
-    best = max(models.values(), key=lambda m: m.num_reg_images())
     return {im.name: np.asarray(im.cam_from_world().rotation.matrix()) for im in best.images.values()}
 
 

@@ -1,8 +1,10 @@
 """`arcscan poses error`: how far a dataset's poses are from the truth of the simulated imperfect
 rig (transforms_true.json), raw and after the best similarity alignment, per frame and overall.
+`arcscan poses refine`: better poses from the images (hostd.poses_refine), written beside the old.
 
-It reads datasets and prints; it never writes a file. The alignment (Umeyama) is what a pose
-refinement's output must be compared after, since its frame and scale are its own.
+`error` reads datasets and prints; it never writes a file. The alignment (Umeyama) is what a pose
+refinement's output must be compared after, since its frame and scale are its own. `refine` writes
+only a new file, and nothing when it refuses a solution.
 """
 
 from __future__ import annotations
@@ -32,6 +34,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="a transforms.json-style file of poses to check (default: the folder's transforms.json)")
     error.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     error.set_defaults(func=run_error)
+    refine = sub.add_parser(
+        "refine", help="refine a dataset's poses with the images (pycolmap), beside the old ones",
+        description="Refine the kinematic poses of a dataset with pycolmap: rig+colmap (SIFT on the object, points "
+                    "triangulated from the rig poses, bundle adjustment with the rig's camera centres as priors, "
+                    "aligned back onto the rig's frame and scale), colmap (COLMAP's own mapping, aligned the same "
+                    "way) or rig (the kinematic poses). Writes transforms_refined.json beside transforms.json (never "
+                    "replaces a file) with each frame's change, and prints a report; with a transforms_true.json the "
+                    "error against the truth before and after. A solution that disagrees with the kinematics beyond "
+                    "the bounds is refused, nothing written, exit status 1.")
+    refine.add_argument("folder", help="dataset folder (a scan or synth dataset)")
+    refine.add_argument("--method", choices=("rig", "colmap", "rig+colmap"), default="rig+colmap",
+                        help="how to refine (default rig+colmap)")
+    refine.add_argument("--out", default="transforms_refined.json", metavar="NAME",
+                        help="file name to write in the dataset folder (default transforms_refined.json)")
+    refine.add_argument("--threads", type=int, default=1, help="CPU threads for pycolmap (default 1)")
+    refine.add_argument("--workdir", default=None, metavar="DIR",
+                        help="keep COLMAP's database and model here (default: a temporary folder)")
+    refine.add_argument("--min-registered", type=float, default=0.5, metavar="SHARE",
+                        help="refuse unless this share of the views registers (default 0.5)")
+    refine.add_argument("--max-rotation-change", type=float, default=10.0, metavar="DEG",
+                        help="refuse if any view turns more than this from its kinematic rotation (default 10)")
+    refine.add_argument("--max-alignment", type=float, default=30.0, metavar="MM",
+                        help="refuse if the aligned centres are further than this from the rig's, median (default 30)")
+    refine.add_argument("--max-reprojection", type=float, default=2.0, metavar="PX",
+                        help="refuse above this mean reprojection error (default 2)")
+    refine.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    refine.set_defaults(func=run_refine)
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -114,4 +143,49 @@ def run_error(args: argparse.Namespace) -> int:
             s = report[key][what]
             print(f"{key + ' ' + unit:<30}{s['median']:>10.3f}{s['p90']:>10.3f}{s['max']:>10.3f}")
     print(f"alignment scale {report['aligned']['scale']:.5f}")
+    return 0
+
+
+def _truth_rows(report: dict[str, Any]) -> list[tuple[str, str, float, float]]:
+    rows = []
+    for where, label in (("truth", "all views"), ("truth_registered", "registered")):
+        if "before" not in report.get(where, {}):
+            continue
+        for key in ("raw", "aligned"):
+            for what, unit in (("centre_mm", "centre, mm"), ("rotation_deg", "rotation, deg")):
+                rows.append((f"{key} {unit} ({label})", what, report[where]["before"][key][what]["median"],
+                             report[where]["after"][key][what]["median"]))
+    return rows
+
+
+def run_refine(args: argparse.Namespace) -> int:
+    from hostd.poses_refine import RefineBounds, output_path, refine, write_refined
+
+    if args.threads < 1:
+        raise HostdError(f"--threads must be at least 1, got {args.threads}")
+    output_path(args.folder, args.out)  # refuse at once, not after the work
+    bounds = RefineBounds(min_registered_share=args.min_registered, max_reprojection_px=args.max_reprojection,
+                          max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
+    result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds)
+    path = write_refined(args.folder, result, args.out)
+    report = dict(result.report, written=str(path))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    r = report
+    reproj = "-" if r.get("reprojection_px") is None else f"{r['reprojection_px']:.3f} px"
+    print(f"{path}: {r['method']}, {r['registered']} of {r['views']} views registered, reprojection error {reproj}")
+    if "alignment" in r:
+        print(f"aligned onto the rig: scale {r['alignment']['scale']:.5f}")
+    if "intrinsics" in r:
+        print(f"focal length {r['intrinsics']['before']['fl_x']:.2f} -> {r['intrinsics']['after']['fl_x']:.2f} px")
+    print(f"{'change against the kinematics':<36}{'median':>10}{'p90':>10}{'max':>10}")
+    for what, unit in (("centre_mm", "camera centre, mm"), ("rotation_deg", "rotation, deg")):
+        s = r["change"][what]
+        print(f"{unit:<36}{s['median']:>10.3f}{s['p90']:>10.3f}{s['max']:>10.3f}")
+    rows = _truth_rows(r)
+    if rows:
+        print(f"{'error against the truth, median':<36}{'before':>10}{'after':>10}")
+        for label, _, before, after in rows:
+            print(f"{label:<36}{before:>10.3f}{after:>10.3f}")
     return 0

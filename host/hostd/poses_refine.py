@@ -1,0 +1,356 @@
+"""Pose refinement: the rig's kinematic poses made better by the images (pycolmap), or refused.
+
+It refines a copy of a dataset's poses and never changes transforms.json; a solution that
+disagrees with the kinematics beyond stated bounds is refused with the reason, nothing written.
+
+rig+colmap: SIFT on the object (the dataset's masks when it has them), matching (exhaustive on a
+small scan, else each view with its nearest views by the rig's camera centres), points
+triangulated from the rig poses, then bundle adjustment of poses, points and focal length with
+the rig's camera centres as priors, and a similarity (Umeyama) back onto the rig's centres so
+the frame and the metric scale are the rig's. colmap: COLMAP's own incremental mapping, aligned
+the same way. rig: the kinematic poses as they are (the baseline, and a pipeline's no-op).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hostd.errors import HostdError
+
+log = logging.getLogger(__name__)
+
+METHODS = ("rig", "colmap", "rig+colmap")
+REFINED = "transforms_refined.json"
+EXHAUSTIVE_UP_TO = 64  # views; above it each view is matched with its nearest neighbours only
+NEIGHBOURS = 16
+MIN_OBSERVATIONS = 15  # triangulated points a view needs to count as registered
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+
+class RefineError(HostdError):
+    """A refinement that could not be done or was refused; the kinematic poses stay."""
+
+
+@dataclass(frozen=True)
+class RefineBounds:
+    """When a solution is refused. The hobby rig's own errors (README, Poses) are well inside them:
+    aligned centre error up to 36 mm, rotation up to 4.4 deg."""
+
+    min_registered_share: float = 0.5  # of the views
+    min_registered: int = 8
+    max_reprojection_px: float = 2.0  # mean, after adjustment
+    max_alignment_mm: float = 30.0  # median distance of the aligned centres from the rig's
+    max_rotation_change_deg: float = 10.0  # any view, against its kinematic rotation
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
+                raise RefineError(f"poses refine: bound {name} must be a number >= 0, got {value!r}")
+        if self.min_registered_share > 1:
+            raise RefineError(f"poses refine: min_registered_share must be at most 1, got {self.min_registered_share}")
+
+
+@dataclass
+class RefineResult:
+    method: str
+    poses: dict[str, np.ndarray]  # camera-to-world, OpenGL camera, metres, rig frame
+    registered: list[str]
+    report: dict[str, Any]
+    intrinsics: dict[str, float] = field(default_factory=dict)  # changed intrinsics (fl_x, fl_y)
+
+
+def _w2c(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rot = (np.asarray(c2w)[:3, :3] @ _GL_TO_CV).T
+    return rot, -rot @ np.asarray(c2w)[:3, 3]
+
+
+def _c2w(rot: np.ndarray, t: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = rot.T @ _GL_TO_CV
+    out[:3, 3] = -rot.T @ t
+    return out
+
+
+def _angle_deg(ra: np.ndarray, rb: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(ra.T @ rb) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values, dtype=np.float64)
+    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "max": float(v.max())}
+
+
+def _write_masks(dataset: Any, folder: Path) -> Path | None:
+    """COLMAP masks from the dataset's alpha images (object only, grown by 3 px so features on its
+    outline survive), or None when any frame has none."""
+    import cv2
+    from PIL import Image
+
+    if not all("alpha_path" in f.arcscan for f in dataset.frames):
+        return None
+    kernel = np.ones((7, 7), np.uint8)
+    for frame in dataset.frames:
+        with Image.open(dataset.folder / frame.arcscan["alpha_path"]) as im:
+            alpha = np.asarray(im.convert("L"))
+        out = folder / f"{frame.file_path}.png"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(cv2.dilate((alpha > 0).astype(np.uint8) * 255, kernel)).save(out)
+    return folder
+
+
+def _match(db: Path, dataset: Any, threads: int) -> str:
+    """Exhaustive on a small scan; above it, each view with its nearest views by the rig's centres
+    (written to the database as position priors, which COLMAP's spatial matcher reads)."""
+    import pycolmap
+
+    if len(dataset.frames) <= EXHAUSTIVE_UP_TO:
+        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+        return "exhaustive"
+    centres = {f.file_path: f.transform_matrix[:3, 3] for f in dataset.frames}
+    database = pycolmap.Database.open(db)
+    try:
+        for image in database.read_all_images():
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = image.data_id
+            prior.position = centres[image.name]
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            database.write_pose_prior(prior)
+    finally:
+        database.close()
+    pairing = pycolmap.SpatialPairingOptions()
+    pairing.ignore_z, pairing.max_num_neighbors, pairing.num_threads = False, NEIGHBOURS, threads
+    pairing.max_distance = 1e9
+    pycolmap.match_spatial(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+    return f"{NEIGHBOURS} nearest views"
+
+
+def _rig_reconstruction(db: Path, rig: dict[str, np.ndarray]) -> Any:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    database = pycolmap.Database.open(db)
+    try:
+        for camera in database.read_all_cameras():
+            rec.add_camera_with_trivial_rig(camera)
+        for image in database.read_all_images():
+            rot, t = _w2c(rig[image.name])
+            rec.add_image_with_trivial_frame(
+                pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image.image_id),
+                pycolmap.Rigid3d(pycolmap.Rotation3d(rot), t))
+    finally:
+        database.close()
+    return rec
+
+
+def _observations(image: Any) -> int:
+    return sum(1 for p in image.points2D if p.has_point3D())
+
+
+def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float) -> tuple[Any, dict[str, Any]]:
+    """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
+    triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds)."""
+    import pycolmap
+
+    from hostd.dataset import colmap_features
+
+    masks = _write_masks(dataset, work / "masks")
+    db = colmap_features(dataset, work, threads, mask_path=masks, match=False, camera_model="RADIAL")
+    matching = _match(db, dataset, threads)
+    rec = _rig_reconstruction(db, rig)
+    tri = pycolmap.IncrementalPipelineOptions()
+    tri.num_threads = threads
+    tri.ba_refine_focal_length = tri.ba_refine_principal_point = tri.ba_refine_extra_params = False
+    # The rig poses are off by a few pixels' worth (about 4.5 px at 320x240 on the hobby rig), so
+    # the first triangulation accepts twice COLMAP's usual reprojection error.
+    tri.triangulation.merge_max_reproj_error = tri.triangulation.complete_max_reproj_error = 8.0
+    tri.triangulation.create_max_angle_error = 4.0
+    (work / "model").mkdir(exist_ok=True)
+    rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", options=tri)
+    first = {"points": rec.num_points3D(), "reprojection_px": float(rec.compute_mean_reprojection_error())}
+    for round_ in range(2):
+        options = pycolmap.BundleAdjustmentOptions()
+        options.refine_focal_length = round_ > 0  # poses first: a focal length fitted to wrong poses is wrong
+        # Held: fitted on a 48-view hobby scan, the principal point came out 5 px off (cy 113, true 118).
+        options.refine_principal_point = False
+        options.refine_extra_params = False
+        options.print_summary = False
+        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        options.ceres.solver_options.max_num_iterations = 300
+        options.ceres.solver_options.num_threads = threads
+        config = pycolmap.BundleAdjustmentConfig()
+        priors = []
+        for image_id, image in rec.images.items():
+            if _observations(image) < MIN_OBSERVATIONS:
+                continue
+            config.add_image(image_id)
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = image.data_id
+            prior.position = rig[image.name][:3, 3]
+            prior.position_covariance = np.eye(3) * (prior_mm / 1000.0) ** 2
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            priors.append(prior)
+        if len(priors) < 3:
+            break
+        summary = pycolmap.create_pose_prior_bundle_adjuster(
+            options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, rec).solve()
+        if not summary.is_solution_usable():
+            raise RefineError(f"bundle adjustment failed ({summary.termination_type}); kinematic poses kept")
+        if round_ == 0:
+            tri.triangulation.merge_max_reproj_error = tri.triangulation.complete_max_reproj_error = 4.0
+            tri.triangulation.create_max_angle_error = 2.0
+            rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", clear_points=True, options=tri)
+    return rec, {"matching": matching, "masks": masks is not None, "first_triangulation": first}
+
+
+def _colmap_alone(dataset: Any, work: Path, threads: int) -> tuple[Any, dict[str, Any]]:
+    from hostd.dataset import colmap_model
+
+    masks = _write_masks(dataset, work / "masks")
+    rec = colmap_model(dataset, work, threads, mask_path=masks, refine_focal_length=True)
+    if rec is None:
+        raise RefineError("COLMAP made no model from the images (too few views or matches); kinematic poses kept")
+    return rec, {"matching": "exhaustive", "masks": masks is not None}
+
+
+def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
+           bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0) -> RefineResult:
+    """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
+    a solution broke. The report has the registered views, reprojection error, change against the
+    kinematics and, when the dataset has a transforms_true.json, the error against the truth
+    before and after (hostd.commands.poses.pose_error)."""
+    from hostd.commands.poses import pose_error, umeyama
+    from hostd.dataset import TRUE_TRANSFORMS, load_dataset, load_truth
+
+    if method not in METHODS:
+        raise RefineError(f"poses refine: method must be one of {', '.join(METHODS)}, got {method!r}")
+    if not math.isfinite(prior_mm) or prior_mm <= 0:
+        raise RefineError(f"poses refine: prior_mm must be a positive number, got {prior_mm!r}")
+    dataset = load_dataset(folder)
+    rig = {f.file_path: f.transform_matrix for f in dataset.frames}
+    n = len(rig)
+    need = max(bounds.min_registered, math.ceil(bounds.min_registered_share * n))
+    report: dict[str, Any] = {"method": method, "views": n, "bounds": asdict(bounds)}
+    intrinsics: dict[str, float] = {}
+    if method == "rig":
+        poses, registered = dict(rig), list(rig)
+        report.update(registered=n, reprojection_px=None)
+    else:
+        if n < need:
+            raise RefineError(f"{dataset.folder}: {n} views, {need} needed to refine (min_registered "
+                              f"{bounds.min_registered}, share {bounds.min_registered_share}); kinematic poses kept")
+        with tempfile.TemporaryDirectory(prefix="arcscan-refine-") as tmp:
+            work = Path(workdir) if workdir is not None else Path(tmp)
+            work.mkdir(parents=True, exist_ok=True)
+            if method == "rig+colmap":
+                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm)
+            else:
+                rec, info = _colmap_alone(dataset, work, threads)
+            report.update(info)
+            found = {im.name: im for im in rec.images.values()
+                     if im.has_pose and _observations(im) >= MIN_OBSERVATIONS and im.name in rig}
+            registered = sorted(found)
+            report["registered"] = len(registered)
+            report["points"] = rec.num_points3D()
+            if len(registered) < need:
+                raise RefineError(f"{dataset.folder}: only {len(registered)} of {n} views registered "
+                                  f"(at least {MIN_OBSERVATIONS} points each), {need} needed: too few views or "
+                                  f"matches (textureless object, garbage images?); kinematic poses kept")
+            err = float(rec.compute_mean_reprojection_error())
+            report["reprojection_px"] = err
+            if not err <= bounds.max_reprojection_px:
+                raise RefineError(f"{dataset.folder}: mean reprojection error {err:.2f} px is above the bound "
+                                  f"{bounds.max_reprojection_px} px; kinematic poses kept")
+            solved = {}
+            for name, image in found.items():
+                m = np.asarray(image.cam_from_world().matrix())
+                solved[name] = _c2w(m[:, :3], m[:, 3])
+            camera = next(iter(rec.cameras.values()))
+            focal = float(camera.params[0])
+            if abs(focal - dataset.intrinsics.fl_x) > 1e-9:
+                scale_f = focal / ((dataset.intrinsics.fl_x + dataset.intrinsics.fl_y) / 2.0)
+                intrinsics = {"fl_x": dataset.intrinsics.fl_x * scale_f, "fl_y": dataset.intrinsics.fl_y * scale_f}
+        # Back onto the rig: the similarity that best puts the solved centres on the kinematic ones.
+        src = np.stack([solved[k][:3, 3] for k in registered])
+        dst = np.stack([rig[k][:3, 3] for k in registered])
+        s, rot, shift = umeyama(src, dst)
+        poses = dict(rig)
+        for k in registered:
+            c2w = np.eye(4)
+            c2w[:3, :3] = rot @ solved[k][:3, :3]
+            c2w[:3, 3] = s * rot @ solved[k][:3, 3] + shift
+            poses[k] = c2w
+        residual = [1000.0 * float(np.linalg.norm(poses[k][:3, 3] - rig[k][:3, 3])) for k in registered]
+        report["alignment"] = {"scale": s, "residual_mm": _stats(residual)}
+        if not report["alignment"]["residual_mm"]["median"] <= bounds.max_alignment_mm:
+            raise RefineError(f"{dataset.folder}: the refined camera centres are {np.median(residual):.1f} mm (median) "
+                              f"from the rig's after the best similarity, above the bound {bounds.max_alignment_mm} mm: "
+                              f"the solution disagrees with the kinematics; kinematic poses kept")
+    change = {k: (_angle_deg(rig[k][:3, :3], poses[k][:3, :3]), 1000.0 * float(np.linalg.norm(poses[k][:3, 3] - rig[k][:3, 3])))
+              for k in rig}
+    worst = max(change, key=lambda k: change[k][0])
+    if change[worst][0] > bounds.max_rotation_change_deg:
+        raise RefineError(f"{dataset.folder}: {worst} would turn {change[worst][0]:.1f} deg from its kinematic rotation, "
+                          f"above the bound {bounds.max_rotation_change_deg} deg: the solution disagrees with the "
+                          f"kinematics; kinematic poses kept")
+    report["change"] = {"rotation_deg": _stats([change[k][0] for k in registered]),
+                        "centre_mm": _stats([change[k][1] for k in registered])}
+    report["per_frame"] = {k: {"registered": k in set(registered), "rotation_change_deg": change[k][0],
+                               "centre_change_mm": change[k][1]} for k in rig}
+    if intrinsics:
+        report["intrinsics"] = {"before": {"fl_x": dataset.intrinsics.fl_x, "fl_y": dataset.intrinsics.fl_y},
+                                "after": intrinsics}
+    if (dataset.folder / TRUE_TRANSFORMS).is_file():
+        truth = {f.file_path: f.transform_matrix for f in load_truth(dataset.folder, check_images=False).frames}
+        # Over every view (the unregistered keep their kinematic pose) and over the registered alone.
+        report["truth"], report["truth_registered"] = {}, {}
+        for key, p in (("before", rig), ("after", poses)):
+            for where, names in (("truth", list(rig)), ("truth_registered", registered)):
+                if len(names) >= 3:
+                    e = pose_error({k: p[k] for k in names}, truth)
+                    e.pop("per_frame")
+                    report[where][key] = e
+    return RefineResult(method, poses, registered, report, intrinsics)
+
+
+def output_path(folder: Path | str, name: str = REFINED) -> Path:
+    """Where `write_refined` would write, or RefineError when that is not a new file's name."""
+    from hostd.dataset import TRANSFORMS, TRUE_TRANSFORMS
+
+    if name in (TRANSFORMS, TRUE_TRANSFORMS) or Path(name).name != name or not name.endswith(".json"):
+        raise RefineError(f"poses refine: output name must be a new .json file name in the dataset folder other than "
+                          f"{TRANSFORMS} and {TRUE_TRANSFORMS}, got {name!r}")
+    out = Path(folder) / name
+    if out.exists():
+        raise RefineError(f"{out}: already exists; refinement never replaces a file (remove it or give another --out)")
+    return out
+
+
+def write_refined(folder: Path | str, result: RefineResult, name: str = REFINED) -> Path:
+    """transforms.json with the refined poses (and focal length) as `name` beside it, each frame's
+    change in its arcscan.refine block and the report in the file's. Refuses to replace a file."""
+    import json
+
+    from hostd.atomic import atomic_write_json
+    from hostd.dataset import TRANSFORMS
+
+    folder = Path(folder)
+    out = output_path(folder, name)
+    doc = json.loads((folder / TRANSFORMS).read_text())
+    doc.update(result.intrinsics)
+    for frame in doc["frames"]:
+        key = frame["file_path"]
+        frame["transform_matrix"] = result.poses[key].tolist()
+        frame.setdefault("arcscan", {})["refine"] = result.report["per_frame"][key]
+    summary = {k: v for k, v in result.report.items() if k != "per_frame"}
+    doc.setdefault("arcscan", {})["refine"] = summary
+    return atomic_write_json(out, doc)
+
+
+__all__ = ["METHODS", "REFINED", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "write_refined"]
