@@ -221,7 +221,14 @@ def test_scan_start_wait_follows_a_restarted_embedded_hostd_to_the_end(tmp_path)
         job_id = None
         deadline = time.monotonic() + 60
         while job_id is None and time.monotonic() < deadline:
-            jobs = JobStore(data / "jobs.sqlite").list(1)
+            # Closed at once: a connection this process kept open across hostd's restart went on
+            # reading the store as it was before the restart (seen: 'queued', 3 frames, after the
+            # job was done), while a new process read it as it is.
+            store = JobStore(data / "jobs.sqlite")
+            try:
+                jobs = store.list(1)
+            finally:
+                store.close()
             job_id = jobs[0].id if jobs and jobs[0].written >= 3 else None
             time.sleep(0.1)
         assert job_id, "the scan did not start"
