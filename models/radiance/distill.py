@@ -37,7 +37,6 @@ from radiance.scene import SceneBox
 
 log = logging.getLogger(__name__)
 
-PREVIEWS_FILE = "previews/raymarcher.pt"
 
 
 @dataclass(frozen=True)
