@@ -143,3 +143,14 @@ def test_bad_bounds_and_methods_are_named():
         RefineBounds(max_rotation_change_deg=float("nan"))
     with pytest.raises(RefineError, match="method must be one of rig, colmap, rig\\+colmap"):
         refine("/nonexistent", method="sfm")
+
+
+def test_a_scan_of_over_64_views_is_matched_with_each_views_nearest_and_refined(tmp_path):
+    folder = _synth(tmp_path / "wide", 72, "240x180")
+    # Measured: 36 of 72 registered, aligned rotation error of those 1.36 -> 0.90 deg.
+    report = refine(folder, bounds=RefineBounds(min_registered_share=0.4)).report
+    assert report["matching"] == "16 nearest views"
+    assert report["registered"] >= 29
+    before, after = report["truth_registered"]["before"]["aligned"], report["truth_registered"]["after"]["aligned"]
+    assert after["rotation_deg"]["median"] < 0.8 * before["rotation_deg"]["median"]
+    assert not (folder / "transforms_refined.json").exists()  # refine() itself writes nothing
