@@ -63,13 +63,16 @@ class Hostd:
         self.proc: subprocess.Popen | None = None
         self.starts = 0
 
-    def start(self, timeout: float = 90.0) -> None:
+    def start(self, timeout: float = 90.0, wait: bool = True) -> None:
+        """Start it; with `wait`, until it has written its runtime file (its API is up)."""
         self.data.mkdir(parents=True, exist_ok=True)
         (self.data / "hostd.toml").write_text("[pipeline]\ntrain = false\n")
         with (self.data / "hostd-soak.log").open("ab") as log:
             self.proc = subprocess.Popen(self.args, stdout=log, stderr=subprocess.STDOUT,
                                          start_new_session=True)
         self.starts += 1
+        if not wait:
+            return
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -80,6 +83,10 @@ class Hostd:
                 return
             time.sleep(0.1)
         raise RuntimeError(f"hostd did not come up in {timeout}s")
+
+    def ready(self) -> bool:
+        info = read_runtime(self.data)
+        return bool(self.proc and info and info.get("pid") == self.proc.pid)
 
     def signal(self, sig: int) -> None:
         if self.proc and self.proc.poll() is None:
@@ -193,12 +200,16 @@ class Soak:
         if kind == "hostd_kill9":
             self.hostd.signal(signal.SIGKILL)
             self.hostd.proc.wait()
-            self.hostd.start()
+            # Not waited on: the next faults may hit hostd while it starts, as they would.
+            self.hostd.start(wait=False)
         elif kind == "hostd_sigterm":
+            ready = self.hostd.ready()
             code = self.hostd.stop()
-            if code != 0:
+            # Before its handlers are set up a SIGTERM ends it at once, which is fine; once
+            # ready it must shut down cleanly.
+            if code != 0 and ready:
                 self.notes.append(f"hostd exited {code} on SIGTERM")
-            self.hostd.start()
+            self.hostd.start(wait=False)
         elif kind == "hostd_freeze":
             self._freeze(self.hostd.proc.pid, rng.uniform(0.2, 2.0))
         elif kind == "broker_restart":
