@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from hostd.commands.poses import _rotation_deg as _angle_deg, _stats
 from hostd.errors import HostdError
 
 log = logging.getLogger(__name__)
@@ -76,15 +77,6 @@ def _c2w(rot: np.ndarray, t: np.ndarray) -> np.ndarray:
     out[:3, :3] = rot.T @ _GL_TO_CV
     out[:3, 3] = -rot.T @ t
     return out
-
-
-def _angle_deg(ra: np.ndarray, rb: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(ra.T @ rb) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _stats(values: list[float]) -> dict[str, float]:
-    v = np.asarray(values, dtype=np.float64)
-    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "max": float(v.max())}
 
 
 def _write_masks(dataset: Any, folder: Path) -> Path | None:
@@ -301,7 +293,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
                           f"kinematics; kinematic poses kept")
     report["change"] = {"rotation_deg": _stats([change[k][0] for k in registered]),
                         "centre_mm": _stats([change[k][1] for k in registered])}
-    report["per_frame"] = {k: {"registered": k in set(registered), "rotation_change_deg": change[k][0],
+    done = set(registered)
+    report["per_frame"] = {k: {"registered": k in done, "rotation_change_deg": change[k][0],
                                "centre_change_mm": change[k][1]} for k in rig}
     if intrinsics:
         report["intrinsics"] = {"before": {"fl_x": dataset.intrinsics.fl_x, "fl_y": dataset.intrinsics.fl_y},
@@ -316,6 +309,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
                     e = pose_error({k: p[k] for k in names}, truth)
                     e.pop("per_frame")
                     report[where][key] = e
+    log.info("poses refine %s: %s, %d of %d views registered", dataset.folder, method, len(registered), n)
     return RefineResult(method, poses, registered, report, intrinsics)
 
 
