@@ -5,8 +5,11 @@ depth against the volume baseline's. Prints one table, with the median and the w
 
 Usage: .venv/bin/python bench/preview_family.py [--objects gear,spokes,...] [--work DIR]
            [--sizes 160x120,320x240] [--views 3] [--repeats 3] [--threads 2] [--steps 1700] [--refit]
+           [--report]
 Each step runs as a subprocess with its log in WORK/OBJECT/logs/; a step whose output is already
-there is reused (delete the folder, or pass --refit for the export, to redo it). Writes
+there is reused (delete the folder, or pass --refit for the export, to redo it). Each object's
+figures go to WORK/OBJECT/record.json as soon as it is done; --report measures nothing and prints
+the table of the objects that have one (runs of several sessions, or of a run cut short). Writes
 WORK/family.json and WORK/family_<WxH>.png (every object's bench strip, one under the other).
 
 The demo trains for 3 minutes; on an idle 2-core machine that is ~1700 steps, so the family trains
@@ -98,10 +101,12 @@ def one_object(name: str, args: argparse.Namespace) -> dict:
     field_psnr = json.loads((run / "eval.json").read_text())["psnr"]
     depth = depth_figures(run, args.views, args.threads)
     rows = {(r["size"], r["renderer"]): r for r in bench["results"]}
-    return {"object": name, "field_psnr": field_psnr, "export_s": export_s, "depth": depth,
+    record = {"object": name, "field_psnr": field_psnr, "export_s": export_s, "depth": depth,
             "results": bench["results"], "sizes": sorted({r["size"] for r in bench["results"]},
                                                          key=lambda s: int(s.split("x")[0])),
             "rows": {f"{k[0]} {k[1]}": v for k, v in rows.items()}}
+    (base / "record.json").write_text(json.dumps(record, indent=1))
+    return record
 
 
 def table(records: list[dict], sizes: list[str]) -> list[str]:
@@ -162,9 +167,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=1700, help="fast-field training steps (default 1700, the demo's 3 min)")
     ap.add_argument("--refit", action="store_true", help="export again even where the ONNX files exist")
+    ap.add_argument("--report", action="store_true",
+                    help="measure nothing: the table of the objects whose WORK/OBJECT/record.json exists")
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.objects.split(",") if n.strip()]
+    unknown = [n for n in names if n not in FAMILY]
+    if unknown:
+        raise SystemExit(f"unknown object(s) {', '.join(unknown)}; the family is {', '.join(FAMILY)}")
     records = []
+    if args.report:
+        records = [json.loads((args.work / n / "record.json").read_text()) for n in names
+                   if (args.work / n / "record.json").is_file()]
+        if not records:
+            raise SystemExit(f"no WORK/OBJECT/record.json under {args.work} for {', '.join(names)}")
+        names = []
     t_start = time.monotonic()
     for k, name in enumerate(names):
         rec = one_object(name, args)
@@ -175,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['size']} {r['renderer']} {r['dpsnr']:+.2f} dB {r['speedup']:.1f}x"
             for r in rec["results"] if r["renderer"] != "volume") + f"  (eta {eta / 60:.0f} min)", flush=True)
     sizes = records[0]["sizes"]
-    print(f"\nfamily of {len(records)} objects; {args.steps} training steps, {args.views} held-out views, "
+    print(f"\nfamily of {len(records)} objects ({', '.join(r['object'] for r in records)}); {args.steps} training steps, {args.views} held-out views, "
           f"median of {args.repeats} renders, {args.threads} threads; depth in box sides")
     for line in table(records, sizes):
         print(line)
