@@ -22,15 +22,17 @@ background pixel from its loss, which is not what a white-room scan wants.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -46,6 +48,12 @@ FORMAT_VERSION = 1
 CAMERA_MODELS = ("OPENCV", "PINHOLE")
 IMAGE_DIR, MASK_DIR = "images", "masks"
 RIGID_TOL = 1e-4
+# Bounds on what a dataset on disk may make a reader allocate (a hostile or damaged folder must
+# fail with a message, not exhaust memory). 5000 views (the planner's maximum) take about 6 MB
+# of transforms.json; 100 megapixels cover the largest full-frame sensors (61 Mpx) and decode
+# to 300 MB of RGB, which is the most one image may cost.
+MAX_JSON_BYTES = 32 * 1024 * 1024
+MAX_IMAGE_PIXELS = 100_000_000
 # Keys of a frame's arcscan block that the writer sets itself; callers' extras may not replace them.
 RECORDED_KEYS = frozenset({"index", "arc", "table", "arc_cmd", "table_cmd", "captured_at", "holdout", "sha256",
                            "alpha_path", "alpha_sha256"})
@@ -502,15 +510,24 @@ def _first_difference(stored: Any, wanted: Any, where: str) -> str | None:
 
 def _read_json(path: Path) -> dict[str, Any]:
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as f:
+            raw = f.read(MAX_JSON_BYTES + 1)  # never more than the limit, even if the file grows meanwhile
     except FileNotFoundError:
         raise DatasetError(f"{path}: file is missing (not a dataset folder)") from None
+    if len(raw) > MAX_JSON_BYTES:
+        size = max(len(raw), path.stat().st_size)
+        raise DatasetError(f"{path}: file is {size} bytes, over the limit of {MAX_JSON_BYTES} bytes "
+                           f"({MAX_JSON_BYTES // 2**20} MiB) for a dataset's JSON; not read")
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise DatasetError(f"{path}: malformed JSON (not UTF-8 text)") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{path}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except RecursionError:
+        raise DatasetError(f"{path}: malformed JSON: nested too deeply") from None
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: malformed dataset: the top level must be a JSON object")
     return data
@@ -534,28 +551,50 @@ def _parse_intrinsics(path: Path, data: dict[str, Any]) -> Intrinsics:
         values[key] = float(v)
     if model == "PINHOLE" and any(values[k] for k in ("k1", "k2", "p1", "p2")):
         raise DatasetError(f"{path}: camera_model PINHOLE cannot have distortion; use OPENCV")
+    if data["w"] * data["h"] > MAX_IMAGE_PIXELS:
+        raise DatasetError(f"{path}: 'w' x 'h' is {data['w']}x{data['h']} = {data['w'] * data['h']} pixels, over the "
+                           f"limit of {MAX_IMAGE_PIXELS} for one image")
     try:
         return Intrinsics(data["w"], data["h"], **values)
     except GeometryError as exc:
         raise DatasetError(f"{path}: {exc}") from None
 
 
-def _check_image(img_path: Path, where: str, cam: Intrinsics, sha: str | None) -> None:
+@contextlib.contextmanager
+def _open_image(img_path: Path, cam: Intrinsics) -> Iterator[Any]:
+    """The image opened lazily (header only), refused unless its size is the dataset's: a small
+    file may declare a huge image (a decompression bomb), so the size is checked before any pixel
+    is decoded. Pillow's own bomb warning is moot after this check; its error (over twice its
+    MAX_IMAGE_PIXELS) is reported the same way."""
     from PIL import Image
 
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            im = Image.open(img_path)
+        except Image.DecompressionBombError as exc:
+            raise DatasetError(f"{img_path}: image declares too many pixels ({exc}); {TRANSFORMS} says "
+                               f"{cam.width}x{cam.height} (refused before decoding it)") from None
+    with im:
+        if im.size != (cam.width, cam.height):
+            raise DatasetError(f"{img_path}: image is {im.size[0]}x{im.size[1]} but {TRANSFORMS} says "
+                               f"{cam.width}x{cam.height} (refused before decoding it)")
+        yield im
+
+
+def _check_image(img_path: Path, where: str, cam: Intrinsics, sha: str | None) -> None:
     if not img_path.is_file():
         raise DatasetError(f"{img_path}: image file is missing ({where})")
     try:
-        with Image.open(img_path) as im:
+        with _open_image(img_path, cam) as im:
             im.verify()  # chunk structure and CRCs
-        with Image.open(img_path) as im:
+        with _open_image(img_path, cam) as im:
             im.load()  # every pixel decodes: catches truncation
-            size = im.size
+    except DatasetError:
+        raise
     except Exception as exc:  # PIL raises several unrelated types for damaged files
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise DatasetError(f"{img_path}: truncated or corrupt image ({reason})") from None
-    if size != (cam.width, cam.height):
-        raise DatasetError(f"{img_path}: image is {size[0]}x{size[1]} but {TRANSFORMS} says {cam.width}x{cam.height}")
     # Last: a damaged file is better reported as damaged than as merely different.
     if sha is not None and sha256_file(img_path) != sha:
         raise DatasetError(f"{img_path}: sha256 does not match the one recorded in {TRANSFORMS} (file changed or damaged)")
@@ -732,10 +771,8 @@ def contact_sheet(dataset: Dataset, columns: int = 6, thumb_width: int = 160, li
 
 
 def read_image(dataset: Dataset, frame: FrameRecord) -> np.ndarray:
-    """The frame's image as RGB uint8 HxWx3."""
-    from PIL import Image
-
-    with Image.open(dataset.folder / frame.file_path) as im:
+    """The frame's image as RGB uint8 HxWx3 (refused, before decoding, unless it has the dataset's size)."""
+    with _open_image(dataset.folder / frame.file_path, dataset.intrinsics) as im:
         return np.asarray(im.convert("RGB"))
 
 

@@ -17,6 +17,11 @@ from radiance.scene import SceneBox
 
 log = logging.getLogger(__name__)
 
+# The most pixels one view may have: checked from the file's header before it is decoded, so a
+# small file that declares a huge image (a decompression bomb) fails with a message instead of
+# exhausting memory. 100 Mpx cover the largest full-frame sensors and decode to 300 MB of RGB.
+MAX_IMAGE_PIXELS = 100_000_000
+
 
 @dataclass(frozen=True)
 class LoadOptions:
@@ -93,6 +98,30 @@ class Dataset:
             "height": self.height,
             "scene": self.scene.to_dict(),
         }
+
+
+def image_header_size(path: Path) -> tuple[int, int]:
+    """(width, height) that the image file declares, read from its header without decoding it;
+    refused over MAX_IMAGE_PIXELS."""
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise RadianceError(f"{path}: image file is missing")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the limit below is the one that counts
+        try:
+            with Image.open(path) as im:
+                width, height = im.size
+        except Image.DecompressionBombError as exc:
+            raise RadianceError(f"{path}: image declares too many pixels ({exc}); refused before decoding it") from None
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+            raise RadianceError(f"{path}: not a readable image ({' '.join(str(exc).split())})") from None
+    if width * height > MAX_IMAGE_PIXELS:
+        raise RadianceError(f"{path}: image declares {width}x{height} = {width * height} pixels, over the limit of "
+                            f"{MAX_IMAGE_PIXELS}; refused before decoding it")
+    return width, height
 
 
 def read_image(path: Path, background: tuple[float, float, float]) -> np.ndarray:
@@ -187,6 +216,9 @@ def assemble(frames: list[Frame], options: LoadOptions, source_format: str, root
     if options.downscale < 1:
         raise RadianceError(f"--downscale must be a positive integer, got {options.downscale}")
     expected = (frames[0].width, frames[0].height)
+    if expected[0] * expected[1] > MAX_IMAGE_PIXELS:
+        raise RadianceError(f"{frames[0].path}: the dataset says {expected[0]}x{expected[1]} = "
+                            f"{expected[0] * expected[1]} pixels a view, over the limit of {MAX_IMAGE_PIXELS}")
     images, poses, intr, names = [], [], [], []
     for frame in frames:
         c2w = _check_pose(frame.path, frame.c2w)
@@ -197,6 +229,10 @@ def assemble(frames: list[Frame], options: LoadOptions, source_format: str, root
             alpha = frame.image[..., 3] if frame.image.shape[-1] == 4 else None
             img = blend(np.ascontiguousarray(frame.image[..., :3]), alpha, background)
         else:
+            declared = image_header_size(frame.path)
+            if declared != expected:  # before decoding: the header may declare a bomb
+                raise RadianceError(f"{frame.path}: image is {declared[0]}x{declared[1]} but the dataset says "
+                                    f"{expected[0]}x{expected[1]}; all views must share one size")
             img = read_image(frame.path, background)
         _check_image(frame.path, img, expected)
         img = undistort(img, frame)

@@ -13,20 +13,31 @@ from typing import Any
 
 import numpy as np
 
-from radiance.data.dataset import Dataset, Frame, LoadOptions, assemble
+from radiance.data.dataset import Dataset, Frame, LoadOptions, assemble, image_header_size
 from radiance.errors import RadianceError
 
 BLENDER_SPLITS = ("train", "val", "test")
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG")
+# A transforms JSON is about 1 kB a frame: 32 MiB is far past any real capture and bounds what a
+# damaged or hostile file can make the parser allocate.
+MAX_JSON_BYTES = 32 * 1024 * 1024
 
 
 def _read_json(path: Path) -> dict[str, Any]:
     try:
-        data = json.loads(path.read_text())
+        with path.open("rb") as f:
+            raw = f.read(MAX_JSON_BYTES + 1)  # never more than the limit, even if the file grows meanwhile
     except FileNotFoundError:
         raise RadianceError(f"{path}: file is missing") from None
+    if len(raw) > MAX_JSON_BYTES:
+        raise RadianceError(f"{path}: file is {max(len(raw), path.stat().st_size)} bytes, over the limit of "
+                            f"{MAX_JSON_BYTES} bytes ({MAX_JSON_BYTES // 2**20} MiB) for a dataset's JSON; not read")
+    try:
+        data = json.loads(raw.decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise RadianceError(f"{path}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise RadianceError(f"{path}: not valid JSON (nested too deeply)") from None
     if not isinstance(data, dict):
         raise RadianceError(f"{path}: expected a JSON object at the top level")
     return data
@@ -58,12 +69,7 @@ def _dataset_background(path: Path, data: dict[str, Any]) -> tuple[float, float,
 
 
 def _image_size(path: Path) -> tuple[int, int]:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise RadianceError(f"{path}: image file is missing or unreadable")
-    return int(img.shape[1]), int(img.shape[0])
+    return image_header_size(path)  # from the header: a bomb is refused before it is decoded
 
 
 def _frames_from_transforms(path: Path, data: dict[str, Any], split_holdout: bool | None) -> list[Frame]:
