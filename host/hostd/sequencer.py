@@ -261,7 +261,8 @@ class Sequencer:
                  extra={"job": job.id, "state": "running", "done": job.written, "total": job.total})
         try:
             sink = self.sink_factory(job, self.camera)
-            self._run(job, sink, control)
+            with self.camera.scan(job.id):  # no live-view frame while the scan captures
+                self._run(job, sink, control)
         except ScanAborted as exc:
             log.info("job %s: %s (%s)", job.id, exc.state, exc,
                      extra={"job": job.id, "state": exc.state, "reason": str(exc)})

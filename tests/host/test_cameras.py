@@ -1,14 +1,17 @@
-"""Cameras: the USB camera's V4L2 handling against a device double (the hardware edge), and the
-sim camera rendering the real simulated world at the pose it is given."""
+"""Cameras: the USB camera's V4L2 handling and settings against a device double (the hardware
+edge), the sim camera rendering the real simulated world at the pose it is given (and its
+exposure setting), and the lock a scan holds the camera by."""
 
 from __future__ import annotations
+
+import time
 
 import cv2
 import numpy as np
 import pytest
 
 from hostd.cameras import make_camera
-from hostd.cameras.base import CameraError
+from hostd.cameras.base import CameraBusy, CameraError, CameraSettingError
 from hostd.cameras.sim import SimCamera
 from hostd.cameras.usb import V4L2_EXPOSURE_MANUAL, UsbCamera
 from hostd.config import CameraConfig
@@ -128,3 +131,136 @@ def test_make_camera_builds_the_configured_kind():
     assert usb.intrinsics.width == 320
     with pytest.raises(CameraError, match="must be 'sim' or 'usb'"):
         make_camera(CameraConfig(kind="ip"))
+
+
+class FakeUvc(FakeV4L2):
+    """A driver with V4L2 controls: those in `has` read their value, the rest -1 (OpenCV's
+    answer for a control the device lacks); `refuse` names properties whose set fails."""
+
+    def __init__(self, has=None, refuse=(), **kw):
+        super().__init__(**kw)
+        self.controls = dict(has if has is not None else {
+            cv2.CAP_PROP_AUTO_EXPOSURE: 3, cv2.CAP_PROP_EXPOSURE: 156.0, cv2.CAP_PROP_GAIN: 0.0,
+            cv2.CAP_PROP_AUTOFOCUS: 1, cv2.CAP_PROP_FOCUS: 0.0})
+        self.refuse = set(refuse)
+        self.sets = []
+
+    def set(self, prop, value):
+        if prop in self.controls:
+            if prop in self.refuse:
+                return False
+            self.sets.append((prop, value))
+            self.controls[prop] = value
+            return True
+        return super().set(prop, value)
+
+    def get(self, prop):
+        if prop in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT):
+            return super().get(prop)
+        return self.controls.get(prop, -1)
+
+
+def test_usb_camera_offers_the_controls_its_driver_has_and_sets_them():
+    dev = FakeUvc()
+    cam = UsbCamera(0, opener=lambda d: dev).open()
+    names = [s["name"] for s in cam.settings()]
+    assert names == ["auto_exposure", "exposure", "gain", "autofocus", "focus"]  # no white balance
+    values = {s["name"]: s["value"] for s in cam.settings()}
+    assert values == {"auto_exposure": True, "exposure": 156.0, "gain": 0.0, "autofocus": True, "focus": 0.0}
+    out = {s["name"]: s for s in cam.set_controls({"exposure": 300, "auto_exposure": False, "focus": 40})}
+    # The automatic mode goes off before the manual value is written.
+    assert dev.sets[0] == (cv2.CAP_PROP_AUTO_EXPOSURE, V4L2_EXPOSURE_MANUAL)
+    assert dev.controls[cv2.CAP_PROP_EXPOSURE] == 300.0 and dev.controls[cv2.CAP_PROP_FOCUS] == 40.0
+    assert out["exposure"]["value"] == 300.0 and out["auto_exposure"]["value"] is False
+    assert out["exposure"]["min"] == 1 and out["exposure"]["auto"] == "auto_exposure"
+    assert cam.exposure_locked
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"exposure": 0}, r"exposure must be in \[1, 10000\]"),
+    ({"focus": 5000}, r"focus must be in \[0, 1023\]"),
+    ({"gain": "high"}, "gain must be a number"),
+    ({"autofocus": 1}, "autofocus must be true or false"),
+    ({"wb_temperature": 4000}, r"no setting 'wb_temperature' \(it has: auto_exposure, exposure"),
+    ({"focus": 10, "exposure": float("nan")}, "exposure must be a number"),
+    ({}, "give the camera settings"),
+])
+def test_usb_camera_refuses_a_bad_setting_and_changes_nothing(values, message):
+    dev = FakeUvc()
+    cam = UsbCamera(0, opener=lambda d: dev).open()
+    before = dict(dev.controls)
+    with pytest.raises(CameraSettingError, match=message):
+        cam.set_controls(values)
+    assert dev.controls == before and dev.sets == []
+
+
+def test_usb_camera_undoes_the_settings_it_made_when_the_driver_refuses_one():
+    dev = FakeUvc(refuse={cv2.CAP_PROP_FOCUS})
+    cam = UsbCamera(0, opener=lambda d: dev).open()
+    before = dict(dev.controls)
+    with pytest.raises(CameraSettingError, match="refused focus = 40.0; nothing was changed"):
+        cam.set_controls({"autofocus": False, "focus": 40})
+    assert dev.controls[cv2.CAP_PROP_AUTOFOCUS] == before[cv2.CAP_PROP_AUTOFOCUS]
+    assert [p for p, _ in dev.sets] == [cv2.CAP_PROP_AUTOFOCUS, cv2.CAP_PROP_AUTOFOCUS]
+
+
+def test_sim_camera_exposure_setting_changes_its_frames_and_the_datasets_background():
+    cam = SimCamera(64, 48, noise=False).open()
+    assert [s["name"] for s in cam.settings()] == ["exposure"]
+    normal = cam.capture(30.0, 45.0).rgb.astype(float)
+    bg = cam.scene_info()["background"]
+    cam.set_controls({"exposure": -1.0})
+    darker = cam.capture(30.0, 45.0)
+    assert darker.info["exposure_stops"] == -1.0
+    # Half the light (to rounding) everywhere, the room's colour in the dataset with it.
+    assert abs(darker.rgb.astype(float).mean() / normal.mean() - 0.5) < 0.02
+    assert cam.scene_info()["background"] == pytest.approx([c / 2 for c in bg])
+    with pytest.raises(CameraSettingError, match=r"exposure must be in \[-3, 3\] stops, got 4"):
+        cam.set_controls({"exposure": 4})
+    assert cam.control_values() == {"exposure": -1.0}
+
+
+def test_a_scan_holds_the_camera_a_live_view_and_settings_are_refused_until_it_ends():
+    import threading
+
+    cam = SimCamera(32, 24, noise=False).open()
+    assert cam.holder is None and cam.live(0.0, 0.0).rgb.shape == (24, 32, 3)
+    with cam.scan("job-1"):
+        assert cam.holder == "job-1"
+        with pytest.raises(CameraBusy, match="job job-1 is capturing") as busy:
+            cam.live(0.0, 0.0)
+        assert busy.value.owner == "job-1"
+        with pytest.raises(CameraBusy):
+            cam.set_controls({"exposure": 1.0})
+        assert cam.control_values() == {"exposure": 0.0}
+        cam.capture(0.0, 0.0)  # the scan's own captures go on
+    assert cam.holder is None and cam.live(0.0, 0.0) is not None
+    # A scan starting while a live frame is being taken waits for that frame, then holds the
+    # camera: the two never capture at once.
+    inside, started, order = threading.Event(), threading.Event(), []
+    slow = SimCamera(32, 24, noise=False).open()
+    original = slow.capture
+
+    def capture(arc, table):
+        order.append("live in")
+        inside.set()
+        started.wait(5)
+        time.sleep(0.2)
+        order.append("live out")
+        return original(arc, table)
+
+    slow.capture = capture
+    live = threading.Thread(target=slow.live, args=(0.0, 0.0))
+    live.start()
+    inside.wait(5)
+
+    def scan():
+        with slow.scan("job-2"):
+            order.append("scan")
+
+    scanner = threading.Thread(target=scan)
+    scanner.start()
+    started.set()
+    live.join(5)
+    scanner.join(5)
+    assert order == ["live in", "live out", "scan"]

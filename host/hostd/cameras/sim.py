@@ -4,8 +4,9 @@ Using the reported angles (not the commanded ones) means a rig that stops short 
 images exactly as a real camera would show it. With `true_errors` it is an imperfect rig: the
 images come from where the camera really is (hostd.geometry.TrueRig: the true radius, pivot,
 zeros, servo response, backlash and lens), while `intrinsics` stays the configured camera; each
-capture's info carries the truth (`truth`) for the dataset's transforms_true.json. It never
-moves the rig and never writes files.
+capture's info carries the truth (`truth`) for the dataset's transforms_true.json. Its one
+setting is an exposure in stops: the world's light is scaled by 2 ** stops, the room's colour in
+the dataset's `background` with it. It never moves the rig and never writes files.
 """
 
 from __future__ import annotations
@@ -13,8 +14,11 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from hostd.cameras.base import Camera, Capture
+from hostd.cameras.base import Camera, Capture, Control
 from hostd.geometry import Intrinsics, RigErrors, RigGeometry, TrueRig, camera_to_world
+
+
+EXPOSURE = Control("exposure", "Exposure", lo=-3.0, hi=3.0, step=0.1, unit="stops")
 
 
 class SimCamera(Camera):
@@ -34,6 +38,7 @@ class SimCamera(Camera):
         self.true_rig = None if true_errors is None else TrueRig(self.geometry, true_errors)
         self._world = None
         self._frames = 0
+        self.exposure_stops = 0.0
 
     def open(self) -> "SimCamera":
         if self._world is None:
@@ -54,7 +59,9 @@ class SimCamera(Camera):
             c2w, angles = self.true_rig.pose(arc, table)
             intrinsics = self.true_rig.geometry.camera.scaled(self.width, self.height)
             info["truth"] = {"transform_matrix": c2w.tolist(), **angles}
-        options = RenderOptions(noise_sigma=1.5 if self.noise else 0.0)
+        options = RenderOptions(noise_sigma=1.5 if self.noise else 0.0, exposure=2.0 ** self.exposure_stops)
+        if self.exposure_stops:
+            info["exposure_stops"] = self.exposure_stops
         self._frames += 1
         info["time"] = time.time()
         frame = self._world.render(c2w, intrinsics, options, seed=self.seed * 100003 + self._frames)
@@ -71,7 +78,19 @@ class SimCamera(Camera):
     def scene_info(self) -> dict[str, Any]:
         from hostd.simworld.scene import SimWorld
 
-        return SimWorld.dataset_info(self.object)
+        info = SimWorld.dataset_info(self.object)
+        gain = 2.0 ** self.exposure_stops
+        info["background"] = [min(1.0, c * gain) for c in info["background"]]
+        return info
+
+    def controls(self) -> dict[str, Control]:
+        return {"exposure": EXPOSURE}
+
+    def control_values(self) -> dict[str, Any]:
+        return {"exposure": self.exposure_stops}
+
+    def _apply(self, values: dict[str, Any]) -> None:
+        self.exposure_stops = float(values.get("exposure", self.exposure_stops))
 
     @property
     def intrinsics(self) -> Intrinsics:

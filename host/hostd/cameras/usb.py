@@ -1,7 +1,9 @@
 """A USB (UVC) camera through OpenCV's V4L2 backend, set up for repeatable still captures.
 
 It owns the device handle only; it never moves the rig, and it never hands out a frame that
-was exposed while the rig was still moving (buffered frames are drained first).
+was exposed while the rig was still moving (buffered frames are drained first). Its settings
+are the V4L2 controls OpenCV reaches (exposure, focus, gain, white balance and their automatic
+modes), each only where the driver answers for it.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from hostd.cameras.base import Camera, CameraError, Capture
+from hostd.cameras.base import Camera, CameraError, CameraSettingError, Capture, Control
 from hostd.geometry import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -20,6 +22,22 @@ log = logging.getLogger(__name__)
 # V4L2 values of CAP_PROP_AUTO_EXPOSURE as OpenCV passes them: 1 = manual, 3 = aperture priority.
 V4L2_EXPOSURE_MANUAL = 1
 V4L2_EXPOSURE_AUTO = 3
+
+# The settings by name: (OpenCV property name, the control). The ranges are the UVC drivers'
+# usual ones (OpenCV does not report a control's range); a value the driver itself refuses is
+# undone with the rest.
+CONTROLS: dict[str, tuple[str, Control]] = {
+    "auto_exposure": ("CAP_PROP_AUTO_EXPOSURE", Control("auto_exposure", "Auto exposure", "bool")),
+    "exposure": ("CAP_PROP_EXPOSURE", Control("exposure", "Exposure", lo=1, hi=10000, step=1,
+                                              unit="x 100 us", auto="auto_exposure")),
+    "gain": ("CAP_PROP_GAIN", Control("gain", "Gain", lo=0, hi=255, step=1)),
+    "autofocus": ("CAP_PROP_AUTOFOCUS", Control("autofocus", "Autofocus", "bool")),
+    "focus": ("CAP_PROP_FOCUS", Control("focus", "Focus", lo=0, hi=1023, step=1, auto="autofocus")),
+    "auto_wb": ("CAP_PROP_AUTO_WB", Control("auto_wb", "Auto white balance", "bool")),
+    "wb_temperature": ("CAP_PROP_WB_TEMPERATURE", Control("wb_temperature", "White balance",
+                                                          lo=2000, hi=10000, step=10, unit="K",
+                                                          auto="auto_wb")),
+}
 
 
 def _open_v4l2(device: int | str) -> Any:
@@ -51,6 +69,7 @@ class UsbCamera(Camera):
         self._opener = opener
         self._cap: Any = None
         self.exposure_locked = False
+        self._controls: dict[str, Control] = {}
 
     def open(self) -> "UsbCamera":
         import cv2
@@ -78,9 +97,58 @@ class UsbCamera(Camera):
             if not ok:
                 log.warning("camera %s does not allow a manual exposure; leaving it automatic",
                             self.device)
-        log.info("USB camera %s open at %dx%d (exposure %s)", self.device, self.width,
-                 self.height, "locked" if self.exposure_locked else "auto")
+        # A control the driver lacks reads as -1 through OpenCV.
+        self._controls = {name: control for name, (prop, control) in CONTROLS.items()
+                          if cap.get(getattr(cv2, prop)) >= 0}
+        log.info("USB camera %s open at %dx%d (exposure %s; settings: %s)", self.device, self.width,
+                 self.height, "locked" if self.exposure_locked else "auto",
+                 ", ".join(self._controls) or "none")
         return self
+
+    def controls(self) -> dict[str, Control]:
+        return dict(self._controls)
+
+    def _get(self, name: str) -> Any:
+        import cv2
+
+        raw = self._cap.get(getattr(cv2, CONTROLS[name][0]))
+        if name == "auto_exposure":
+            return raw != V4L2_EXPOSURE_MANUAL
+        if self._controls[name].kind == "bool":
+            return bool(raw)
+        return float(raw)
+
+    def control_values(self) -> dict[str, Any]:
+        if self._cap is None:
+            return {}
+        return {name: self._get(name) for name in self._controls}
+
+    def _set(self, name: str, value: Any) -> bool:
+        import cv2
+
+        if name == "auto_exposure":
+            raw = V4L2_EXPOSURE_AUTO if value else V4L2_EXPOSURE_MANUAL
+        else:
+            raw = float(value)
+        return bool(self._cap.set(getattr(cv2, CONTROLS[name][0]), raw))
+
+    def _apply(self, values: dict[str, Any]) -> None:
+        if self._cap is None:
+            raise CameraError(f"USB camera {self.device} is not open")
+        # Automatic modes first: a manual value only holds once its auto mode is off.
+        order = sorted(values, key=lambda n: self._controls[n].kind != "bool")
+        before = {name: self._get(name) for name in order}
+        done: list[str] = []
+        for name in order:
+            if not self._set(name, values[name]):
+                for back in reversed(done):
+                    self._set(back, before[back])
+                raise CameraSettingError(f"USB camera {self.device} refused {name} = {values[name]}; "
+                                         "nothing was changed")
+            done.append(name)
+        if "auto_exposure" in values or "exposure" in values:
+            self.exposure_locked = "auto_exposure" in self._controls and not self._get("auto_exposure")
+        log.info("USB camera %s settings: %s", self.device, values)
 
     def _read(self, why: str) -> np.ndarray:
         ok, frame = self._cap.read()
