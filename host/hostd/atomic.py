@@ -13,19 +13,36 @@ from pathlib import Path
 from typing import Any
 
 
+def write_all(fd: int, data: bytes) -> None:
+    """Every byte of `data` to `fd`: the edge where the disk is (a full one raises ENOSPC here)."""
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
 def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
-    """Write `data` to `path` atomically (temp name, fsync, rename, fsync of the folder)."""
+    """Write `data` to `path` atomically (temp name, fsync, rename, fsync of the folder).
+
+    On any failure (a full disk included) the temp file is removed and `path` is as it was; an
+    OSError names `path`, so a full disk is reported with the file it could not write."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        exc.filename = exc.filename or str(path)
+        raise
+    try:
+        try:
+            write_all(fd, data)
+            os.fsync(fd)  # a full disk may show only here (delayed allocation, network filesystems)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            exc.filename = str(path)
         raise
     fsync_dir(path.parent)
     return path

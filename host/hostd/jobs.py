@@ -10,6 +10,7 @@ moves the rig, starts a process or touches image files.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -36,6 +37,11 @@ STAGE_STATES = ("pending", "running", "done", "failed", "skipped")
 # stopped and queued (hostd shutting down) leave it pending for a later resume; cancelled
 # fails it and skips the rest.
 OUTCOMES = ("done", "failed", "paused", "stopped", "queued", "cancelled")
+# Space the store keeps beside its database (`jobs.sqlite-reserve`) and gives up when the disk is
+# full, so that the change recording why a job stopped still commits; restored at open and resume.
+RESERVE_BYTES = 1 << 20
+
+log = logging.getLogger(__name__)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -158,9 +164,16 @@ def new_job_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + secrets.token_hex(2)
 
 
+def _disk_is_full(exc: BaseException) -> bool:
+    return isinstance(exc, sqlite3.OperationalError) and "disk is full" in str(exc)
+
+
 class JobStore:
-    """SQLite in WAL mode; every change is one committed transaction (synchronous=FULL), so
-    what a call returned survives a kill -9 of the process right after."""
+    """SQLite in WAL mode; every change is one committed transaction (synchronous=FULL: the WAL
+    is fsynced at every commit), so what a call returned survives a kill -9 of the process right
+    after, and a power cut too. On a full disk a change that cannot commit gives up the store's
+    reserve and is tried once more; if it still cannot, sqlite3's "database or disk is full"
+    error is raised and the store holds what it held before the change."""
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
@@ -195,6 +208,34 @@ class JobStore:
                                f"knows {SCHEMA_VERSION}: upgrade hostd")
         except sqlite3.DatabaseError as exc:
             raise JobError(f"job store {self.path} cannot be opened: {exc}") from None
+        if not self.keep_reserve():
+            log.warning("job store %s: no room for its %d-byte reserve; a full disk may leave a job's "
+                        "end unrecorded", self.path, RESERVE_BYTES)
+
+    @property
+    def reserve_path(self) -> Path:
+        return Path(f"{self.path}-reserve")
+
+    def keep_reserve(self) -> bool:
+        """Make sure the reserve exists (written, not sparse: it must hold real blocks); False
+        when the disk has no room for it."""
+        path = self.reserve_path
+        if path.exists() and path.stat().st_size == RESERVE_BYTES:
+            return True
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            try:
+                from hostd.atomic import write_all
+
+                write_all(fd, os.urandom(RESERVE_BYTES))  # random: a compressing filesystem keeps it whole
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            return True
+        except OSError as exc:
+            path.unlink(missing_ok=True)
+            log.warning("job store %s: cannot write its reserve: %s", self.path, exc.strerror)
+            return False
 
     def _upgrade_from_1(self) -> None:
         """A version-1 store (scan jobs only, no stages): each job gets its capture stage."""
@@ -218,15 +259,30 @@ class JobStore:
             self._db.close()
 
     def _tx(self, statements: Iterable[tuple[str, Sequence[Any]]]) -> None:
+        statements = list(statements)
         with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
             try:
-                for sql, args in statements:
-                    self._db.execute(sql, args)
-                self._db.execute("COMMIT")
-            except BaseException:
+                self._commit(statements)
+            except sqlite3.OperationalError as exc:
+                if not _disk_is_full(exc) or not self.reserve_path.exists():
+                    raise
+                self.reserve_path.unlink()
+                log.error("job store %s: disk full; gave up its %d-byte reserve to commit a change "
+                          "(free some space, then resume)", self.path, RESERVE_BYTES)
+                self._commit(statements)
+
+    def _commit(self, statements: list[tuple[str, Sequence[Any]]]) -> None:
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            for sql, args in statements:
+                self._db.execute(sql, args)
+            self._db.execute("COMMIT")
+        except BaseException:
+            # SQLite rolls back by itself on some errors (a full disk among them): a second
+            # ROLLBACK would then hide the real error behind "no transaction is active".
+            if self._db.in_transaction:
                 self._db.execute("ROLLBACK")
-                raise
+            raise
 
     def _changed(self, job_id: str) -> Job:
         job = self.get(job_id)
@@ -234,7 +290,7 @@ class JobStore:
             try:
                 listener(job)
             except Exception:
-                logging.getLogger(__name__).exception("job store listener failed")
+                log.exception("job store listener failed")
         return job
 
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple]:
@@ -401,8 +457,12 @@ class JobStore:
         return self._changed(job_id)
 
     def resume(self, job_id: str) -> Job:
-        """A paused, stopped or failed job is queued again; a failed stage runs again."""
+        """A paused, stopped or failed job is queued again; a failed stage runs again. Refused
+        with a full disk's OSError (ENOSPC, naming the reserve) while the store cannot restore
+        its reserve: the job would stop again at once."""
         self.get(job_id)
+        if not self.keep_reserve():
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.reserve_path))
         self._tx([("UPDATE stages SET state = 'pending', error = NULL, ended = NULL"
                    " WHERE job_id = ? AND state = 'failed'", (job_id,)),
                   self._job_update(job_id, "queued", None)])
