@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "hostd.commands.job",
     "hostd.commands.preview",
     "hostd.commands.broker",
+    "hostd.commands.calibrate",
 ]
 
 

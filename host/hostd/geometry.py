@@ -177,6 +177,9 @@ class RigGeometry:
       (an arc that is not centred on the turntable axis) and its z the pivot's height.
     * `arc_zero_deg`: the true arc angle at a reported arc of 0 (true = reported + zero).
     * `table_zero_deg`: the same for the turntable (the home mark's error).
+    * `servo_gain`, `servo_curve_deg`: the turntable servo's response, as `arcscan rig calibrate`
+      fits it: the true table angle is t (1 + gain) + curve sin(pi (t - min) / (max - min)) + the
+      zero, for a reported t (`servo_angle`); both 0 on an ideal servo.
     * `camera`: the intrinsics; `limits`: the motion limits (not a calibration).
     """
 
@@ -186,6 +189,8 @@ class RigGeometry:
     limits: Limits = field(default_factory=Limits)
     arc_zero_deg: float = 0.0
     table_zero_deg: float = 0.0
+    servo_gain: float = 0.0
+    servo_curve_deg: float = 0.0
 
     def __post_init__(self) -> None:
         c = tuple(self.arc_centre_mm)
@@ -193,8 +198,38 @@ class RigGeometry:
             raise GeometryError(f"geometry: arc_centre_mm must be [x, y, z], got {self.arc_centre_mm!r}")
         object.__setattr__(self, "arc_centre_mm", tuple(_finite("arc_centre_mm", v) for v in c))
         object.__setattr__(self, "arc_radius_mm", _finite("arc_radius_mm", self.arc_radius_mm, positive=True))
-        for name in ("arc_zero_deg", "table_zero_deg"):
+        for name in ("arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg"):
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
+        if not -0.5 < self.servo_gain < 0.5:
+            raise GeometryError(f"geometry: servo_gain is a fraction and must be within (-0.5, 0.5), got {self.servo_gain!r}")
+        # The response must keep rising across the travel, or a table angle has two readings.
+        span = self.limits.table_max - self.limits.table_min
+        if abs(self.servo_curve_deg) * math.pi / span >= 1.0 + self.servo_gain:
+            raise GeometryError(f"geometry: servo_curve_deg {self.servo_curve_deg!r} folds the servo's response over "
+                                f"a {span:g}-degree travel (it must stay below {(1 + self.servo_gain) * span / math.pi:.3g})")
+
+    def servo_angle(self, table_deg: float) -> float:
+        """The table angle the servo really turns to (zero not added) for a reported `table_deg`."""
+        if not (self.servo_gain or self.servo_curve_deg):
+            return table_deg
+        lim = self.limits
+        return table_deg * (1.0 + self.servo_gain) + self.servo_curve_deg * math.sin(
+            math.pi * (table_deg - lim.table_min) / (lim.table_max - lim.table_min))
+
+    def servo_reported(self, angle_deg: float) -> float:
+        """The inverse of `servo_angle` (Newton; the response is monotonic by construction)."""
+        if not (self.servo_gain or self.servo_curve_deg):
+            return angle_deg
+        lim = self.limits
+        k = math.pi / (lim.table_max - lim.table_min)
+        t = angle_deg / (1.0 + self.servo_gain)
+        for _ in range(50):
+            step = (self.servo_angle(t) - angle_deg) / (
+                1.0 + self.servo_gain + self.servo_curve_deg * k * math.cos(k * (t - lim.table_min)))
+            t -= step
+            if abs(step) < 1e-12:
+                break
+        return t
 
     @property
     def arc_centre_m(self) -> np.ndarray:
@@ -215,7 +250,8 @@ class RigGeometry:
         (+ `sensor_height_mm`), or a calibration `fl_x`, `fl_y`, `cx`, `cy` (+ `k1 k2 p1 p2`).
         """
         table = dict(table)
-        known = {"arc_radius_mm", "arc_centre_mm", "arc_zero_deg", "table_zero_deg", "camera", "limits"}
+        known = {"arc_radius_mm", "arc_centre_mm", "arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg",
+                 "camera", "limits"}
         _refuse_unknown("geometry", table, known)
         camera = _camera_from_dict(dict(table.get("camera", {})))
         lim_t = dict(table.get("limits", {}))
@@ -225,7 +261,7 @@ class RigGeometry:
             kwargs["arc_radius_mm"] = table["arc_radius_mm"]
         if "arc_centre_mm" in table:
             kwargs["arc_centre_mm"] = tuple(table["arc_centre_mm"])
-        for name in ("arc_zero_deg", "table_zero_deg"):
+        for name in ("arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg"):
             if name in table:
                 kwargs[name] = table[name]
         return cls(**kwargs)
@@ -301,7 +337,7 @@ def arc_direction(arc_deg: float, table_deg: float, geometry: RigGeometry | None
     """
     g = geometry or _IDEAL
     a = math.radians(arc_deg + g.arc_zero_deg)
-    t = math.radians(table_deg + g.table_zero_deg)
+    t = math.radians(g.servo_angle(table_deg) + g.table_zero_deg)
     # Rz(-t) @ Rx(a) @ (0, 0, 1)
     return (-math.sin(a) * math.sin(t), -math.sin(a) * math.cos(t), math.cos(a))
 
@@ -322,7 +358,7 @@ def camera_to_world(arc_deg: float, table_deg: float, geometry: RigGeometry | No
     r_arc = rot_x(arc + g.arc_zero_deg)
     centre = g.arc_centre_m
     position = centre + r_arc @ np.array([0.0, 0.0, g.arc_radius_mm / MM_PER_M])
-    r_table = rot_z(-(table + g.table_zero_deg))
+    r_table = rot_z(-(g.servo_angle(table) + g.table_zero_deg))
     c2w = np.eye(4)
     c2w[:3, :3] = r_table @ r_arc
     c2w[:3, 3] = r_table @ position
@@ -361,12 +397,15 @@ def rig_angles_for_view(azimuth_deg: float, polar_deg: float, geometry: RigGeome
     g = geometry or _IDEAL
     polar = _finite("polar", polar_deg)
     az = _finite("azimuth", azimuth_deg)
-    shifted = replace(g.limits, arc_min=g.limits.arc_min + g.arc_zero_deg, arc_max=g.limits.arc_max + g.arc_zero_deg,
-                      table_min=g.limits.table_min + g.table_zero_deg, table_max=g.limits.table_max + g.table_zero_deg)
+    lim = g.limits
+    shifted = replace(lim, arc_min=lim.arc_min + g.arc_zero_deg, arc_max=lim.arc_max + g.arc_zero_deg,
+                      table_min=g.servo_angle(lim.table_min) + g.table_zero_deg,
+                      table_max=g.servo_angle(lim.table_max) + g.table_zero_deg)
     found = reach(az, polar, shifted)
     if found is None:
         raise GeometryError(f"no (arc, table) inside the limits reaches azimuth {az:g}, polar {polar:g} degrees")
-    return found[0] - g.arc_zero_deg, found[1] - g.table_zero_deg
+    table = g.servo_reported(found[1] - g.table_zero_deg)
+    return found[0] - g.arc_zero_deg, min(max(table, lim.table_min), lim.table_max)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ import json
 import logging
 from typing import Any
 
+from hostd.commands.calibrate import register_rig
 from hostd.config import resolve_endpoint
 from hostd.errors import HostdError
 
@@ -204,5 +205,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     cfg = sub("config", "print the rig's config, or change it with --set KEY=VALUE", _config)
     cfg.add_argument("--set", action="append", metavar="KEY=VALUE")
     _add_provision(rig_sub)
+    register_rig(rig_sub)  # offline: fits a scan's refined poses, needs no rig
 
 
