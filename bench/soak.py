@@ -6,11 +6,14 @@ faults from a seeded schedule; then every job and every frame is checked, and a 
 
 Faults: hostd kill -9 and SIGTERM, hostd frozen (SIGSTOP), broker restart and broker frozen,
 rig-sim kill -9 (power cut), reboot (clean stop) and frozen (a stalled socket: past its
-keepalive the broker drops it), and an e-stop from another client. After the run: each job in a
+keepalive the broker drops it), an e-stop from another client, and a full disk: the scans
+folder is a size-limited tmpfs the soak mounts (as root; without, that kind is left out and
+said so), filled for 0.5-3 s by a file the soak then deletes. After the run: each job in a
 named final state; every frame the store says is written is on disk once with its sha256, no
 image the store does not know; done scans load as verified datasets; no temp file; no process
 left. The soak only restarts what it broke and resumes what an operator would (after an e-stop:
-reset, then resume); it never touches the data dir.
+reset, then resume; after a full disk, once the space is back, resume the jobs it failed); it
+never touches the data dir but to fill and empty the disk.
 """
 
 from __future__ import annotations
@@ -42,14 +45,60 @@ from hostd.rig.sim import RigSim
 VENV_BIN = Path(sys.executable).parent
 FINAL = ("done", "failed", "cancelled")
 FAULTS = ("hostd_kill9", "hostd_sigterm", "hostd_freeze", "broker_restart", "broker_freeze",
-          "rig_kill9", "rig_reboot", "rig_freeze", "estop")
+          "rig_kill9", "rig_reboot", "rig_freeze", "estop", "disk_full")
 LABELS = {
     "hostd_kill9": "hostd kill -9", "hostd_sigterm": "hostd SIGTERM",
     "hostd_freeze": "hostd frozen 0.2-2 s", "broker_restart": "broker restart",
     "broker_freeze": "broker frozen 0.2-2 s", "rig_kill9": "rig-sim kill -9 (power cut)",
     "rig_reboot": "rig-sim reboot (clean)", "rig_freeze": "rig-sim frozen 0.2-4 s (stalled link)",
     "estop": "e-stop, then reset + resume",
+    "disk_full": "disk full 0.5-3 s, then resume",
 }
+DISK_FULL = "disk full"  # how hostd's job record names it (hostd.errors.disk_full)
+
+
+def _failed_by_disk(job: dict) -> bool:
+    return job["state"] == "failed" and DISK_FULL in (job.get("error") or "")
+
+
+def mount_tmpfs(folder: Path, size: str) -> str | None:
+    """Mount a size-limited tmpfs on `folder` (as root); None, or why it could not."""
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        run = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(folder)],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return str(exc)
+    return None if run.returncode == 0 else (run.stderr.strip() or f"mount exited {run.returncode}")
+
+
+def unmount(folder: Path) -> None:
+    subprocess.run(["umount", "-l", str(folder)], capture_output=True, timeout=10)
+
+
+def fill_disk(folder: Path, name: str = ".filler") -> Path:
+    """Take every free block of the filesystem holding `folder` (a file of that name in it, to
+    delete to give the space back)."""
+    import errno
+
+    path = folder / name
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    try:
+        st = os.statvfs(folder)
+        try:
+            os.posix_fallocate(fd, os.fstat(fd).st_size, max(1, st.f_bavail * st.f_frsize))
+        except OSError:
+            pass  # no fallocate here, or a little less room than statvfs said: the writes take the rest
+        for size in (1 << 16, 1 << 10, 1):
+            try:
+                while True:
+                    os.write(fd, b"\xa5" * size)
+            except OSError as exc:
+                if exc.errno != errno.ENOSPC:
+                    raise
+    finally:
+        os.close(fd)
+    return path
 
 
 class Hostd:
@@ -165,9 +214,18 @@ class Soak:
         self.resumes = Counter()
         self.api: ApiClient | None = None
         self.frames_seen = 0
+        self.scans = work / "data" / "scans"
+        self.scans_mounted = False
+        self.skipped: dict[str, str] = {}
 
     # ------------------------------------------------------------------ processes
     def start(self) -> None:
+        if "disk_full" in self.args.faults:
+            why = mount_tmpfs(self.scans, self.args.scans_size)
+            self.scans_mounted = why is None
+            if why is not None:
+                self.skipped["disk_full"] = f"cannot mount a tmpfs on {self.scans}: {why}"
+                self.args.faults = [k for k in self.args.faults if k != "disk_full"]
         self.broker.start()
         self.sim = RigSim(self.broker.address, self.rig_id, self.args.time_scale,
                           log_path=self.work / "rig-sim.log")
@@ -229,6 +287,12 @@ class Soak:
             self._freeze(self.sim.proc.pid, rng.uniform(0.2, 4.0))
         elif kind == "estop":
             self.watch.send("estop")
+        elif kind == "disk_full":
+            filler = fill_disk(self.scans)
+            try:
+                time.sleep(rng.uniform(0.5, 3.0))
+            finally:
+                filler.unlink()
         self.faults[kind] += 1
         self.pending.append((kind, time.monotonic()))
 
@@ -263,6 +327,8 @@ class Soak:
         stuck = [j for j in jobs if j["state"] in ("stopped", "paused")]
         if stuck and self.watch.mode in ("estop", "fault"):
             self.watch.send("reset")
+        # A job a full disk failed: the soak has already given the space back.
+        stuck += [j for j in jobs if _failed_by_disk(j)]
         for j in stuck:
             if self.request("resume", job=j["job"]) is not None:
                 self.resumes[j["state"]] += 1
@@ -281,7 +347,7 @@ class Soak:
         # Every kind once first (in a seeded order), so a short run still meets each of them.
         first = self.rng.sample(kinds, len(kinds))
         next_fault = t0 + self.rng.expovariate(1 / self.args.mean_gap)
-        while time.monotonic() < end:
+        while time.monotonic() < end or first:  # a loaded machine still meets every kind once
             self.tend(submit=True)
             if time.monotonic() >= next_fault:
                 self.inject(first.pop(0) if first else self.rng.choice(kinds))
@@ -292,7 +358,8 @@ class Soak:
         jobs: list[dict] = []
         while time.monotonic() < drain_end:
             jobs = self.tend(submit=False)
-            if jobs and len(jobs) >= len(self.submitted) and all(j["state"] in FINAL for j in jobs):
+            if jobs and len(jobs) >= len(self.submitted) and all(
+                    j["state"] in FINAL and not _failed_by_disk(j) for j in jobs):
                 break
             time.sleep(0.2)
         wall = time.monotonic() - t0
@@ -360,7 +427,7 @@ class Soak:
             "resumes": dict(self.resumes), "frames": frames, "lost": lost,
             "duplicated": duplicated, "inconsistent": inconsistent, "bad_datasets": bad_datasets,
             "temp_files": len(temp), "orphans": len(orphans), "hostd_starts": self.hostd.starts,
-            "notes": self.notes, "problems": problems[:20],
+            "notes": self.notes, "problems": problems[:20], "skipped": self.skipped,
             "ok": not (lost or duplicated or inconsistent or bad_datasets or temp or orphans
                        or unfinished or self.notes),
         }
@@ -406,6 +473,8 @@ def print_table(r: dict) -> None:
     print(f"lost {r['lost']}, duplicated {r['duplicated']}, store inconsistent {r['inconsistent']}, "
           f"datasets failing {r['bad_datasets']}, unfinished {r['unfinished']}, "
           f"temp files {r['temp_files']}, orphan processes {r['orphans']}")
+    for kind, why in r["skipped"].items():
+        print(f"not injected: {LABELS[kind]} ({why})")
     for line in r["notes"] + r["problems"]:
         print(f"  ! {line}")
     print("PASS" if r["ok"] else "FAIL")
@@ -421,6 +490,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mean-gap", type=float, default=2.5, help="mean seconds between faults")
     p.add_argument("--faults", default=",".join(FAULTS), help="kinds to draw from")
     p.add_argument("--drain", type=float, default=120.0, help="seconds for jobs to end after")
+    p.add_argument("--scans-size", default="256m",
+                   help="size of the scans folder's tmpfs, the disk that disk_full fills (a 600 s run writes ~100 MB)")
     p.add_argument("--work", help="folder for the run (default: a temp folder, removed)")
     p.add_argument("--keep", action="store_true", help="keep the temp folder")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
@@ -440,6 +511,8 @@ def main(argv: list[str] | None = None) -> int:
                 stop()
             except Exception:
                 pass
+        if soak.scans_mounted:  # after the check, which reads the scans
+            unmount(soak.scans)
     if args.json:
         print(json.dumps(result))
     else:

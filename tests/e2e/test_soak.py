@@ -1,5 +1,5 @@
 """The soak, short: bench/soak.py for 25 s of faults (each kind at least once) drawn from a fixed seed (hostd, broker and
-rig-sim killed, frozen and restarted, an e-stop), then every job must have ended with every
+rig-sim killed, frozen and restarted, an e-stop, a full disk), then every job must have ended with every
 frame on disk once, nothing left behind."""
 
 from __future__ import annotations
@@ -16,12 +16,14 @@ from soak import FAULTS  # noqa: E402  (bench/ is not a package)
 
 def test_short_soak_survives_every_fault_kind_with_nothing_lost(tmp_path):
     out = subprocess.run(
-        [sys.executable, str(SOAK), "--seconds", "25", "--seed", "7", "--mean-gap", "1.0",
-         "--views", "8", "--drain", "60", "--work", str(tmp_path / "soak"), "--json"],
+        [sys.executable, str(SOAK), "--seconds", "25", "--seed", "7", "--mean-gap", "0.8",
+         "--views", "8", "--drain", "60", "--scans-size", "32m", "--work", str(tmp_path / "soak"), "--json"],
         capture_output=True, text=True, timeout=180)
     assert out.stdout.strip(), out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert set(r["faults"]) == set(FAULTS), r  # each kind at least once
+    # Each kind at least once; a full disk needs a tmpfs, which only root may mount.
+    assert set(r["faults"]) == set(FAULTS) - set(r["skipped"]), r
+    assert set(r["skipped"]) <= {"disk_full"}, r
     assert r["jobs"].get("done", 0) >= 1 and r["unfinished"] == 0, r
     assert (r["lost"], r["duplicated"], r["inconsistent"], r["bad_datasets"]) == (0, 0, 0, 0), r
     assert (r["temp_files"], r["orphans"]) == (0, 0), r

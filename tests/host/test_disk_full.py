@@ -8,7 +8,7 @@ from __future__ import annotations
 import errno
 import os
 import sqlite3
-import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -22,38 +22,18 @@ from hostd.errors import disk_full
 from hostd.geometry import Intrinsics, RigGeometry, camera_to_world
 from hostd.jobs import RESERVE_BYTES, JobStore
 
-
-def mount_tmpfs(folder: Path, size: str) -> bool:
-    """Mount a size-limited tmpfs on `folder`; False where this user may not mount."""
-    folder.mkdir(parents=True, exist_ok=True)
-    run = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(folder)],
-                         capture_output=True, text=True, timeout=10)
-    return run.returncode == 0
-
-
-def fill(folder: Path) -> Path:
-    """Take every free block of the filesystem holding `folder`; returns the file to delete."""
-    path = folder / "filler"
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
-    try:
-        for size in (1 << 20, 1 << 12, 1):
-            try:
-                while True:
-                    os.write(fd, b"\xa5" * size)
-            except OSError as exc:
-                assert exc.errno == errno.ENOSPC, exc
-    finally:
-        os.close(fd)
-    return path
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+from soak import fill_disk, mount_tmpfs, unmount  # noqa: E402  (bench/ is not a package)
 
 
 @pytest.fixture
 def small_disk(tmp_path):
     folder = tmp_path / "disk"
-    if not mount_tmpfs(folder, "4m"):
-        pytest.skip("cannot mount a tmpfs here (needs root); the fault-hook tests cover the writer")
+    why = mount_tmpfs(folder, "4m")
+    if why is not None:
+        pytest.skip(f"cannot mount a tmpfs here ({why}); the fault-hook tests cover the writer")
     yield folder
-    subprocess.run(["umount", "-l", str(folder)], check=True, timeout=10)
+    unmount(folder)
 
 
 CAM = Intrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
@@ -70,7 +50,7 @@ def _temps(folder: Path) -> list[Path]:
 
 def test_an_atomic_write_on_a_full_disk_keeps_the_old_file_and_leaves_no_temp(small_disk):
     target = atomic_write_bytes(small_disk / "a" / "state.json", b'{"v": 1}\n')
-    filler = fill(small_disk)
+    filler = fill_disk(small_disk)
     with pytest.raises(OSError) as err:
         atomic_write_bytes(target, os.urandom(256 * 1024))
     assert err.value.errno == errno.ENOSPC and err.value.filename == str(target)
@@ -138,7 +118,7 @@ def test_the_job_store_on_a_full_disk_gives_up_its_reserve_to_record_the_failure
     store = JobStore(small_disk / "jobs.sqlite")
     assert store.reserve_path.stat().st_size == RESERVE_BYTES
     job_id = _job(store, small_disk)
-    filler = fill(small_disk)
+    filler = fill_disk(small_disk)
     for i in range(50):  # until the WAL needs a block it does not have
         store.frame_written(job_id, i, f"images/frame_{i:05d}.png", f"{i:064x}", {"pad": "p" * 2000})
         if not store.reserve_path.exists():
@@ -147,7 +127,7 @@ def test_the_job_store_on_a_full_disk_gives_up_its_reserve_to_record_the_failure
     written = i + 1
     store.stage_end(job_id, "capture", "failed", "disk full writing frame_00050.png")
     # Without a reserve and still full: SQLite's own error, and the store holds what it held.
-    fill(small_disk)  # take what the reserve freed
+    fill_disk(small_disk)  # take what the reserve freed
     with pytest.raises(sqlite3.OperationalError, match="database or disk is full"):
         for i in range(written, 50):
             store.frame_written(job_id, i, f"images/frame_{i:05d}.png", f"{i:064x}", {"pad": "p" * 2000})
