@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import secrets
+import ssl
 import sys
 import threading
 import time
@@ -497,7 +498,7 @@ class ApiClient:
     callbacks (`on_message` sees every message, as (topic name, decoded body))."""
 
     def __init__(self, host: str, port: int, username: str | None = None,
-                 password: str | None = None, source: str = "") -> None:
+                 password: str | None = None, source: str = "", tls_ca: str | None = None) -> None:
         self.host, self.port, self.source = host, port, source
         self._cond = threading.Condition()
         self._acks: dict[str, dict[str, Any]] = {}
@@ -507,7 +508,8 @@ class ApiClient:
         self.on_progress: Callable[[dict[str, Any]], None] | None = None
         self.on_job: Callable[[dict[str, Any]], None] | None = None
         self.on_message: Callable[[str, Any], None] | None = None
-        self._client = new_client(f"arcscan-cli-{self._prefix}")
+        self._client = new_client(f"arcscan-cli-{self._prefix}", tls_ca=tls_ca)
+        self._tls = tls_ca is not None
         if username:
             self._client.username_pw_set(username, password)
         self._client.on_connect = self._on_connect
@@ -559,6 +561,12 @@ class ApiClient:
             return self
         try:
             self._client.connect(self.host, self.port, keepalive=10)
+        except ssl.SSLError as exc:  # before OSError, which it is: the broker is there, TLS failed
+            why = (f"certificate verify failed: {exc.verify_message}" if isinstance(exc, ssl.SSLCertVerificationError)
+                   else exc.reason or str(exc))
+            raise HostdError(f"TLS with the broker at {self.host}:{self.port} failed ({why}); check --tls-ca "
+                             f"(the broker's CA or self-signed certificate) and that the port is its TLS "
+                             f"listener") from None
         except OSError as exc:
             raise HostdError(f"cannot reach the broker at {self.host}:{self.port} ({exc.strerror or exc}); "
                              f"is `hostd run` running? (address from {self.source or 'flags'})") from None
@@ -571,7 +579,8 @@ class ApiClient:
                              f"{self._refused}; check --username and --password-file")
         if not self._connected:
             self.close()
-            raise HostdError(f"broker at {self.host}:{self.port} did not accept the connection")
+            hint = "" if self._tls else " (a TLS listener answers no plain client: give --tls-ca)"
+            raise HostdError(f"broker at {self.host}:{self.port} did not accept the connection{hint}")
         return self
 
     def close(self) -> None:

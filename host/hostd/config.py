@@ -54,6 +54,9 @@ class BrokerConfig:
     username: str | None = None
     # Kept out of the config file itself: a file holding only the password (mode 0600).
     password_file: str | None = None
+    # PEM file of the CA (or the self-signed certificate) of a TLS listener: set, hostd and
+    # the CLI speak TLS to the broker and check its certificate; unset, plain MQTT.
+    tls_ca: str | None = None
     keepalive: int = 10
     # Embedded broker only: fixed port (0 = a free one at every start).
     port: int = 0
@@ -314,6 +317,9 @@ def check(config: Config) -> Config:
         raise ConfigError(f"log_format {config.log_format!r} must be 'text' or 'json'")
     if not config.broker.embedded:
         config.broker.host_port()
+    elif config.broker.tls_ca:
+        raise ConfigError("broker.tls_ca is for a broker someone else runs (broker.url = \"host:port\"); "
+                          "the embedded broker listens on loopback without TLS")
     if config.http.enabled:
         host, _ = config.http.host_port()
         if not is_loopback(host) and not config.http.token_file:
@@ -401,11 +407,13 @@ class Endpoint:
     username: str | None
     password: str | None
     source: str  # what told us: "--broker", "running hostd", "config", "default"
+    tls_ca: str | None = None  # a TLS listener's CA file (--tls-ca, else broker.tls_ca)
 
 
 def resolve_endpoint(broker: str | None = None, data_dir: Path | str | None = None,
                      config_path: Path | str | None = None, username: str | None = None,
-                     password_file: str | None = None, rig_id: str | None = None) -> Endpoint:
+                     password_file: str | None = None, rig_id: str | None = None,
+                     tls_ca: str | None = None) -> Endpoint:
     """``--broker`` wins; else the address a running hostd wrote to its data dir; else the
     config's broker; else localhost:1883. Credentials: flags, then the config, then
     ``$ARCSCAN_MQTT_USERNAME`` / ``$ARCSCAN_MQTT_PASSWORD``."""
@@ -433,4 +441,4 @@ def resolve_endpoint(broker: str | None = None, data_dir: Path | str | None = No
     else:
         password = config.broker.password() or os.environ.get("ARCSCAN_MQTT_PASSWORD")
     rid = rig_id or runtime.get("rig_id") or config.rig.id
-    return Endpoint(host, port, rid, user, password, source)
+    return Endpoint(host, port, rid, user, password, source, tls_ca or config.broker.tls_ca)

@@ -149,7 +149,8 @@ class Service:
         password = cfg.broker.password()
         self.rig = RigClient(host, port, cfg.rig.id, username=cfg.broker.username,
                              password=password, ack_timeout=cfg.rig.ack_timeout,
-                             retries=cfg.rig.retries, keepalive=cfg.broker.keepalive)
+                             retries=cfg.rig.retries, keepalive=cfg.broker.keepalive,
+                             tls_ca=cfg.broker.tls_ca)
         self.rig.start(timeout=0)
         self.geometry = self._geometry()
         self.camera = make_camera(cfg.camera, self.geometry, cfg.sim).open()
@@ -160,7 +161,7 @@ class Service:
                                   progress=self._publish_progress)
         self.jobs = JobApi(self.store, cfg, self._models, self._current_limits, self._rig_summary,
                            self._job_record, self._claims, self._lock, self._wake_runner)
-        self._start_api(host, port, cfg.broker.username, password)
+        self._start_api(host, port, cfg.broker.username, password, cfg.broker.tls_ca)
         if cfg.http.enabled:
             from hostd.web import WebServer
 
@@ -377,8 +378,9 @@ class Service:
 
     # ------------------------------------------------------------ API
 
-    def _start_api(self, host: str, port: int, username: str | None, password: str | None) -> None:
-        client = new_client(f"hostd-api-{secrets.token_hex(3)}")
+    def _start_api(self, host: str, port: int, username: str | None, password: str | None,
+                   tls_ca: str | None = None) -> None:
+        client = new_client(f"hostd-api-{secrets.token_hex(3)}", tls_ca=tls_ca)
         if username:
             client.username_pw_set(username, password)
         client.will_set(api_topic("status"), b"offline", qos=1, retain=True)

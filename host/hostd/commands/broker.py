@@ -69,7 +69,9 @@ def _init(args: argparse.Namespace) -> int:
     print(f"  arcscan scan list --broker {info['listen']} --username {args.operator} "
           f"--password-file {lb.secrets[args.operator]}")
     if lb.tls_listen:
-        print(f"\nTLS clients trust {lb.tls_cert} and connect to {addr}")
+        print(f"\nTLS clients trust {lb.tls_cert} and connect to {addr}: in hostd.toml")
+        print(f'  url = "{info["tls_listen"]}"\n  tls_ca = "{lb.tls_cert}"')
+        print(f"and on the CLI --broker {info['tls_listen']} --tls-ca {lb.tls_cert}")
     return 0
 
 

@@ -22,13 +22,14 @@ def add_connection_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--broker", help="host:port of the MQTT broker")
     g.add_argument("--username", help="MQTT user name (or $ARCSCAN_MQTT_USERNAME)")
     g.add_argument("--password-file", help="file holding the MQTT password (or $ARCSCAN_MQTT_PASSWORD)")
+    g.add_argument("--tls-ca", help="CA (or self-signed) certificate of the broker's TLS listener: speak TLS")
     g.add_argument("--data-dir", help="data dir of the local hostd (default: XDG data dir)")
     g.add_argument("--config", help="hostd TOML config to read the broker from")
 
 
 def endpoint(args: argparse.Namespace, rig_id: str | None = None):
     return resolve_endpoint(args.broker, args.data_dir, args.config, args.username,
-                            args.password_file, rig_id)
+                            args.password_file, rig_id, args.tls_ca)
 
 
 def _client(args: argparse.Namespace):
@@ -39,7 +40,7 @@ def _client(args: argparse.Namespace):
         logging.getLogger("hostd.rig").setLevel(logging.WARNING)
     ep = endpoint(args, getattr(args, "rig_id", None))
     client = RigClient(ep.host, ep.port, ep.rig_id, username=ep.username, password=ep.password,
-                       ack_timeout=args.ack_timeout, retries=3)
+                       ack_timeout=args.ack_timeout, retries=3, tls_ca=ep.tls_ca)
     try:
         client.start(timeout=args.timeout)
     except HostdError as exc:

@@ -22,7 +22,7 @@ REQUEST_TIMEOUT_S = 90.0  # start and train: longer than hostd waits for radianc
 
 def _api(args: argparse.Namespace) -> ApiClient:
     ep = endpoint(args)
-    return ApiClient(ep.host, ep.port, ep.username, ep.password, ep.source)  # `with` connects
+    return ApiClient(ep.host, ep.port, ep.username, ep.password, ep.source, ep.tls_ca)  # `with` connects
 
 
 def _range(text: str) -> list[float]:

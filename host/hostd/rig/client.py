@@ -56,7 +56,7 @@ class RigClient:
 
     def __init__(self, host: str, port: int, rig_id: str, *, username: str | None = None,
                  password: str | None = None, ack_timeout: float = 1.0, retries: int = 5,
-                 client_id: str | None = None, keepalive: int = 10) -> None:
+                 client_id: str | None = None, keepalive: int = 10, tls_ca: str | None = None) -> None:
         protocol.topic(rig_id, "cmd")  # refuses a bad rig id early
         self.host, self.port, self.rig_id = host, port, rig_id
         self.ack_timeout = ack_timeout
@@ -77,7 +77,7 @@ class RigClient:
         self._connected = False
         self._refused: str | None = None
         self._listeners: list[Callable[[str, Any], None]] = []
-        self._client = new_client(client_id or f"hostd-{rig_id}-{secrets.token_hex(3)}")
+        self._client = new_client(client_id or f"hostd-{rig_id}-{secrets.token_hex(3)}", tls_ca=tls_ca)
         if username:
             self._client.username_pw_set(username, password)
         self._client.on_connect = self._on_connect
