@@ -118,12 +118,13 @@ def test_token_protected_listener_refuses_a_request_without_the_token(browser, t
     h = HostdProc(tmp_path / "data", ["--config", str(config), "--http", "127.0.0.1:0", *SIZE]).start()
     try:
         base = url_of(h)
-        for path in ("", "api/state", "static/app.js", "api/camera.jpg", "api/new-scan", "api/jobs/x/frames"):
+        for path in ("", "api/state", "static/app.js", "api/camera.jpg", "api/camera", "api/new-scan",
+                     "api/jobs/x/frames", "api/jobs/x/mesh.bin"):
             with pytest.raises(urllib.error.HTTPError) as err:
                 urllib.request.urlopen(base + path, timeout=10)
             assert err.value.code == 401
             assert json.loads(err.value.read())["err"] == "E_AUTH"
-        for path in ("api/rig/estop", "api/plan", "api/jobs"):
+        for path in ("api/rig/estop", "api/plan", "api/jobs", "api/camera"):
             req = urllib.request.Request(base + path, data=b'{"views": 4}', method="POST")
             with pytest.raises(urllib.error.HTTPError) as err:
                 urllib.request.urlopen(req, timeout=10)

@@ -13,7 +13,7 @@ import urllib.request
 
 import pytest
 
-from hostd_proc import HostdProc
+from hostd_proc import HostdProc, wait_job
 from test_web_common import WAIT_MS, browser, expect, live_page, needs_chromium, shot, url_of  # noqa: F401
 
 pytestmark = needs_chromium
@@ -149,6 +149,92 @@ def test_camera_view_streams_the_simulated_camera_at_a_few_fps(page, tmp_path):
     frames = page.evaluate("Number(document.getElementById('camera-img').dataset.frames)")
     page.wait_for_timeout(1000)
     assert page.evaluate("Number(document.getElementById('camera-img').dataset.frames)") == frames
+
+
+def _brightness(page) -> float:
+    """The camera image's mean level (0-255), read back through a canvas."""
+    return page.evaluate("""() => { const img = document.getElementById('camera-img');
+        const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
+        const g = c.getContext('2d'); g.drawImage(img, 0, 0);
+        const d = g.getImageData(0, 0, c.width, c.height).data; let sum = 0;
+        for (let i = 0; i < d.length; i += 4) sum += d[i] + d[i + 1] + d[i + 2];
+        return sum / (d.length / 4 * 3); }""")
+
+
+def _frames_after(page, n: int) -> None:
+    page.wait_for_function(f"Number(document.getElementById('camera-img').dataset.frames || 0) >= {n}",
+                           timeout=WAIT_MS)
+
+
+def test_camera_settings_change_the_live_view_and_a_bad_value_changes_nothing(page, hostd, tmp_path):
+    base = url_of(hostd)
+    page.click("#nav-camera")
+    expect()(page.locator("#cam-exposure")).to_be_enabled(timeout=WAIT_MS)
+    expect()(page.locator("#camera-controls")).to_contain_text("Exposure (stops)")
+    _frames_after(page, 2)
+    normal = _brightness(page)
+    page.fill("#cam-exposure", "-2")
+    page.click("#camera-apply")
+    page.wait_for_function("document.getElementById('camera-img').dataset.frames", timeout=WAIT_MS)
+    frames = int(page.evaluate("document.getElementById('camera-img').dataset.frames"))
+    _frames_after(page, frames + 2)  # frames taken after the change
+    darker = _brightness(page)
+    assert darker < normal * 0.4, (normal, darker)  # a quarter of the light, less read noise
+    # Out of range: the camera's own check, shown, and nothing changed.
+    page.fill("#cam-exposure", "9")
+    page.click("#camera-apply")
+    expect()(page.locator("#error")).to_contain_text("E_FIELD: camera setting exposure must be in [-3, 3] stops, got 9")
+    expect()(page.locator("#cam-exposure")).to_have_value("-2", timeout=WAIT_MS)
+    code, body = _get_json(base + "api/camera")
+    assert code == 200 and body["settings"][0]["value"] == -2.0 and body["kind"] == "sim"
+    for bad, message in (({"focus": 3}, "no setting 'focus' (it has: exposure)"),
+                         ({"exposure": "dark"}, "exposure must be a number")):
+        code, out = _post(base + "api/camera", json.dumps(bad).encode())
+        assert code == 400 and out["err"] == "E_FIELD" and message in out["msg"], out
+    code, out = _post(base + "api/camera", b"[1]")
+    assert code == 400 and out["err"] == "E_PARSE"
+    assert _get_json(base + "api/camera")[1]["settings"][0]["value"] == -2.0
+    shot(page, tmp_path, "camera-settings")
+    code, out = _post(base + "api/camera", json.dumps({"exposure": 0}).encode())
+    assert code == 200 and out["settings"][0]["value"] == 0.0
+
+
+def test_during_a_scan_the_camera_view_shows_the_scans_last_frame_and_settings_wait(page, hostd, tmp_path):
+    base = url_of(hostd)
+    page.click("#nav-camera")
+    _frames_after(page, 1)
+    api = hostd.api()
+    try:
+        job = api.request("start", views=60, holdout=0, train=False)["job"]  # long enough to look at
+        expect()(page.locator("#camera-note")).to_contain_text(f"Job {job} is capturing", timeout=WAIT_MS)
+        expect()(page.locator("#camera-note")).to_contain_text("its last frame", timeout=WAIT_MS)
+        page.wait_for_function("document.getElementById('camera-img').dataset.live === 'false' && "
+                               "document.getElementById('camera-img').naturalWidth === 64")
+        expect()(page.locator("#camera-apply")).to_be_disabled()
+        expect()(page.locator("#camera-fps")).to_have_text("paused (scan)")
+        code, out = _post(base + "api/camera", json.dumps({"exposure": 1}).encode())
+        assert code == 409 and out["err"] == "E_BUSY" and job in out["msg"], out
+        code, out = _get_json(base + "api/camera.jpg")
+        assert code == 409 and out["job"] == job and out["last"]["url"].endswith(".png"), out
+        assert api.request("status", job=job)["job"]["state"] == "running"
+        shot(page, tmp_path, "camera-scan")
+        api.request("cancel", job=job)
+        assert wait_job(api, job, timeout=60)["state"] == "cancelled"
+    finally:
+        api.close()
+    # The capture over, the live view goes on by itself, settings usable again.
+    expect()(page.locator("#camera-note")).to_be_hidden(timeout=WAIT_MS)
+    page.wait_for_function("document.getElementById('camera-img').dataset.live === 'true'", timeout=WAIT_MS)
+    expect()(page.locator("#camera-apply")).to_be_enabled()
+    assert _get_json(base + "api/camera")[1]["settings"][0]["value"] == 0.0  # nothing changed
+
+
+def _get_json(url: str) -> tuple[int, dict]:
+    try:
+        with urllib.request.urlopen(url, timeout=10) as res:
+            return res.status, json.loads(res.read()) if "json" in res.headers.get("Content-Type", "") else {}
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
 
 
 def _get(url: str) -> tuple[int, dict]:

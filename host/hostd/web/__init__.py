@@ -29,8 +29,10 @@ from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from hostd.api import ApiError
+from hostd.cameras.base import CameraBusy, CameraSettingError
 from hostd.errors import HostdError
 from hostd.jobs import JobError
+from hostd.web.mesh import MeshCache
 from hostd.web.preview import RENDERERS, SIZE_RANGE, PreviewError, Previews, encode_jpeg
 from hostd.rig import RigError
 from hostd.rig.errors import RigOffline, RigRefused
@@ -48,13 +50,25 @@ CURVE_POINTS = 400  # a training's curve as the page draws it: at most this many
 
 
 class WebError(Exception):
-    def __init__(self, status: int, code: str, msg: str) -> None:
+    """A refusal as the page gets it: HTTP status, error code, message (and `extra` fields)."""
+
+    def __init__(self, status: int, code: str, msg: str, extra: dict[str, Any] | None = None) -> None:
         super().__init__(msg)
-        self.status, self.code, self.msg = status, code, msg
+        self.status, self.code, self.msg, self.extra = status, code, msg, extra
 
 
-def _error(status: int, code: str, msg: str) -> JSONResponse:
-    return JSONResponse({"ok": False, "err": code, "msg": msg}, status_code=status)
+def _error(status: int, code: str, msg: str, extra: dict[str, Any] | None = None) -> JSONResponse:
+    return JSONResponse({"ok": False, "err": code, "msg": msg, **(extra or {})}, status_code=status)
+
+
+def _refused(exc: Exception) -> JSONResponse:
+    """A refused job request as the page shows it: the web layer's own error as it says, the
+    job API's (ApiError: bad input) as 400 with its code, any other hostd error as 409."""
+    if isinstance(exc, WebError):
+        return _error(exc.status, exc.code, exc.msg, exc.extra)
+    if isinstance(exc, ApiError):
+        return _error(400, exc.code, exc.msg)
+    return _error(409, "E_FAILED", str(exc))
 
 
 class _Hub:
@@ -92,8 +106,8 @@ class WebServer:
         self.server = None
         self.thread: threading.Thread | None = None
         self.previews = Previews(service.config.pipeline.threads or None)
-        self._camera_lock = threading.Lock()
         self._sheets: dict[str, tuple[float, bytes]] = {}  # job -> (transforms.json mtime, PNG)
+        self._meshes = MeshCache()
         self.app = Starlette(routes=[
             Route("/", self.index),
             Route("/api/state", self.state),
@@ -105,7 +119,9 @@ class WebServer:
             Route("/api/jobs/{job}/image/{root}/{path:path}", self.image),
             Route("/api/jobs/{job}/contact.png", self.contact),
             Route("/api/jobs/{job}/training", self.training),
+            Route("/api/jobs/{job}/mesh.bin", self.mesh),
             Route("/api/camera.jpg", self.camera_frame),
+            Route("/api/camera", self.camera_settings, methods=["GET", "POST"]),
             WebSocketRoute("/ws", self.ws),
             WebSocketRoute("/ws/preview", self.preview_ws),
             Mount("/static", StaticFiles(directory=STATIC), name="static"),
@@ -291,12 +307,8 @@ class WebServer:
             body = await self._body(request)
             body.setdefault("id", f"web-{secrets.token_hex(4)}")
             result = await run_in_threadpool(self.service.handle, body)
-        except WebError as exc:
-            return _error(exc.status, exc.code, exc.msg)
-        except ApiError as exc:
-            return _error(400, exc.code, exc.msg)
-        except HostdError as exc:
-            return _error(409, "E_FAILED", str(exc))
+        except (WebError, HostdError) as exc:
+            return _refused(exc)
         return JSONResponse({"ok": True, **result}, headers={"Cache-Control": "no-store"})
 
     # ------------------------------------------------------------ new scan
@@ -322,12 +334,8 @@ class WebServer:
         try:
             body = await self._body(request)
             out = await run_in_threadpool(self.service.jobs.plan_start, body)
-        except WebError as exc:
-            return _error(exc.status, exc.code, exc.msg)
-        except ApiError as exc:
-            return _error(400, exc.code, exc.msg)
-        except HostdError as exc:
-            return _error(409, "E_FAILED", str(exc))
+        except (WebError, HostdError) as exc:
+            return _refused(exc)
         for pose in out["poses"]:
             pose["xyz"] = [round(v, 5) for v in direction(pose["arc"], pose["table"])]
         return JSONResponse({"ok": True, **out})
@@ -424,35 +432,103 @@ class WebServer:
         out = await run_in_threadpool(_training_files, Path(job.run_dir))
         return JSONResponse({"job": job.id, **out}, headers={"Cache-Control": "no-store"})
 
+    async def mesh(self, request: Request) -> Response:
+        """The job's mesh (its mesh stage's file) in the viewer's binary (hostd.web.mesh)."""
+        try:
+            job = self._job(request.path_params["job"])
+            stage = job.stage("mesh")
+            if stage is None or stage.state != "done" or not stage.result.get("mesh"):
+                raise WebError(409, "E_STATE", f"job {job.id} has no mesh" + (
+                    f" yet (its mesh stage is {stage.state})" if stage else
+                    " (it was not asked for one: train with mesh)"))
+            path = Path(stage.result["mesh"])
+            if job.run_dir is None or Path(job.run_dir).resolve() not in path.resolve().parents:
+                raise WebError(400, "E_FILE", f"job {job.id}'s mesh {path} is not in its run folder")
+            if not path.is_file():
+                raise WebError(404, "E_FILE", f"job {job.id}'s mesh {path} is gone")
+            data = await run_in_threadpool(self._meshes.get, path, stage.result.get("unit"))
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        except HostdError as exc:
+            return _error(422, "E_FILE", str(exc))
+        return Response(data, media_type="application/octet-stream", headers={"Cache-Control": "no-store"})
+
     # ------------------------------------------------------------ camera
+
+    def _capturing(self) -> str | None:
+        """The job whose scan has the camera: one claimed for its capture stage, or the one
+        holding the camera's lock (hostd.cameras.base.Camera.scan)."""
+        svc = self.service
+        with svc._lock:
+            capturing = [j for j, c in svc._claims.items() if c.stage == "capture"]
+        return capturing[0] if capturing else svc.camera.holder
+
+    def _busy(self, job_id: str) -> WebError:
+        """E_BUSY naming the scan, with its last captured frame for the live view to show."""
+        err = WebError(409, "E_BUSY", f"job {job_id} is capturing with the camera; the live view "
+                       "goes on when its capture ends", {"job": job_id, "last": None})
+        try:
+            rows = [r for r in self.service.store.frames(job_id) if r.written]
+        except JobError:
+            rows = []
+        if rows:
+            last = rows[-1]
+            err.extra["last"] = {"index": last.index, "done": len(rows), "file": last.file,
+                                 "url": f"/api/jobs/{job_id}/image/scan/{last.file}"}
+        return err
 
     async def camera_frame(self, request: Request) -> Response:
         """The camera's view at the rig's current pose, as a JPEG (the page asks a few times a
-        second). Refused while a scan captures: the camera is the scan's then."""
+        second). Refused while a scan captures (the camera is the scan's then): the refusal
+        names the scan and its last captured frame."""
         try:
             data = await run_in_threadpool(self._camera_jpeg)
         except WebError as exc:
-            return _error(exc.status, exc.code, exc.msg)
+            return _error(exc.status, exc.code, exc.msg, exc.extra)
         except HostdError as exc:
             return _error(503, "E_CAMERA", str(exc))
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
     def _camera_jpeg(self) -> bytes:
         svc = self.service
-        with svc._lock:
-            capturing = [j for j, c in svc._claims.items() if c.stage == "capture"]
-        if capturing:
-            raise WebError(409, "E_BUSY", f"job {capturing[0]} is capturing with the camera; its "
-                           "frames show in Photos")
+        busy = self._capturing()
+        if busy:
+            raise self._busy(busy)
         state = svc.rig.state
         arc, table = (state.arc, state.table) if state is not None else (0.0, 0.0)
-        if not self._camera_lock.acquire(timeout=5):
-            raise WebError(503, "E_BUSY", "the camera is busy")
         try:
-            frame = svc.camera.capture(arc, table)
-        finally:
-            self._camera_lock.release()
+            frame = svc.camera.live(arc, table)
+        except CameraBusy as exc:
+            if exc.owner is None:
+                raise WebError(503, "E_BUSY", str(exc)) from None
+            raise self._busy(exc.owner) from None
         return encode_jpeg(frame.rgb)
+
+    async def camera_settings(self, request: Request) -> Response:
+        """GET: the camera's settings (name, range, value) and the scan holding it, if any.
+        POST {name: value, ...}: change them, all checked first (a bad name or value changes
+        nothing), refused while a scan captures (its frames must match)."""
+        camera = self.service.camera
+        try:
+            if request.method == "POST":
+                body = await self._body(request)
+                busy = self._capturing()
+                if busy:
+                    raise WebError(409, "E_BUSY", f"job {busy} is capturing; its frames must all "
+                                   "be taken with one setting, so change it when the capture ends")
+                await run_in_threadpool(camera.set_controls, body)
+                log.info("web: camera settings %s", body)
+            settings = await run_in_threadpool(camera.settings)
+        except WebError as exc:
+            return _error(exc.status, exc.code, exc.msg)
+        except CameraBusy as exc:
+            return _error(409, "E_BUSY", str(exc))
+        except CameraSettingError as exc:
+            return _error(400, "E_FIELD", str(exc))
+        except HostdError as exc:
+            return _error(503, "E_CAMERA", str(exc))
+        return JSONResponse({"ok": True, "kind": camera.kind, "settings": settings,
+                             "capturing": self._capturing()}, headers={"Cache-Control": "no-store"})
 
     # ------------------------------------------------------------ preview
 

@@ -6,6 +6,7 @@ import * as newScan from "./newscan.js";
 import * as photos from "./photos.js";
 import * as training from "./training.js";
 import * as preview from "./preview.js";
+import * as mesh from "./mesh.js";
 
 const VIEWS = ["rig", "camera", "new", "scans", "photos", "training", "preview"];
 const views = { camera, new: newScan, photos, training, preview };
@@ -143,9 +144,10 @@ function route() {
     else link.removeAttribute("aria-current");
   }
   if (current !== view && current && views[current] && views[current].hide) views[current].hide();
+  if (current === "scans" && view !== "scans") mesh.hide();
   current = view;
   if (views[view] && views[view].show) views[view].show(routeJob());
-  if (view === "scans") showSheet();
+  if (view === "scans") { showSheet(); mesh.show(routeJob()); }
 }
 
 function step() { return Number($("step").value); }

@@ -1,10 +1,37 @@
 // Camera: the camera's view at the rig's current pose, a few frames a second, to place and
-// frame the object before a scan (hostd refuses while a scan holds the camera).
-import { $ } from "./core.js";
+// frame the object before a scan, and the camera's settings (exposure, focus... where it has
+// them). While a scan captures the camera is the scan's: the view shows the scan's last frame
+// and says so, and the settings wait.
+import { $, getJson, post } from "./core.js";
 
 let visible = false;
 let timer = null;
 const times = [];
+
+function showBlob(blob) {
+  const img = $("camera-img");
+  const old = img.src;
+  img.src = URL.createObjectURL(blob);
+  if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+}
+
+async function showScanFrame(out) {
+  const note = $("camera-note");
+  note.hidden = false;
+  const last = out.last;
+  note.textContent = last
+    ? `Job ${out.job} is capturing: this is its last frame (frame ${last.index}, ${last.done} taken); the live view goes on when the capture ends.`
+    : `Job ${out.job} is capturing: the live view goes on when the capture ends.`;
+  const img = $("camera-img");
+  img.dataset.live = "false";
+  if (last && img.dataset.scanFrame !== last.url) {
+    img.dataset.scanFrame = last.url;
+    const res = await fetch(last.url, { credentials: "same-origin" });
+    if (res.ok) showBlob(await res.blob());
+  }
+  $("camera-fps").textContent = "paused (scan)";
+  settingsBusy(out.job);
+}
 
 async function tick() {
   timer = null;
@@ -13,10 +40,11 @@ async function tick() {
   try {
     const res = await fetch(`/api/camera.jpg?t=${Date.now()}`, { credentials: "same-origin" });
     if (res.ok) {
+      showBlob(await res.blob());
       const img = $("camera-img");
-      const old = img.src;
-      img.src = URL.createObjectURL(await res.blob());
-      if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+      img.dataset.live = "true";
+      delete img.dataset.scanFrame;
+      if (!$("camera-note").hidden) { $("camera-note").hidden = true; settingsBusy(null); }
       const now = performance.now();
       times.push(now);
       while (times.length && now - times[0] > 3000) times.shift();
@@ -25,7 +53,8 @@ async function tick() {
       img.dataset.frames = String(Number(img.dataset.frames || 0) + 1);
     } else {
       const out = await res.json().catch(() => ({ err: res.status, msg: res.statusText }));
-      $("camera-fps").textContent = `${out.err}: ${out.msg}`;
+      if (out.err === "E_BUSY" && out.job) await showScanFrame(out);
+      else $("camera-fps").textContent = `${out.err}: ${out.msg}`;
     }
   } catch (err) {
     $("camera-fps").textContent = `hostd did not answer: ${err}`;
@@ -35,10 +64,71 @@ async function tick() {
   if (visible) timer = setTimeout(tick, wait);
 }
 
+// ------------------------------------------------------------ settings
+
+let settings = [];
+
+function settingsBusy(job) {
+  const fs = $("camera-settings");
+  fs.disabled = !!job || !settings.length;
+  $("camera-settings-note").textContent = job
+    ? `job ${job} is capturing: its frames are taken with one setting; change it when the capture ends`
+    : settings.length ? "" : "this camera has no settings";
+}
+
+function fmt(v) { return typeof v === "number" ? String(Math.round(v * 1000) / 1000) : ""; }
+
+function renderSettings(out) {
+  settings = out.settings || [];
+  const box = $("camera-controls");
+  box.replaceChildren();
+  for (const s of settings) {
+    const label = document.createElement("label");
+    const input = document.createElement("input");
+    input.id = `cam-${s.name}`;
+    input.name = s.name;
+    if (s.kind === "bool") {
+      input.type = "checkbox";
+      input.checked = !!s.value;
+      label.append(input, ` ${s.label}`);
+    } else {
+      input.type = "number";
+      input.min = s.min; input.max = s.max; input.step = s.step;
+      input.value = fmt(s.value);
+      label.append(`${s.label}${s.unit ? ` (${s.unit})` : ""} `, input);
+      const range = document.createElement("small");
+      range.textContent = ` ${s.min} to ${s.max}`;
+      label.append(range);
+    }
+    box.append(label);
+  }
+  settingsBusy(out.capturing);
+}
+
+async function loadSettings() {
+  const out = await getJson("/api/camera", true);
+  if (out) renderSettings(out);
+}
+
+$("camera-settings-form").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const body = {};
+  for (const s of settings) {
+    const input = $(`cam-${s.name}`);
+    const value = s.kind === "bool" ? input.checked : (input.value === "" ? null : Number(input.value));
+    if (value !== s.value && value !== null) body[s.name] = value;
+  }
+  if (!Object.keys(body).length) return;
+  const out = await post("/api/camera", body);
+  if (out) renderSettings(out);
+  else loadSettings();  // what the camera has now (nothing was changed)
+});
+
 $("camera-live").addEventListener("change", () => { if (!timer) tick(); });
 
 export function show() {
   visible = true;
+  loadSettings();
   if (!timer) tick();
 }
 
