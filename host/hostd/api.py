@@ -31,7 +31,7 @@ from typing import Any, Callable, Mapping
 from hostd.config import MESH_FORMATS, MESH_RESOLUTIONS
 from hostd.errors import HostdError, shown
 from hostd.jobs import FINAL, MAY_WRITE, Job, JobError, new_job_id
-from hostd.mqttclient import new_client
+from hostd.mqttclient import new_client, tls_failure
 from hostd.planner import PlanError, estimate_seconds, plan_scan
 
 _log = logging.getLogger("hostd")
@@ -562,11 +562,9 @@ class ApiClient:
         try:
             self._client.connect(self.host, self.port, keepalive=10)
         except ssl.SSLError as exc:  # before OSError, which it is: the broker is there, TLS failed
-            why = (f"certificate verify failed: {exc.verify_message}" if isinstance(exc, ssl.SSLCertVerificationError)
-                   else exc.reason or str(exc))
-            raise HostdError(f"TLS with the broker at {self.host}:{self.port} failed ({why}); check --tls-ca "
-                             f"(the broker's CA or self-signed certificate) and that the port is its TLS "
-                             f"listener") from None
+            raise HostdError(f"TLS with the broker at {self.host}:{self.port} failed ({tls_failure(exc)}); "
+                             f"check --tls-ca (the broker's CA or self-signed certificate) and that the port "
+                             f"is its TLS listener") from None
         except OSError as exc:
             raise HostdError(f"cannot reach the broker at {self.host}:{self.port} ({exc.strerror or exc}); "
                              f"is `hostd run` running? (address from {self.source or 'flags'})") from None

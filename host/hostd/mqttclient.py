@@ -34,14 +34,42 @@ def new_client(client_id: str = "", tls_ca: str | Path | None = None, **kwargs: 
     client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=client_id, **kwargs)
     client.on_socket_open = lambda c, userdata, sock: no_delay(sock)
     if tls_ca is not None:
-        path = Path(tls_ca).expanduser()
-        try:
-            context = ssl.create_default_context(cafile=str(path))
-        except FileNotFoundError:
-            raise HostdError(f"TLS CA file {path} is missing (broker.tls_ca / --tls-ca)") from None
-        except (OSError, ssl.SSLError) as exc:
-            raise HostdError(f"TLS CA file {path} is not a readable PEM certificate ({exc}) "
-                             f"(broker.tls_ca / --tls-ca)") from None
-        context.minimum_version = ssl.TLSVersion.TLSv1_2
-        client.tls_set_context(context)
+        client.tls_set_context(tls_context(tls_ca))
     return client
+
+
+def tls_context(tls_ca: str | Path) -> ssl.SSLContext:
+    """A client context that trusts only `tls_ca`, checks host names and speaks TLS 1.2+."""
+    path = Path(tls_ca).expanduser()
+    try:
+        context = ssl.create_default_context(cafile=str(path))
+    except FileNotFoundError:
+        raise HostdError(f"TLS CA file {path} is missing (broker.tls_ca / --tls-ca)") from None
+    except (OSError, ssl.SSLError) as exc:
+        raise HostdError(f"TLS CA file {path} is not a readable PEM certificate ({exc}) "
+                         f"(broker.tls_ca / --tls-ca)") from None
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    return context
+
+
+def tls_failure(exc: ssl.SSLError) -> str:
+    """Why a TLS handshake failed, in a few words."""
+    if isinstance(exc, ssl.SSLCertVerificationError):
+        return f"certificate verify failed: {exc.verify_message}"
+    return exc.reason or str(exc)
+
+
+def check_tls(host: str, port: int, tls_ca: str | Path, setting: str) -> None:
+    """HostdError when the broker at host:port answers but TLS with it fails (another CA, a host
+    name the certificate does not name): that will not mend by retrying. A broker that is
+    down, or that drops the handshake, passes: the client keeps trying, as it would without TLS."""
+    context = tls_context(tls_ca)
+    try:
+        with socket.create_connection((host, port), timeout=5) as raw:
+            with context.wrap_socket(raw, server_hostname=host):
+                pass
+    except ssl.SSLCertVerificationError as exc:
+        raise HostdError(f"TLS with the broker at {host}:{port} failed ({tls_failure(exc)}); check {setting} "
+                         f"(the broker's CA or self-signed certificate)") from None
+    except OSError:
+        pass

@@ -35,7 +35,7 @@ from hostd.config import Config
 from hostd.errors import HostdError, disk_full, shown
 from hostd.geometry import Limits
 from hostd.jobs import Job, JobStore
-from hostd.mqttclient import new_client
+from hostd.mqttclient import check_tls, new_client
 from hostd.pipeline import CPU_STAGES, ModelCatalogue, StageRunner
 from hostd.rig import RigClient, RigError, RigSim
 from hostd import __version__
@@ -147,6 +147,8 @@ class Service:
             self._supervisor = threading.Thread(target=self._supervise, name="supervisor", daemon=True)
             self._supervisor.start()
         password = cfg.broker.password()
+        if cfg.broker.tls_ca:
+            check_tls(host, port, cfg.broker.tls_ca, "broker.tls_ca")
         self.rig = RigClient(host, port, cfg.rig.id, username=cfg.broker.username,
                              password=password, ack_timeout=cfg.rig.ack_timeout,
                              retries=cfg.rig.retries, keepalive=cfg.broker.keepalive,

@@ -1,6 +1,7 @@
 """hostd and the CLI over TLS: a real mosquitto on the config `arcscan broker init --self-signed`
 wrote, hostd with `[broker] tls_ca` on its TLS listener (rig client and job API), the CLI with
-`--tls-ca`; a missing CA, another CA and a plain client on the TLS port are one-line errors."""
+`--tls-ca`; a missing CA, another CA and a plain client on the TLS port are one-line errors, in
+hostd and in the CLI."""
 
 from __future__ import annotations
 
@@ -113,6 +114,27 @@ def test_hostd_and_the_cli_work_over_tls_and_a_wrong_tls_setup_is_one_line(tls_b
     finally:
         _stop(proc)
     assert proc.returncode == 0, (data / "hostd-test.log").read_text()[-2000:]
+
+
+def test_hostd_with_another_ca_exits_with_one_line_naming_tls_ca(tls_broker, tmp_path):
+    other = tmp_path / "other"
+    other.mkdir()
+    self_signed_pair(other / "ca.crt", other / "ca.key", ["localhost", "127.0.0.1"])
+    config = tmp_path / "hostd.toml"
+    config.write_text(f'[broker]\nurl = "{tls_broker["tls_addr"]}"\nusername = "hostd"\n'
+                      f'password_file = "{tls_broker["secrets"]["hostd"]}"\ntls_ca = "{other / "ca.crt"}"\n'
+                      '[rig]\nkind = "mqtt"\nid = "rig1"\n[pipeline]\ntrain = false\n')
+    proc = _hostd(tmp_path / "data", config)
+    try:
+        assert proc.wait(60) == 1
+    finally:
+        if proc.poll() is None:
+            _stop(proc)
+    log = (tmp_path / "data" / "hostd-test.log").read_text()
+    errors = [line for line in log.splitlines() if " ERROR " in line]
+    assert len(errors) == 1 and "Traceback" not in log, log
+    assert (f"TLS with the broker at {tls_broker['tls_addr']} failed (certificate verify failed: self-signed "
+            f"certificate); check broker.tls_ca") in errors[0]
 
 
 def test_a_tls_ca_for_the_embedded_broker_is_refused(tmp_path):
