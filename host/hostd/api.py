@@ -50,12 +50,14 @@ MAX_ID_CHARS = 64
 CHANGING_OPS = ("start", "train", "pause", "resume", "cancel")
 REMEMBERED_ACKS = 512
 # The training settings a request may give (the `train` object of start, the top level of train).
-TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export", "mesh")
+TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export", "mesh", "poses")
+# How a training gets its poses: "rig" (the kinematic ones, no poses stage) or a refinement.
+POSES_METHODS = ("rig", "colmap", "rig+colmap")
 # The mesh settings a request may give (`"mesh": true` or an object of these).
 MESH_KEYS = ("format", "resolution", "threshold")
 # Fields each op may carry besides id and op.
 FIELDS: dict[str, frozenset[str]] = {
-    "start": frozenset({"views", "holdout", "arc", "table", "plan", "name", "train", "mesh"}),
+    "start": frozenset({"views", "holdout", "arc", "table", "plan", "name", "train", "mesh", "poses"}),
     "train": frozenset({"scan", *TRAIN_KEYS}),
     "pause": frozenset({"job"}),
     "resume": frozenset({"job"}),
@@ -230,6 +232,11 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
     mesh = resolve_mesh(defaults.mesh if asked is None else asked, defaults, f"{where}.mesh")
     if mesh is not None:  # left out when off, so a job without a mesh reads as before
         out["mesh"] = mesh
+    poses = value.get("poses", defaults.poses)
+    if poses not in POSES_METHODS:
+        raise ApiError("E_FIELD", f"{where}.poses must be one of {', '.join(POSES_METHODS)}, got {shown(poses)}")
+    if poses != "rig":  # left out for the kinematic poses, as mesh is when off
+        out["poses"] = poses
     return out
 
 
@@ -264,6 +271,9 @@ def stages_for(training: Mapping[str, Any] | None, capture: bool = True) -> dict
            "evaluate": bool(training and training["evaluate"]),
            "export": bool(training and training["export"])}
     stages = {name: "pending" if run[name] else "skipped" for name in STAGES if name != "mesh"}
+    # The poses stage is optional too: a job has it (before the training) only when it refines.
+    if training and training.get("poses"):
+        stages = {"capture": stages.pop("capture"), "poses": "pending", **stages}
     # The mesh stage is optional: a job has it only when it writes a mesh.
     if training and training.get("mesh"):
         stages["mesh"] = "pending"
@@ -336,17 +346,20 @@ class JobApi:
 
     @staticmethod
     def _with_mesh(request: dict[str, Any]) -> Any:
-        """start's `train`, with its top-level `mesh` (a shorthand for train.mesh) folded in."""
+        """start's `train`, with its top-level `mesh` and `poses` (shorthands for train.mesh and
+        train.poses) folded in."""
         train = request.get("train")
-        if "mesh" not in request:
-            return train
-        if train is False:
-            raise ApiError("E_FIELD", "mesh needs a training; leave out \"train\": false")
-        if isinstance(train, dict) and "mesh" in train:
-            raise ApiError("E_FIELD", "give mesh once: at the top level or in train, not both")
-        if train is not None and train is not True and not isinstance(train, dict):
-            return train  # resolve_training names what is wrong with it
-        return {**(train if isinstance(train, dict) else {}), "mesh": request["mesh"]}
+        for key in ("mesh", "poses"):
+            if key not in request:
+                continue
+            if train is False:
+                raise ApiError("E_FIELD", f"{key} needs a training; leave out \"train\": false")
+            if isinstance(train, dict) and key in train:
+                raise ApiError("E_FIELD", f"give {key} once: at the top level or in train, not both")
+            if train is not None and train is not True and not isinstance(train, dict):
+                return train  # resolve_training names what is wrong with it
+            train = {**(train if isinstance(train, dict) else {}), key: request[key]}
+        return train
 
     def plan_start(self, request: Any) -> dict[str, Any]:
         """What `start` would queue (its poses, ETA and training), after the same checks;

@@ -154,6 +154,9 @@ class PipelineConfig:
     mesh_format: str = "stl"  # stl, ply (millimetres) or glb (metres)
     mesh_resolution: int = 256  # grid points along the object box's longest side
     mesh_threshold: float = 0.0  # surface density, 1 / world unit (0: radiance's default)
+    # Poses the training uses: "rig" (the kinematic ones) or a `poses` stage before it that refines
+    # them ("rig+colmap", "colmap"; arcscan poses refine); a refused refinement keeps the rig's.
+    poses: str = "rig"
 
 
 @dataclass
@@ -328,6 +331,8 @@ def check(config: Config) -> Config:
                               "127.0.0.1")
         config.http.token()
     pipe = config.pipeline
+    if pipe.poses not in ("rig", "colmap", "rig+colmap"):
+        raise ConfigError(f"pipeline.poses {pipe.poses!r} must be one of rig, colmap, rig+colmap")
     if not pipe.minutes > 0:
         raise ConfigError(f"pipeline.minutes {pipe.minutes} must be > 0")
     if pipe.downscale < 1:

@@ -31,12 +31,12 @@ STATES = ("queued", "running", "paused", "done", "failed", "cancelled", "stopped
 FINAL = ("done", "failed", "cancelled")
 # A scan job in one of these may still write frames into its folder (a failed one can resume).
 MAY_WRITE = ("queued", "running", "paused", "stopped", "failed")
-STAGES = ("capture", "train", "evaluate", "export", "mesh")  # mesh only in jobs that write one
+STAGES = ("capture", "poses", "train", "evaluate", "export", "mesh")  # poses and mesh only in jobs that run them
 STAGE_STATES = ("pending", "running", "done", "failed", "skipped")
 # How a stage run ends, as the runner reports it: done and failed end the stage; paused,
 # stopped and queued (hostd shutting down) leave it pending for a later resume; cancelled
 # fails it and skips the rest.
-OUTCOMES = ("done", "failed", "paused", "stopped", "queued", "cancelled")
+OUTCOMES = ("done", "failed", "paused", "stopped", "queued", "cancelled", "skipped")
 # Space the store keeps beside its database (`jobs.sqlite-reserve`) and gives up when the disk is
 # full, so that the change recording why a job stopped still commits; restored at open and resume.
 RESERVE_BYTES = 1 << 20
@@ -414,6 +414,7 @@ class JobStore:
         """How one run of a stage ended, and what that makes of the job, in one transaction:
 
         done: the stage is done; the job is done when no stage is left, else queued for the next.
+        skipped: the stage could not do its work (`error` says why) and the job goes on as done.
         failed: the stage failed with `error`; the job failed, every earlier stage's output kept.
         paused / stopped / queued: the stage is pending again (it resumes), the job is so.
         cancelled: the stage failed ("cancelled on request"), later ones skipped, job cancelled.
@@ -437,6 +438,9 @@ class JobStore:
         elif outcome == "failed":
             set_stage("failed", now, error)
             statements.append(self._job_update(job_id, "failed", f"{name}: {error}"))
+        elif outcome == "skipped":  # it could not do its work, and the job goes on without it
+            set_stage("skipped", now, error)
+            statements.append(self._job_update(job_id, "queued" if later else "done", None))
         elif outcome == "cancelled":
             set_stage("failed", now, error or "cancelled on request")
             statements += [("UPDATE stages SET state = 'skipped' WHERE job_id = ? AND name = ?",

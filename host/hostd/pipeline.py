@@ -1,9 +1,12 @@
-"""The CPU stages of a job (train, evaluate, export, mesh), each a `python -m radiance` child process.
+"""The CPU stages of a job (poses, train, evaluate, export, mesh), each a child process: `python -m
+radiance`, and for poses `arcscan poses refine` (python -m hostd.cli).
 
 hostd never imports radiance: it starts the child, reads its JSON lines (progress, result) and
 keeps its log, republishes progress, and records how the stage ended in the job store. Pause
 and shutdown stop a training at a checkpoint (SIGTERM; `--resume` goes on from it), cancel
-kills the child at once; a failed child's last log line is the stage's error.
+kills the child at once; a failed child's last log line is the stage's error. A poses stage that
+cannot refine (refused, or failed) is skipped with that reason: the training goes on with the
+rig's kinematic poses, which are what a scan without the stage trains on anyway.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from hostd.sequencer import JobControl
 
 log = logging.getLogger(__name__)
 
-CPU_STAGES = ("train", "evaluate", "export", "mesh")
+CPU_STAGES = ("poses", "train", "evaluate", "export", "mesh")
 EXIT_STOPPED = 75  # `radiance train` stopped by SIGTERM after its checkpoint
 _STOP_GRACE_S = 30.0  # a training asked to stop gets this long to write its checkpoint
 _TAIL_LINES = 20
@@ -94,6 +97,10 @@ class StageRunner:
         run = str(job.run_dir)
         py = [self.python, "-m", "radiance"]
         threads = ["--threads", str(self.threads())]
+        if stage == "poses":
+            return [self.python, "-m", "hostd.cli", "poses", "refine", str(job.scan_dir),
+                    "--method", training["poses"], "--out", refined_name(training["poses"]), "--json",
+                    *threads]
         if stage == "train":
             budget = (["--steps", str(training["steps"])] if "steps" in training
                       else ["--minutes", f"{training['minutes']:g}"])
@@ -101,7 +108,7 @@ class StageRunner:
                        for a in ("--set", f"{k}={json.dumps(v)}")]
             # Always --resume: a run folder with a checkpoint goes on from it (after a kill or a
             # pause), an empty one starts at step 0.
-            return [*py, "train", "--data", str(job.scan_dir), "--out", run, "--resume",
+            return [*py, "train", "--data", str(training_data(job)), "--out", run, "--resume",
                     "--model", training["model"], *budget, "--downscale", str(training["downscale"]),
                     "--progress", "json", "--checkpoint-every", f"{self.cfg.checkpoint_every:g}",
                     *threads, *options]
@@ -136,10 +143,18 @@ class StageRunner:
         log.info("job %s: %s starting", job.id, stage, extra={"job": job.id, "stage": stage})
         unit = {"unit": "step" if "steps" in (job.request.get("train") or {}) else "s"} if stage == "train" else {}
         self._report(job, stage, done=0, total=self._total(job, stage), **unit)
+        reused = _reuse_refined(job) if stage == "poses" else None
         try:
-            outcome, error, result = self._run_child(job, stage, control)
+            if reused is not None:
+                outcome, error, result = "done", None, reused
+            else:
+                outcome, error, result = self._run_child(job, stage, control)
         except OSError as exc:
-            outcome, error, result = "failed", f"cannot start radiance: {exc}", {}
+            outcome, error, result = "failed", f"cannot start {'arcscan' if stage == 'poses' else 'radiance'}: {exc}", {}
+        if stage == "poses" and outcome == "failed":
+            # Training goes on with the kinematic poses; the record says why they were kept.
+            outcome, result = "skipped", {**result, "poses": "transforms.json"}
+            log.warning("job %s: poses not refined, training on the rig's: %s", job.id, error)
         job = self.store.stage_end(job.id, stage, outcome, error, result)
         log.info("job %s: %s %s%s", job.id, stage, outcome, f": {error}" if error else "",
                  extra={"job": job.id, "stage": stage, "state": outcome})
@@ -274,11 +289,56 @@ class StageRunner:
         elif stage == "evaluate" and "psnr" in msg:
             result.update(psnr=msg["psnr"], ssim=msg["ssim"], n_views=msg.get("n_views"),
                           eval=msg.get("eval"))
+        elif stage == "poses" and "written" in msg:
+            result.update(poses_summary(msg))
         elif stage == "export" and "onnx" in msg:
             result["onnx"] = msg["onnx"]
         elif stage == "mesh" and "mesh" in msg:
             result.update({k: msg.get(k) for k in ("mesh", "format", "unit", "faces", "vertices", "watertight",
                                                     "size", "threshold", "resolution", "pieces")})
+
+
+def refined_name(method: str) -> str:
+    """The poses file a job's poses stage writes in the scan folder, one per method."""
+    return "transforms_refined.json" if method == "rig+colmap" else f"transforms_refined_{method}.json"
+
+
+def training_data(job: Job) -> Path:
+    """What `radiance train --data` reads: the poses stage's file when it refined them, else the
+    scan (its transforms.json, the kinematic poses)."""
+    stage = job.stage("poses")
+    if stage is not None and stage.state == "done" and stage.result.get("poses"):
+        return job.scan_dir / stage.result["poses"]
+    return job.scan_dir
+
+
+def poses_summary(report: dict[str, Any]) -> dict[str, Any]:
+    """What a job record keeps of `poses refine --json`'s report (not the per-frame rows)."""
+    out = {k: report[k] for k in ("method", "views", "registered", "reprojection_px", "change", "alignment",
+                                  "intrinsics") if k in report}
+    out["poses"] = Path(report["written"]).name
+    for where in ("truth", "truth_registered"):  # the simulated rig's error, medians
+        if "after" in report.get(where, {}):
+            out[where] = {when: {f"{key}_{what}": report[where][when][key][what]["median"]
+                                 for key in ("raw", "aligned") for what in ("centre_mm", "rotation_deg")}
+                          for when in ("before", "after")}
+    return out
+
+
+def _reuse_refined(job: Job) -> dict[str, Any] | None:
+    """The summary of poses a poses stage already wrote with the job's method (a stage run again
+    after a restart, or a new training of the same scan), or None: refinement never replaces a file."""
+    method = (job.request.get("train") or {}).get("poses")
+    path = job.scan_dir / refined_name(method or "")
+    if not method or not path.is_file():
+        return None
+    try:
+        report = json.loads(path.read_text())["arcscan"]["refine"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if report.get("method") != method:
+        return None
+    return {**poses_summary({**report, "written": str(path)}), "reused": True}
 
 
 def mesh_path(job: Job) -> Path:
