@@ -88,7 +88,9 @@ channels:
     address: arcscan/v1/hostd/cmd
     description: >-
       Scripts and the CLI -> hostd job requests, QoS 1. A job is stages: capture -> train ->
-      evaluate -> export, then mesh when asked (radiance child processes); every field is
+      evaluate -> export, then mesh when asked (radiance child processes), and poses between
+      capture and train when asked (arcscan poses refine; refused, it is skipped and the training
+      reads the rig's poses); every field is
       checked at the request and a refused request queues nothing. Two queues: the rig captures one job while the CPU trains
       another ([pipeline] max_trainings at once).
     messages:
