@@ -4,7 +4,6 @@ the fit can be checked against what made them."""
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 

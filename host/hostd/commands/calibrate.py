@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -103,8 +104,6 @@ def run_camera_calibrate(args: argparse.Namespace) -> int:
     board = Board(nx, ny, args.square_mm, args.marker_mm, args.dictionary)
     believed = load_geometry(args.geometry)
     result = calibrate_photos([Path(p) for p in args.photos], board)
-    from dataclasses import replace
-
     geometry = replace(believed, camera=result.intrinsics)
     path = write_config(out, geometry, result.table(), _header("camera calibrate", f"{len(args.photos)} photos"))
     if args.json:
