@@ -13,6 +13,7 @@ import pytest
 
 from hostd.api import ApiError, resolve_training, stages_for
 from hostd.cli import main as arcscan
+from hostd.commands.job import _figures, print_job
 from hostd.config import ConfigError, PipelineConfig, load
 from hostd.jobs import JobStore
 from hostd.pipeline import StageRunner, training_data
@@ -41,7 +42,7 @@ def small_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_a_refused_refinement_skips_the_stage_with_its_reason_and_training_reads_the_rig_poses(
-        tmp_path: Path, small_scan: Path) -> None:
+        tmp_path: Path, small_scan: Path, capsys: pytest.CaptureFixture) -> None:
     scan = tmp_path / "scan"
     shutil.copytree(small_scan, scan)
     store, job = _job(tmp_path, scan)
@@ -57,6 +58,9 @@ def test_a_refused_refinement_skips_the_stage_with_its_reason_and_training_reads
     assert runner.command(job, "train")[4:6] == ["--data", str(scan)]
     assert sorted(p.name for p in scan.glob("*.json")) == ["transforms.json", "transforms_true.json"]
     assert (tmp_path / "logs" / job.id / "poses.log").read_text().startswith("$ ")
+    print_job(job.to_dict())  # what `arcscan job show` prints of it
+    line = next(line for line in capsys.readouterr().out.splitlines() if line.strip().startswith("poses"))
+    assert "skipped" in line and "kinematic poses kept" in line
 
 
 def test_an_earlier_refinement_with_the_jobs_method_is_used_again_not_replaced(tmp_path: Path,
@@ -76,6 +80,7 @@ def test_an_earlier_refinement_with_the_jobs_method_is_used_again_not_replaced(t
     assert (stage.result["registered"], stage.result["poses"]) == (12, "transforms_refined.json")
     assert runner.command(job, "train")[4:6] == ["--data", str(refined)]
     assert refined.read_bytes() == before and not (tmp_path / "logs" / job.id).exists()  # no child ran
+    assert _figures("poses", stage.result) == "12 of 12 views registered, trains on transforms_refined.json (reused)"
     # Another method is another file: colmap's would be transforms_refined_colmap.json.
     command = runner.command(_job(tmp_path / "b", scan, "colmap")[1], "poses")
     assert command[command.index("--out") + 1] == "transforms_refined_colmap.json"

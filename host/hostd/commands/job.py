@@ -32,6 +32,9 @@ def _took(stage: dict[str, Any]) -> str:
 def _figures(name: str, result: dict[str, Any]) -> str:
     if name == "capture":
         return f"{result['frames']} frames" if "frames" in result else ""
+    if name == "poses" and result.get("poses"):
+        reg = f"{result['registered']} of {result['views']} views registered, " if "registered" in result else ""
+        return f"{reg}trains on {result['poses']}" + (" (reused)" if result.get("reused") else "")
     if name == "train":
         parts = [f"step {result['step']}" if result.get("step") is not None else "",
                  f"train PSNR {result['train_psnr']:.2f} dB" if result.get("train_psnr") is not None else "",
