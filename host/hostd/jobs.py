@@ -218,7 +218,7 @@ class JobStore:
 
     def keep_reserve(self) -> bool:
         """Make sure the reserve exists (written, not sparse: it must hold real blocks); False
-        when the disk has no room for it."""
+        when the disk has no room for it (any other failure is logged and passes)."""
         path = self.reserve_path
         if path.exists() and path.stat().st_size == RESERVE_BYTES:
             return True
@@ -233,9 +233,13 @@ class JobStore:
                 os.close(fd)
             return True
         except OSError as exc:
-            path.unlink(missing_ok=True)
+            try:
+                path.unlink(missing_ok=True)
+            except OSError:
+                pass  # not a file we made: left alone
             log.warning("job store %s: cannot write its reserve: %s", self.path, exc.strerror)
-            return False
+            # Only a full disk counts: a store that may not write the file works on without it.
+            return exc.errno not in (errno.ENOSPC, errno.EDQUOT)
 
     def _upgrade_from_1(self) -> None:
         """A version-1 store (scan jobs only, no stages): each job gets its capture stage."""

@@ -143,3 +143,12 @@ def test_the_job_store_on_a_full_disk_gives_up_its_reserve_to_record_the_failure
     filler.unlink()
     assert reopened.resume(job_id).state == "queued"
     assert reopened.reserve_path.stat().st_size == RESERVE_BYTES
+
+
+def test_a_reserve_that_cannot_be_written_for_another_reason_does_not_block_resume(tmp_path):
+    (tmp_path / "jobs.sqlite-reserve").mkdir()  # in the way: EISDIR, not a full disk
+    store = JobStore(tmp_path / "jobs.sqlite")
+    job_id = _job(store, tmp_path)
+    store.stage_end(job_id, "capture", "failed", "camera unplugged")
+    assert store.resume(job_id).state == "queued"
+    assert (tmp_path / "jobs.sqlite-reserve").is_dir()
