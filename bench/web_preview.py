@@ -8,8 +8,9 @@ graph on onnxruntime, the JPEG), per renderer and size, on a run's exported prev
 The first form runs hostd.web.preview in this process (the work alone). The others drive a
 hostd's /ws/preview like the page does, one view in flight at a time, and count the frames that
 come back (the work plus the socket): --serve starts a hostd on a scratch data dir whose job
-store records RUN as a finished training job (and --screenshots writes its training and preview
-views with chromium); --url uses a running hostd. Prints a table; exits 1 when the Raymarcher at
+store records RUN as a finished training job, with its mesh when RUN/mesh/part.<stl|ply|glb>
+exists (and --screenshots writes its training, preview and mesh views with chromium, on a desktop
+and a 390 x 844 phone); --url uses a running hostd. Prints a table; exits 1 when the Raymarcher at
 160x120 is under --target fps.
 """
 
@@ -89,14 +90,23 @@ def serve(run: Path, data: Path) -> tuple[subprocess.Popen, str, str]:
     evaluation = json.loads((run / "eval.json").read_text()) if (run / "eval.json").is_file() else {}
     data.mkdir(parents=True)
     (data / "hostd.toml").write_text("[pipeline]\ntrain = false\n")
+    meshes = sorted(p for p in (run / "mesh").glob("part.*") if p.suffix in (".stl", ".ply", ".glb"))
+    stages = {"capture": "skipped", "train": "pending", "evaluate": "pending", "export": "pending"}
+    done = [("train", {"step": evaluation.get("step")}),
+            ("evaluate", {k: evaluation.get(k) for k in ("psnr", "ssim")}),
+            ("export", {"onnx": str(run / "onnx")})]
+    if meshes:
+        import trimesh
+
+        mesh = trimesh.load(str(meshes[0]), force="mesh", process=False)
+        stages["mesh"] = "pending"
+        done.append(("mesh", {"mesh": str(meshes[0]), "format": meshes[0].suffix[1:],
+                              "unit": "m" if meshes[0].suffix == ".glb" else "mm",
+                              "faces": len(mesh.faces), "watertight": bool(mesh.is_watertight)}))
     store = JobStore(data / "jobs.sqlite")
     job = store.create("train", {"scan": "bench", "train": {"model": config.get("model", "fast")}},
-                       Path(config.get("data", run)), [], job_id="bench-preview",
-                       stages={"capture": "skipped", "train": "pending", "evaluate": "pending",
-                               "export": "pending"}, run_dir=run)
-    for name, result in (("train", {"step": evaluation.get("step")}),
-                         ("evaluate", {k: evaluation.get(k) for k in ("psnr", "ssim")}),
-                         ("export", {"onnx": str(run / "onnx")})):
+                       Path(config.get("data", run)), [], job_id="bench-preview", stages=stages, run_dir=run)
+    for name, result in done:
         store.stage_start(job.id, name)
         store.stage_end(job.id, name, "done", None, result)
     store.close()
@@ -143,6 +153,25 @@ def screenshots(url: str, job: str, out: Path) -> None:
         page.mouse.up()
         page.wait_for_timeout(3000)
         page.screenshot(path=str(out / "web-preview.png"))
+        mesh = page.evaluate(f"fetch('/api/jobs/{job}/mesh.bin').then(r => r.ok)")
+        if mesh:
+            page.goto(f"{url}#scans/{job}")
+            page.wait_for_function("Number(document.getElementById('mesh').dataset.draws || 0) >= 1",
+                                   timeout=60000)
+            page.evaluate("document.getElementById('mesh-file').scrollIntoView({block: 'end'})")
+            page.wait_for_timeout(500)
+            page.screenshot(path=str(out / "web-mesh.png"))
+        phone = browser.new_context(viewport={"width": 390, "height": 844}, is_mobile=True).new_page()
+        for view, ready in (("training", "#renders li img"), ("preview", "#preview[data-frames]"),
+                            ("scans", "#mesh[data-draws]" if mesh else None)):
+            if ready is None:
+                continue
+            phone.goto(f"{url}#{view}/{job}")
+            phone.wait_for_selector(ready, timeout=60000, state="attached")
+            if view == "scans":
+                phone.evaluate("document.getElementById('mesh-file').scrollIntoView({block: 'end'})")
+            phone.wait_for_timeout(1500)
+            phone.screenshot(path=str(out / f"web-phone-{'mesh' if view == 'scans' else view}.png"))
         browser.close()
 
 
@@ -153,7 +182,8 @@ def main() -> int:
     where.add_argument("--url", help="a running hostd's web page, e.g. http://127.0.0.1:8080/")
     p.add_argument("--job", help="with --url: the job whose previews to drive")
     p.add_argument("--serve", action="store_true", help="with --run: through a hostd started on RUN")
-    p.add_argument("--screenshots", type=Path, help="with --serve: write the training and preview views here")
+    p.add_argument("--screenshots", type=Path, help="with --serve: write the training, preview and mesh views "
+                   "(desktop and phone) here")
     p.add_argument("--renderers", default=",".join(RENDERERS))
     p.add_argument("--sizes", default="160x120,320x240")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (local only)")

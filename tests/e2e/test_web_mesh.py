@@ -68,7 +68,7 @@ def test_a_large_mesh_is_decimated_keeping_its_size_and_colours(tmp_path):
     out = _arrays(encode_mesh(path, "mm", max_faces=2000))
     head = out["head"]
     assert head["decimated"] and head["source_faces"] == 20480 and head["faces"] <= 2000
-    assert np.allclose(head["bbox_mm"], [[-30] * 3, [30] * 3], atol=1.5)
+    assert np.allclose(head["bbox_mm"], [[-30] * 3, [30] * 3], atol=3.0)  # within a cell
     assert np.abs(out["colours"].reshape(-1, 4)[:, 1].astype(int) - 180).max() <= 2
 
 

@@ -261,3 +261,22 @@ def test_scans_view_shows_the_jobs_mesh_in_a_3d_viewer_that_orbits_and_zooms(pag
         raise AssertionError("a mesh of an unknown job was served")
     except urllib.error.HTTPError as err:
         assert err.code == 404 and json.loads(err.read())["err"] == "E_JOB"
+
+
+def test_phone_screenshots_of_the_training_preview_and_mesh_views(browser, hostd, job, tmp_path):
+    """The trained job's views on a 390 x 844 phone (ARCSCAN_SCREENSHOTS=docs writes
+    docs/web-phone-*.png), the e-stop in view and nothing wider than the screen."""
+    record = _wait_done(hostd, job)
+    assert record["state"] == "done", json.dumps(record)[:2000]
+    with live_page(browser, hostd, viewport={"width": 390, "height": 844}, is_mobile=True,
+                   device_scale_factor=1) as pg:
+        for view, ready in (("training", "#renders li img"), ("preview", "#preview[data-frames]"),
+                            ("scans", "#mesh[data-draws]")):
+            pg.goto(url_of(hostd) + f"#{view}/{job}")
+            pg.wait_for_selector(ready, timeout=WAIT_MS, state="attached")
+            if view == "scans":
+                pg.evaluate("document.getElementById('mesh-file').scrollIntoView({block: 'end'})")
+            expect()(pg.locator("#estop")).to_be_in_viewport()
+            assert pg.evaluate("document.documentElement.scrollWidth") <= 390, view
+            pg.wait_for_timeout(300)
+            shot(pg, tmp_path, f"phone-{'mesh' if view == 'scans' else view}", full_page=False)

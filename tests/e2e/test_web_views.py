@@ -294,7 +294,7 @@ def test_bad_requests_to_the_new_views_get_clear_errors_and_serve_nothing_else(h
     assert json.loads(messages[0])["err"] == "E_STATE"  # a capture-only job has no previews
 
 
-def test_every_view_fits_a_phone_and_keeps_the_estop_in_view(browser, hostd, tmp_path):
+def test_every_view_fits_a_phone_and_keeps_the_estop_in_view(browser, hostd):
     with live_page(browser, hostd, viewport={"width": 375, "height": 667}, is_mobile=True) as pg:
         for view in ("camera", "new", "scans", "photos", "training", "preview"):
             pg.goto(url_of(hostd) + f"#{view}")
@@ -307,4 +307,19 @@ def test_every_view_fits_a_phone_and_keeps_the_estop_in_view(browser, hostd, tmp
             expect()(pg.locator("#estop")).to_be_in_viewport()
         pg.goto(url_of(hostd) + "#new")
         expect()(pg.locator("#plan-total")).not_to_have_text("–", timeout=WAIT_MS)
-        shot(pg, tmp_path, "phone-new-scan", full_page=False)
+
+
+def test_phone_screenshots_of_the_rig_camera_new_scan_scans_and_photos_views(browser, hostd, tmp_path):
+    """Each view on a 390 x 844 phone (ARCSCAN_SCREENSHOTS=docs writes docs/web-phone-*.png), with
+    the e-stop in view and nothing wider than the screen."""
+    with live_page(browser, hostd, viewport={"width": 390, "height": 844}, is_mobile=True,
+                   device_scale_factor=1) as pg:
+        for view, ready in (("rig", "#rig-status.online"), ("camera", "#camera-img[data-frames]"),
+                            ("new", "#plan-form[data-ready]"), ("scans", "#jobs tbody tr"),
+                            ("photos", "#gallery li img")):
+            pg.goto(url_of(hostd) + f"#{view}")
+            pg.wait_for_selector(ready, timeout=90000)
+            expect()(pg.locator("#estop")).to_be_in_viewport()
+            assert pg.evaluate("document.documentElement.scrollWidth") <= 390, view
+            pg.wait_for_timeout(300)
+            shot(pg, tmp_path, f"phone-{'new-scan' if view == 'new' else view}", full_page=False)

@@ -177,7 +177,7 @@ function describe(head, job) {
   const size = lo.map((v, i) => (hi[i] - v).toFixed(1)).join(" × ");
   const rec = jobs.get(job);
   const tight = rec && rec.mesh ? (rec.mesh.watertight ? "watertight" : "not watertight") : "";
-  const shown = head.decimated ? `, shown with ${head.faces} of ${head.source_faces} faces` : "";
+  const shown = head.decimated ? ` (${head.faces} shown)` : "";
   return `${head.source_faces} faces${shown}, ${tight}${tight ? ", " : ""}${size} mm` +
          `${head.colours ? ", vertex colours" : ""}`;
 }
