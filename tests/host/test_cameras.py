@@ -264,3 +264,15 @@ def test_a_scan_holds_the_camera_a_live_view_and_settings_are_refused_until_it_e
     live.join(5)
     scanner.join(5)
     assert order == ["live in", "live out", "scan"]
+
+
+def test_usb_camera_settings_read_during_a_scan_come_from_the_last_read_not_the_device():
+    dev = FakeUvc()
+    cam = UsbCamera(0, opener=lambda d: dev).open()
+    assert cam.control_values()["gain"] == 0.0
+    dev.controls[cv2.CAP_PROP_GAIN] = 7.0  # the device changes on its own
+    with cam.scan("job-1"):
+        reads = []
+        dev.get = lambda prop, real=dev.get: reads.append(prop) or real(prop)
+        assert cam.control_values()["gain"] == 0.0 and reads == []  # the scan has the handle
+    assert cam.control_values()["gain"] == 7.0

@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from hostd.cameras.base import Camera, CameraError, CameraSettingError, Capture, Control
+from hostd.cameras.base import Camera, CameraBusy, CameraError, CameraSettingError, Capture, Control
 from hostd.geometry import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -70,6 +70,7 @@ class UsbCamera(Camera):
         self._cap: Any = None
         self.exposure_locked = False
         self._controls: dict[str, Control] = {}
+        self._known: dict[str, Any] = {}
 
     def open(self) -> "UsbCamera":
         import cv2
@@ -119,9 +120,16 @@ class UsbCamera(Camera):
         return float(raw)
 
     def control_values(self) -> dict[str, Any]:
+        """The driver's values; while a scan (or another frame) has the device, the last read:
+        the handle is never used from two threads at once."""
         if self._cap is None:
             return {}
-        return {name: self._get(name) for name in self._controls}
+        try:
+            with self._free():
+                self._known = {name: self._get(name) for name in self._controls}
+        except CameraBusy:
+            pass
+        return dict(self._known)
 
     def _set(self, name: str, value: Any) -> bool:
         import cv2
