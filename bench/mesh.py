@@ -1,13 +1,14 @@
-"""A run's mesh against the simulated gear's own ground-truth mesh: Chamfer distance (mm, mean and
+"""A run's mesh against the simulated object's own ground-truth mesh: Chamfer distance (mm, mean and
 95th percentile), normal consistency, F-score at 0.5 and 1 mm, volume and bounding-box error,
 watertightness and extraction time; writes a rendering of the mesh next to a photo of the scan.
 
-Usage: .venv/bin/python bench/mesh.py RUN [--resolution 256] [--thresholds 1000] [--smooth 0]
-       [--threads 2] [--samples 200000]
+Usage: .venv/bin/python bench/mesh.py RUN [--resolution 256] [--thresholds 150] [--hidden 0.3]
+       [--carve 0,0.15] [--smooth 0] [--threads 2] [--samples 200000] [--report-dir DIR]
 RUN must be trained on an `arcscan synth` scan (or a sim-camera scan): its transforms.json names
-the gear (`arcscan.source.gear`). Distances are from surface samples of one mesh to the other
-mesh's surface (exact point-to-triangle, Open3D), both ways. Writes RUN/bench/mesh.json and
-RUN/bench/mesh.png (photo | mesh, the lowest held-out view).
+the gear (`arcscan.source.gear`) or another simulated object (`arcscan.source.object` and
+`seed`). Distances are from surface samples of one mesh to the other mesh's surface (exact
+point-to-triangle, Open3D), both ways. Writes mesh.json and mesh.png (photo | mesh, the lowest
+held-out view) to RUN/bench, or to --report-dir.
 """
 
 from __future__ import annotations
@@ -33,16 +34,25 @@ log = logging.getLogger("bench.mesh")
 
 
 def ground_truth(data: Path) -> tuple[np.ndarray, np.ndarray]:
-    """The scanned gear (vertices in metres, faces) as the simulated world built it."""
+    """The scanned object (vertices in metres, faces; all its parts) as the simulated world built
+    it: the gear from the parameters the scan records, any other object from its name and seed."""
     from hostd.simworld.gear import GearParams, gear_mesh
 
     path = data / "transforms.json" if data.is_dir() else data
     source = json.loads(path.read_text()).get("arcscan", {}).get("source", {})
     gear = source.get("gear")
-    if not isinstance(gear, dict):
-        raise RadianceError(f"{path}: no arcscan.source.gear; the bench needs a scan of the simulated gear")
-    params = GearParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in gear.items()})
-    return gear_mesh(params)
+    if isinstance(gear, dict):
+        params = GearParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in gear.items()})
+        return gear_mesh(params)
+    name, seed = source.get("object"), source.get("seed", 0)
+    if not isinstance(name, str):
+        raise RadianceError(f"{path}: no arcscan.source.gear or .object; the bench needs a scan of a simulated object")
+    from hostd.simworld.objects import make_object
+
+    parts = make_object(name, int(seed)).parts
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
+    return (np.concatenate([p.vertices for p in parts]),
+            np.concatenate([p.faces.astype(np.int64) + o for p, o in zip(parts, offsets)]))
 
 
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -161,12 +171,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", type=int, default=MeshOptions.resolution)
     ap.add_argument("--thresholds", default="", help="comma-separated densities; default the command's default")
     ap.add_argument("--hidden", default="", help="comma-separated optical depths; default the command's default")
+    ap.add_argument("--carve", default="", help="comma-separated carving optical depths, 0 = no carving; "
+                    "default the command's default")
+    ap.add_argument("--carve-agree", type=int, default=MeshOptions.carve_agree)
+    ap.add_argument("--carve-views", type=int, default=MeshOptions.carve_views)
     ap.add_argument("--smooth", type=int, default=0)
     ap.add_argument("--faces", type=int)
     ap.add_argument("--samples", type=int, default=200_000, help="surface samples on each mesh")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--image-width", type=int, default=320)
     ap.add_argument("--out", type=Path, help="also write the (first) mesh here (.stl/.ply/.glb)")
+    ap.add_argument("--report-dir", type=Path, help="write mesh.json and mesh.png here (default RUN/bench)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
@@ -177,12 +192,15 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         first: Mesh | None = None
         hiddens = [float(h) for h in args.hidden.split(",") if h] or [MeshOptions.hidden]
-        for t, hid in ((t, h) for t in thresholds for h in hiddens):
-            opts = replace(MeshOptions(), resolution=args.resolution, threshold=t, hidden=hid, smooth=args.smooth,
+        carves = [float(c) or None for c in args.carve.split(",") if c] or [MeshOptions.carve]
+        for t, hid, cv in ((t, h, c) for t in thresholds for h in hiddens for c in carves):
+            opts = replace(MeshOptions(), resolution=args.resolution, threshold=t, hidden=hid, carve=cv,
+                           carve_agree=args.carve_agree, carve_views=args.carve_views, smooth=args.smooth,
                            faces=args.faces)
             mesh = extract_mesh(args.run, opts)
             first = first or mesh
-            row = {"threshold": mesh.info["threshold"], "hidden": hid, "faces": len(mesh.faces),
+            row = {"threshold": mesh.info["threshold"], "hidden": hid, "carve": mesh.info["carve"],
+                   "faces": len(mesh.faces),
                    "extract_s": mesh.info["timing_s"]["total"], **score(mesh, gt_v, gt_f, args.samples)}
             rows.append(row)
         photo, cam = photo_and_camera(data, args.image_width)
@@ -190,14 +208,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench/mesh.py: error: {exc}", file=sys.stderr)
         return 2
     assert first is not None
-    head = ("threshold", "hidden", "faces", "Chamfer mean mm", "Chamfer p95 mm", "acc / comp mm", "normal cons.",
+    head = ("threshold", "hidden", "carve", "faces", "Chamfer mean mm", "Chamfer p95 mm", "acc / comp mm", "normal cons.",
             "F@0.5mm", "F@1mm", "volume err %", "bbox err %", "watertight", "extract s")
     print(f"mesh of {args.run} at {args.resolution} (box {first.info['box_source']}, voxel "
           f"{1000 * first.info['voxel']:.3f} mm, grid {'x'.join(map(str, first.info['grid_shape']))})")
     print("| " + " | ".join(head) + " |")
     print("| " + " | ".join("---" for _ in head) + " |")
     for r in rows:
-        print(f"| {r['threshold']:g} | {r['hidden']:g} | {r['faces']} | {r['chamfer_mean_mm']:.3f} | {r['chamfer_p95_mm']:.3f} | "
+        carve = "off" if r["carve"] is None else f"{r['carve']:g}"
+        print(f"| {r['threshold']:g} | {r['hidden']:g} | {carve} | {r['faces']} | {r['chamfer_mean_mm']:.3f} | {r['chamfer_p95_mm']:.3f} | "
               f"{r['accuracy_mean_mm']:.3f} / {r['completeness_mean_mm']:.3f} | {r['normal_consistency']:.4f} | "
               f"{r['fscore_0.5mm']:.3f} | {r['fscore_1mm']:.3f} | {r['volume_error_pct']:+.2f} | "
               f"{r['bbox_error_pct']:.2f} | {'yes' if r['watertight'] else 'no'} | {r['extract_s']:.1f} |")
@@ -205,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"extents {r0['extents_mm']} mm (truth {r0['extents_gt_mm']}); volume {r0['volume_cm3']:.2f} cm3 "
           f"(truth {r0['volume_gt_cm3']:.2f}); timing {first.info['timing_s']}; "
           f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
-    out_dir = args.run / "bench"
+    out_dir = args.report_dir or args.run / "bench"
     picture = np.concatenate([photo, render_mesh(first, *cam)], axis=1)
     atomic_write_bytes(out_dir / "mesh.png", cv2.imencode(".png", cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))[1].tobytes())
     atomic_write_json(out_dir / "mesh.json", {"resolution": args.resolution, "info": first.info, "rows": rows})

@@ -1,5 +1,6 @@
-"""The scanned object as a triangle mesh: density on a grid through a trained field, marching
-cubes, the largest piece, vertex colours from the field, written as STL/PLY (mm) or glTF (m).
+"""The scanned object as a triangle mesh: density on a grid through a trained field, carved where
+the training cameras see through it (radiance.mesh_carve), marching cubes, the largest piece,
+vertex colours from the field, written as STL/PLY (mm) or glTF (m).
 
 Reads a run and its dataset's recorded object box; it must never train or change the run, and it
 never imports hostd (the turntable is known only through the box the dataset records).
@@ -49,6 +50,14 @@ DEFAULT_HIDDEN = 0.3
 # (README, Meshes). 150 / m gave the lowest Chamfer distance of 100, 150 and 300.
 DEFAULT_THRESHOLD = 150.0
 
+# Carving from the training cameras (radiance.mesh_carve): a point is outside where a training ray
+# reaches it before an optical depth of DEFAULT_CARVE (e^-0.15: 86 % of its light left), as the
+# second camera that sees it furthest says; 32 of the training views. Chosen on the demo's field
+# and checked on four other objects' fields (README, Meshes).
+DEFAULT_CARVE = 0.15
+DEFAULT_CARVE_VIEWS = 32
+DEFAULT_CARVE_AGREE = 2
+
 
 @dataclass(frozen=True)
 class MeshOptions:
@@ -60,6 +69,9 @@ class MeshOptions:
     (its bottom is the turntable's top plane), else the run's scene box.
     margin: how far beyond the recorded object box (world units) the grid reaches, except below
     it, where the turntable is cut.
+    carve: optical depth from a training camera short of which a point is outside (None: no
+    carving); carve_views: how many training views carve; carve_agree: how many of them must see
+    a point as outside.
     smooth: Taubin smoothing iterations (0 = none). faces: decimate to about this many triangles.
     chunk: points per field evaluation; bounds the memory a grid of any size needs.
     """
@@ -69,6 +81,9 @@ class MeshOptions:
     box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     margin: float = 0.005
     hidden: float = DEFAULT_HIDDEN
+    carve: float | None = DEFAULT_CARVE
+    carve_views: int = DEFAULT_CARVE_VIEWS
+    carve_agree: int = DEFAULT_CARVE_AGREE
     smooth: int = 0
     faces: int | None = None
     chunk: int = 1 << 18
@@ -408,7 +423,11 @@ def extract_mesh(run_dir: Path | str, options: MeshOptions | None = None, checkp
     occupancy = getattr(model, "grid", None)
     skip = None if occupancy is None else (lambda p: ~occupancy.is_occupied(p))
     recorded = recorded_object_box(cfg.data) if options.box is None else None
-    mesh = mesh_from_field(points, dataset.scene, options, recorded, skip, name=str(run_dir))
+    from radiance.mesh_carve import Cameras
+
+    train = np.asarray(dataset.train_indices)
+    cameras = Cameras(dataset.c2w[train], dataset.intrinsics[train], dataset.width, dataset.height)
+    mesh = mesh_from_field(points, dataset.scene, options, recorded, skip, name=str(run_dir), cameras=cameras)
     mesh.info = {"run": str(run_dir), "model": cfg.model, "step": int(ckpt.get("step", 0)), **mesh.info}
     mesh.info["timing_s"] = {"load": round(time.perf_counter() - t0 - mesh.info["timing_s"]["total"], 3),
                              **mesh.info["timing_s"]}
@@ -428,13 +447,23 @@ def _check(options: MeshOptions) -> None:
         raise RadianceError(f"--faces must be at least 4, got {options.faces}")
     if options.smooth < 0:
         raise RadianceError(f"--smooth must be 0 or more, got {options.smooth}")
+    if options.carve is not None and not (math.isfinite(options.carve) and options.carve > 0):
+        raise RadianceError(f"--carve must be a positive optical depth (or off), got {options.carve}")
+    if options.carve_views < 1:
+        raise RadianceError(f"--carve-views must be at least 1, got {options.carve_views}")
+    if not 1 <= options.carve_agree <= options.carve_views:
+        raise RadianceError(f"--carve-agree must be in 1..{options.carve_views} (--carve-views), "
+                            f"got {options.carve_agree}")
 
 
 def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
                     recorded: tuple[np.ndarray, np.ndarray] | None = None,
-                    skip: Callable[[Tensor], Tensor] | None = None, name: str = "field") -> Mesh:
+                    skip: Callable[[Tensor], Tensor] | None = None, name: str = "field",
+                    cameras: Any = None) -> Mesh:
     """The mesh of any point field (density(points), query(points, directions)) inside `scene`'s
-    box: the work of extract_mesh once a run is loaded. `name` heads the errors."""
+    box: the work of extract_mesh once a run is loaded. `name` heads the errors. `cameras`
+    (radiance.mesh_carve.Cameras, the training views) carve the surface where rendering puts it
+    when options.carve is set; without them nothing is carved."""
     _check(options)
     t0 = time.perf_counter()
     threshold = DEFAULT_THRESHOLD if options.threshold is None else float(options.threshold)
@@ -445,7 +474,39 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
     if low > threshold:
         raise RadianceError(f"{name}: no surface, the density is above the threshold all over the box "
                             f"(lowest {low:.3g}); pass a higher --threshold")
+    carving = None
+    if cameras is not None and options.carve is not None:
+        from radiance import mesh_carve
+
+        t_c = time.perf_counter()
+        views = mesh_carve.pick_views(len(cameras.c2w), options.carve_views)
+        cameras = mesh_carve.Cameras(cameras.c2w[views], cameras.intrinsics[views], cameras.width, cameras.height)
+        # Before inside_levels, which overwrites the log densities the rays are marched through.
+        depths = [mesh_carve.median_depths(levels, grid.origin, grid.voxel, cameras, v, options.carve)
+                  for v in range(len(views))]
+        carving = {"views": len(views), "agree": min(options.carve_agree, len(views)),
+                   "depth_s": round(time.perf_counter() - t_c, 3)}
     levels = inside_levels(levels, grid, threshold, options.hidden)
+    if carving is not None:
+        from scipy import ndimage
+
+        t_c = time.perf_counter()
+        # Only what is inside or near it can change sign; well outside (e^-3 of the threshold's
+        # density and of the hidden depth) stays outside.
+        near = ndimage.binary_dilation(levels > -3.0, iterations=2)
+        kept = levels[near]
+        carving["points"] = mesh_carve.carve(levels, depths, cameras, grid.origin, grid.voxel, near,
+                                             agree=carving["agree"])
+        if (kept > 0).any() and not (levels > 0).any():
+            # A barely trained field is nearly transparent: every view sees through it. What the
+            # density alone says is then all there is to mesh.
+            levels[near] = kept
+            carving["undone"] = "the training cameras see through all of it"
+            log.warning("%s: not carved, the training cameras see through all of it (carve %g)", name,
+                        options.carve)
+        del kept
+        carving["project_s"] = round(time.perf_counter() - t_c, 3)
+        del near, depths
     base = settle_base(levels, grid, recorded) if options.box is None and recorded is not None else 0
     levels = close_box(levels)
     t_grid = time.perf_counter()
@@ -475,6 +536,8 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
     info = {
         "threshold": threshold,
         "hidden": options.hidden,
+        "carve": options.carve if carving is not None else None,
+        "carving": carving,
         "resolution": options.resolution,
         "grid_shape": list(grid.shape),
         "voxel": grid.cell,

@@ -12,7 +12,8 @@ from pathlib import Path
 import torch
 
 from radiance.errors import RadianceError
-from radiance.mesh import DEFAULT_HIDDEN, DEFAULT_THRESHOLD, FORMATS, MeshOptions, extract_mesh, parse_box, write_mesh
+from radiance.mesh import (DEFAULT_CARVE, DEFAULT_HIDDEN, DEFAULT_THRESHOLD, FORMATS, MeshOptions, extract_mesh,
+                           parse_box, write_mesh)
 
 
 def _box(text: str):
@@ -34,6 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hidden", type=float, default=DEFAULT_HIDDEN,
                    help=f"optical depth from outside past which a point is inside whatever its density "
                         f"(default {DEFAULT_HIDDEN:g})")
+    p.add_argument("--carve", type=float, default=DEFAULT_CARVE,
+                   help=f"outside is where a training camera's ray reaches before this optical depth "
+                        f"(default {DEFAULT_CARVE:g}; 0 = no carving from the cameras)")
+    p.add_argument("--carve-views", type=int, default=MeshOptions.carve_views,
+                   help=f"training views that carve (default {MeshOptions.carve_views})")
+    p.add_argument("--carve-agree", type=int, default=MeshOptions.carve_agree,
+                   help=f"views that must see a point as outside (default {MeshOptions.carve_agree})")
     p.add_argument("--box", type=_box, metavar="X0,Y0,Z0,X1,Y1,Z1",
                    help="extract within this box (world units); default the object box the scan records, "
                         "cut at the turntable's top plane")
@@ -50,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     options = MeshOptions(resolution=args.resolution, threshold=args.threshold, hidden=args.hidden, box=args.box,
+                          carve=args.carve or None, carve_views=args.carve_views, carve_agree=args.carve_agree,
                           smooth=args.smooth, faces=args.faces)
     mesh = extract_mesh(args.run, options, checkpoint=args.checkpoint)
     unit = write_mesh(mesh, args.out)
