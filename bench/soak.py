@@ -19,6 +19,7 @@ never touches the data dir but to fill and empty the disk.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import random
@@ -79,8 +80,6 @@ def unmount(folder: Path) -> None:
 def fill_disk(folder: Path, name: str = ".filler") -> Path:
     """Take every free block of the filesystem holding `folder` (a file of that name in it, to
     delete to give the space back)."""
-    import errno
-
     path = folder / name
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
     try:
@@ -415,6 +414,8 @@ class Soak:
         temp = [str(p) for p in data.rglob("*.tmp")]
         orphans = _processes_naming(str(data), str(self.work / "broker"), self.rig_id)
         unfinished = sum(n for s, n in states.items() if s not in FINAL)
+        # A job a full disk failed was to be resumed: left failed, it is unfinished too.
+        unfinished += sum(1 for j in jobs if _failed_by_disk({"state": j.state, "error": j.error}))
         return {
             "seed": self.args.seed, "wall_s": round(wall, 1), "time_scale": self.args.time_scale,
             "rig_hours": round(wall * self.args.time_scale / 3600, 2),
