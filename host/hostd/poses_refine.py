@@ -28,6 +28,7 @@ from hostd.errors import HostdError
 log = logging.getLogger(__name__)
 
 METHODS = ("rig", "colmap", "rig+colmap")
+INTRINSICS = ("focal", "principal")  # what rig+colmap fits of the camera (see _rig_colmap)
 REFINED = "transforms_refined.json"
 EXHAUSTIVE_UP_TO = 64  # views; above it each view is matched with its nearest neighbours only
 NEIGHBOURS = 16
@@ -64,7 +65,7 @@ class RefineResult:
     poses: dict[str, np.ndarray]  # camera-to-world, OpenGL camera, metres, rig frame
     registered: list[str]
     report: dict[str, Any]
-    intrinsics: dict[str, float] = field(default_factory=dict)  # changed intrinsics (fl_x, fl_y)
+    intrinsics: dict[str, float] = field(default_factory=dict)  # changed intrinsics (fl_x, fl_y; cx, cy)
 
 
 def _w2c(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,9 +146,11 @@ def _observations(image: Any) -> int:
     return sum(1 for p in image.points2D if p.has_point3D())
 
 
-def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float) -> tuple[Any, dict[str, Any]]:
+def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
+                intrinsics: str = "focal") -> tuple[Any, dict[str, Any]]:
     """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
-    triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds)."""
+    triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds; with
+    `intrinsics` "principal" a third adjustment frees the principal point too)."""
     import pycolmap
 
     from hostd.dataset import colmap_features
@@ -166,11 +169,14 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     (work / "model").mkdir(exist_ok=True)
     rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", options=tri)
     first = {"points": rec.num_points3D(), "reprojection_px": float(rec.compute_mean_reprojection_error())}
-    for round_ in range(2):
+    for round_ in range(2 if intrinsics == "focal" else 3):
         options = pycolmap.BundleAdjustmentOptions()
         options.refine_focal_length = round_ > 0  # poses first: a focal length fitted to wrong poses is wrong
-        # Held: fitted on a 48-view hobby scan, the principal point came out 5 px off (cy 113, true 118).
-        options.refine_principal_point = False
+        # Held by default: fitted on a 48-view hobby scan, the principal point came out 5 px off
+        # (cy 113, true 118); "principal" frees it last, on the settled poses (on 96 views at
+        # 640x480: 328.3, 235.5 for a true 326, 236). The distortion stays held: freed, k2 came out
+        # -9.6 for a true 0.02, with no features far enough out on an object in mid-frame.
+        options.refine_principal_point = round_ == 2
         options.refine_extra_params = False
         options.print_summary = False
         options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -212,7 +218,7 @@ def _colmap_alone(dataset: Any, work: Path, threads: int) -> tuple[Any, dict[str
 
 
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
-           bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0) -> RefineResult:
+           bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal") -> RefineResult:
     """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
     a solution broke. The report has the registered views, reprojection error, change against the
     kinematics and, when the dataset has a transforms_true.json, the error against the truth
@@ -222,6 +228,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
 
     if method not in METHODS:
         raise RefineError(f"poses refine: method must be one of {', '.join(METHODS)}, got {method!r}")
+    if intrinsics not in INTRINSICS:
+        raise RefineError(f"poses refine: intrinsics must be one of {', '.join(INTRINSICS)}, got {intrinsics!r}")
     if not math.isfinite(prior_mm) or prior_mm <= 0:
         raise RefineError(f"poses refine: prior_mm must be a positive number, got {prior_mm!r}")
     dataset = load_dataset(folder)
@@ -229,7 +237,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
     n = len(rig)
     need = max(bounds.min_registered, math.ceil(bounds.min_registered_share * n))
     report: dict[str, Any] = {"method": method, "views": n, "bounds": asdict(bounds)}
-    intrinsics: dict[str, float] = {}
+    fitted: dict[str, float] = {}
     if method == "rig":
         poses, registered = dict(rig), list(rig)
         report.update(registered=n, reprojection_px=None)
@@ -241,7 +249,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
             work = Path(workdir) if workdir is not None else Path(tmp)
             work.mkdir(parents=True, exist_ok=True)
             if method == "rig+colmap":
-                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm)
+                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics)
             else:
                 rec, info = _colmap_alone(dataset, work, threads)
             report.update(info)
@@ -267,7 +275,9 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
             focal = float(camera.params[0])
             if abs(focal - dataset.intrinsics.fl_x) > 1e-9:
                 scale_f = focal / ((dataset.intrinsics.fl_x + dataset.intrinsics.fl_y) / 2.0)
-                intrinsics = {"fl_x": dataset.intrinsics.fl_x * scale_f, "fl_y": dataset.intrinsics.fl_y * scale_f}
+                fitted = {"fl_x": dataset.intrinsics.fl_x * scale_f, "fl_y": dataset.intrinsics.fl_y * scale_f}
+            if intrinsics == "principal" and method == "rig+colmap":  # RADIAL: f, cx, cy, k1, k2
+                fitted.update(cx=float(camera.params[1]), cy=float(camera.params[2]))
         # Back onto the rig: the similarity that best puts the solved centres on the kinematic ones.
         src = np.stack([solved[k][:3, 3] for k in registered])
         dst = np.stack([rig[k][:3, 3] for k in registered])
@@ -296,9 +306,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
     done = set(registered)
     report["per_frame"] = {k: {"registered": k in done, "rotation_change_deg": change[k][0],
                                "centre_change_mm": change[k][1]} for k in rig}
-    if intrinsics:
-        report["intrinsics"] = {"before": {"fl_x": dataset.intrinsics.fl_x, "fl_y": dataset.intrinsics.fl_y},
-                                "after": intrinsics}
+    if fitted:
+        report["intrinsics"] = {"before": {k: getattr(dataset.intrinsics, k) for k in fitted}, "after": fitted}
     if (dataset.folder / TRUE_TRANSFORMS).is_file():
         truth = {f.file_path: f.transform_matrix for f in load_truth(dataset.folder, check_images=False).frames}
         # Over every view (the unregistered keep their kinematic pose) and over the registered alone.
@@ -310,7 +319,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
                     e.pop("per_frame")
                     report[where][key] = e
     log.info("poses refine %s: %s, %d of %d views registered", dataset.folder, method, len(registered), n)
-    return RefineResult(method, poses, registered, report, intrinsics)
+    return RefineResult(method, poses, registered, report, fitted)
 
 
 def output_path(folder: Path | str, name: str = REFINED) -> Path:
@@ -347,4 +356,4 @@ def write_refined(folder: Path | str, result: RefineResult, name: str = REFINED)
     return atomic_write_json(out, doc)
 
 
-__all__ = ["METHODS", "REFINED", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "write_refined"]
+__all__ = ["INTRINSICS", "METHODS", "REFINED", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "write_refined"]

@@ -143,6 +143,8 @@ def test_bad_bounds_and_methods_are_named():
         RefineBounds(max_rotation_change_deg=float("nan"))
     with pytest.raises(RefineError, match="method must be one of rig, colmap, rig\\+colmap"):
         refine("/nonexistent", method="sfm")
+    with pytest.raises(RefineError, match="intrinsics must be one of focal, principal, got 'fisheye'"):
+        refine("/nonexistent", intrinsics="fisheye")
 
 
 def test_a_scan_of_over_64_views_is_matched_with_each_views_nearest_and_refined(tmp_path):

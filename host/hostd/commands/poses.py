@@ -59,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="refuse if the aligned centres are further than this from the rig's, median (default 30)")
     refine.add_argument("--max-reprojection", type=float, default=2.0, metavar="PX",
                         help="refuse above this mean reprojection error (default 2)")
+    refine.add_argument("--intrinsics", choices=("focal", "principal"), default="focal",
+                        help="rig+colmap: fit the focal length (default), or the principal point too")
     refine.add_argument("--json", action="store_true", help="print the report as one JSON object")
     refine.set_defaults(func=run_refine)
 
@@ -166,7 +168,8 @@ def run_refine(args: argparse.Namespace) -> int:
     output_path(args.folder, args.out)  # refuse at once, not after the work
     bounds = RefineBounds(min_registered_share=args.min_registered, max_reprojection_px=args.max_reprojection,
                           max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
-    result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds)
+    result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds,
+                    intrinsics=args.intrinsics)
     path = write_refined(args.folder, result, args.out)
     report = dict(result.report, written=str(path))
     if args.json:
