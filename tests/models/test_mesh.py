@@ -309,8 +309,37 @@ def test_bench_scores_a_mesh_of_a_tiny_synth_scan_against_the_gear(tmp_path, cap
     assert {"chamfer_mean_mm", "chamfer_p95_mm", "normal_consistency", "fscore_0.5mm", "fscore_1mm",
             "volume_error_pct", "bbox_error_pct", "watertight"} <= set(row)
     assert (run / "bench" / "mesh.png").stat().st_size > 0
+    # A sweep over carving, its report elsewhere: the run's own bench folder is left as it was.
+    before = (run / "bench" / "mesh.json").read_bytes()
+    report = tmp_path / "report"
+    assert bench.main([str(run), "--resolution", "16", "--samples", "2000", "--threads", "1",
+                       "--thresholds", "1e-3", "--carve", "0,0.15", "--image-width", "64",
+                       "--report-dir", str(report)]) == 0
+    rows = json.loads((report / "mesh.json").read_text())["rows"]
+    assert [r["carve"] for r in rows] == [None, 0.15] and (report / "mesh.png").is_file()
+    assert "| off |" in capsys.readouterr().out and (run / "bench" / "mesh.json").read_bytes() == before
     meta = json.loads((scan / "transforms.json").read_text())
     del meta["arcscan"]["source"]
     (scan / "transforms.json").write_text(json.dumps(meta))
     assert bench.main([str(run), "--resolution", "16"]) == 2
     assert "no arcscan.source.gear" in capsys.readouterr().err
+
+
+def test_bench_ground_truth_of_another_object_is_all_its_parts(tmp_path):
+    import importlib.util
+
+    from hostd.simworld.objects import make_object
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "mesh.py"
+    spec = importlib.util.spec_from_file_location("bench_mesh", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    (tmp_path / "transforms.json").write_text(json.dumps({"arcscan": {"source": {"object": "cup", "seed": 0}}}))
+    v, f = bench.ground_truth(tmp_path)
+    parts = make_object("cup", 0).parts
+    assert len(parts) > 1 and len(v) == sum(len(p.vertices) for p in parts)
+    assert len(f) == sum(len(p.faces) for p in parts) and f.max() == len(v) - 1
+    # Each part closed and outward, so the whole has the parts' volumes.
+    whole = trimesh.Trimesh(v, f, process=False).volume
+    assert whole == pytest.approx(sum(trimesh.Trimesh(p.vertices, p.faces, process=False).volume for p in parts))
+    assert whole > 0
