@@ -7,6 +7,7 @@ the field's parameters, and never reads the held-out views (bench/previews.py sc
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import math
@@ -45,7 +46,9 @@ class FitConfig:
     scans) whose teacher depth/opacity come from the field's own renderer (else the uniform one
     with `teacher_samples`). Loss = image MSE + depth_weight * |t -
     teacher depth| (normalised units, foreground rays) + opacity_weight * BCE(opacity) +
-    range_weight * (distance outside [near, far])^2. Gradients are clipped to clip_norm.
+    range_weight * (distance outside [near, far])^2 + window_weight * |window - the stretch that
+    holds the teacher's light, padded by window_pad| (a pinball loss at window_reach: normalised
+    units, weighted by the teacher's opacity; when the Raymarcher has a window head). Gradients are clipped to clip_norm.
 
     surface: "carved" (the feature volume's distance is to the surface the teacher rays carve) or
     "density" (to where the density crosses a threshold). colour: "copy" gives the Raymarcher its own
@@ -61,16 +64,26 @@ class FitConfig:
     jittered along its ray by colour_jitter box sides (Gaussian sigma), as the march's depth varies
     on new views; without it the copy learns the training views' exact points (synth scan, 3
     held-out views: Raymarcher -1.49 dB at 1200 steps unjittered, -0.54 at 0.005, +0.08 dB at 2000
-    steps and 0.005)."""
+    steps and 0.005).
+
+    teacher_rays: how many of the pool's rays (a random subset; 0 = all) the field renders for
+    the teacher: the march fits on those, the feature volume is carved by them, while the colour
+    polish reads every ray of the pool. The teacher is a rendering of the field, the export's
+    costliest single step after the fit, and the march's 1000 x 1024 draws touch ~63 % of a
+    million rays anyway."""
 
     iterations: int = 1000
     batch: int = 1024
     pool: int = 2_000_000
+    teacher_rays: int = 1_000_000
     lr: float = 5e-3
     teacher_samples: int = 128
     depth_weight: float = 4.0
     opacity_weight: float = 0.5
     range_weight: float = 1.0
+    window_weight: float = 4.0
+    window_pad: float = 0.01
+    window_reach: float = 0.9
     clip_norm: float = 1.0
     surface: str = "carved"
     colour: str = "copy"
@@ -284,24 +297,35 @@ class Teacher:
     empty space between the part and the wall behind it, and inside a cup between rim and floor;
     a march trained to it, and space carved up to it, pass through the thin part.
     front: where the accumulated opacity first reaches FRONT_OPACITY (far where it never does):
-    space in front of it is free. opacity: the ray's total."""
+    space in front of it is free. opacity: the ray's total. near, back: where the ray has lost
+    WINDOW_QUANTILE and 1 - WINDOW_QUANTILE of its own light (far where it loses none): the stretch
+    that holds the light, what AVR's learned window is fitted to."""
 
     depth: Tensor
     front: Tensor
     opacity: Tensor
+    near: Tensor
+    back: Tensor
+
+    FIELDS = ("depth", "front", "opacity", "near", "back")
 
     def __getitem__(self, index: Tensor) -> "Teacher":
-        return Teacher(self.depth[index], self.front[index], self.opacity[index])
+        return Teacher(*(getattr(self, k)[index] for k in self.FIELDS))
 
     @staticmethod
     def cat(parts: list["Teacher"]) -> "Teacher":
         """The Teachers of consecutive chunks of rays, as one."""
-        return Teacher(*(torch.cat([getattr(p, k) for p in parts]) for k in ("depth", "front", "opacity")))
+        return Teacher(*(torch.cat([getattr(p, k) for p in parts]) for k in Teacher.FIELDS))
 
 
 # Light a ray may lose before it counts as having met matter (carving stops there): low enough that
 # a thin part the ray grazes stops it, high enough that the fog a field leaves does not.
 FRONT_OPACITY = 0.05
+# The share of a ray's light left outside the stretch AVR's learned window is fitted to, on each
+# side. A window over the baseline's own [2 %, 98 %] stretch of each held-out ray, 16 samples,
+# scored +0.16 dB on the glossy object and the gear where +/-0.08 around the march scored -1.27
+# and +0.10: the field spreads a glossy surface's light deep along the ray, a matte one's narrowly.
+WINDOW_QUANTILE = 0.02
 
 
 def uniform_weights(field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int) -> PackedWeights:
@@ -327,8 +351,11 @@ def teacher_from_weights(w: PackedWeights, far: float) -> Teacher:
     args = (w.weights, w.t_starts, w.t_ends, w.ray_indices, w.n_rays)
     depth = depth_at_opacity_packed(*args, level=0.5 * opacity, default=far_t)
     front = depth_at_opacity_packed(*args, level=torch.full_like(opacity, FRONT_OPACITY), default=far_t)
-    depth = torch.where(opacity > 0, depth, far_t)
-    return Teacher(depth, front, opacity)
+    near = depth_at_opacity_packed(*args, level=WINDOW_QUANTILE * opacity, default=far_t)
+    back = depth_at_opacity_packed(*args, level=(1.0 - WINDOW_QUANTILE) * opacity, default=far_t)
+    lit = opacity > 0
+    depth, near, back = (torch.where(lit, x, far_t) for x in (depth, near, back))
+    return Teacher(depth, front, opacity, near, back)
 
 
 @torch.no_grad()
@@ -354,22 +381,53 @@ def teacher_targets(
 
 
 def preview_loss(
-    out: dict[str, Tensor], rgb: Tensor, depth_t: Tensor, opacity_t: Tensor, scene: SceneBox, unit: float, cfg: FitConfig
+    out: dict[str, Tensor], rgb: Tensor, teacher: Teacher, scene: SceneBox, unit: float, cfg: FitConfig
 ) -> tuple[Tensor, dict[str, float]]:
     """The fit objective (see FitConfig); returns the total and its parts for the log."""
     img = torch.mean((out["rgb"] - rgb) ** 2)
-    fg = (opacity_t > 0.5).to(rgb.dtype)
-    depth = torch.sum(fg * (out["t"] - depth_t).abs()) / (fg.sum() + 1.0) / unit
+    fg = (teacher.opacity > 0.5).to(rgb.dtype)
+    depth = torch.sum(fg * (out["t"] - teacher.depth).abs()) / (fg.sum() + 1.0) / unit
     op = out["opacity"].clamp(1e-5, 1.0 - 1e-5)
-    target = opacity_t.clamp(0.0, 1.0)
+    target = teacher.opacity.clamp(0.0, 1.0)
     bce = -torch.mean(target * torch.log(op) + (1.0 - target) * torch.log(1.0 - op))
     t_raw = out["t_raw"]
     outside = torch.relu(scene.near - t_raw) + torch.relu(t_raw - scene.far)
     rng = torch.mean(out["hit"].to(rgb.dtype) * (outside / unit) ** 2)
     total = img + cfg.depth_weight * depth + cfg.opacity_weight * bce + cfg.range_weight * rng
-    return total, {"mse": img.item(), "depth": depth.item(), "bce": bce.item(), "range": rng.item()}
+    parts = {"mse": img.item(), "depth": depth.item(), "bce": bce.item(), "range": rng.item()}
+    if "window" in out:
+        # How far the light reaches in front of and behind the march's own depth (which the
+        # window is centred on at render time), padded by window_pad; weighted by the ray's light.
+        t = out["t"].detach()
+        pad = cfg.window_pad * unit
+        want = torch.stack([t - (teacher.near - pad), (teacher.back + pad) - t], dim=-1)
+        want = torch.maximum(want, torch.zeros_like(want))
+        lit = target * out["hit"].to(rgb.dtype)
+        # Pinball loss: a window too short by x costs window_reach * x, one too long (1 -
+        # window_reach) * x, so each end lands at that quantile of where the light may reach. Too
+        # short loses light to the Raymarcher's blend; too long only spaces the samples wider.
+        err = out["window"] - want
+        miss = torch.where(err < 0, -cfg.window_reach * err, (1.0 - cfg.window_reach) * err)
+        window = torch.sum(lit.unsqueeze(-1) * miss) / (lit.sum() + 1.0) / unit
+        total = total + cfg.window_weight * window
+        parts["window"] = window.item()
+    return total, parts
 
 
+@contextlib.contextmanager
+def denormals_flushed():
+    """Compute with denormal floats flushed to zero for the duration (process-wide; off again
+    after). Adam's first moments of the table rows a batch does not touch decay by 0.9 a step and
+    reach denormal floats within a few hundred steps; x86 computes on those many times slower.
+    The colour polish's step took 35-50 ms of one core with them flushed, 63-67 ms without."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
+@denormals_flushed()
 def fit_raymarcher(
     field: PointField,
     scene: SceneBox,
@@ -410,11 +468,13 @@ def fit_raymarcher(
             timings[name] = round(now - clock, 1)
             clock = now
 
+        k = m if fit.teacher_rays <= 0 else min(m, fit.teacher_rays)  # the pool is in random order
         if seen is None:
-            seen = teacher_targets(field, scene, origins, directions, fit.teacher_samples, background)
+            seen = teacher_targets(field, scene, origins[:k], directions[:k], fit.teacher_samples, background)
+        else:
+            seen = seen[:k]
         lap("teacher_s")
-        depth_t, opacity_t = seen.depth, seen.opacity
-        teacher = (origins, directions, seen) if fit.surface == "carved" else None
+        teacher = (origins[:k], directions[:k], seen) if fit.surface == "carved" else None
         volume = build_feature_volume(field, scene, marcher_config, seed=fit.seed, teacher=teacher)
         lap("volume_s")
         colour = None
@@ -432,15 +492,15 @@ def fit_raymarcher(
         groups = [{"params": [volume.learned], "lr": fit.lr * 2.0}, {"params": march_params, "lr": fit.lr}]
         if colour is not None and fit.colour_in_fit:
             groups.append({"params": list(colour.parameters()), "lr": fit.colour_lr})
-        opt = torch.optim.Adam(groups)
+        opt = torch.optim.Adam(groups, fused=True)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.iterations, eta_min=fit.lr * 0.05)
         parts: dict[str, float] = {}
         t_start = time.monotonic()
         for step in range(1, fit.iterations + 1):
-            idx = torch.randint(0, m, (min(fit.batch, m),), generator=gen)
+            idx = torch.randint(0, k, (min(fit.batch, k),), generator=gen)
             out = render_raymarcher(field, marcher, origins[idx], directions[idx], background,
                                     detach_point=colour is not None)
-            loss, parts = preview_loss(out, rgb[idx], depth_t[idx], opacity_t[idx], scene, marcher.unit, fit)
+            loss, parts = preview_loss(out, rgb[idx], seen[idx], scene, marcher.unit, fit)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             # The march's own parameters; the colour copy is not clipped.
@@ -496,7 +556,7 @@ def polish_colour(
     colour = marcher.colour
     for p in colour.parameters():  # the copy is the Raymarcher's own: all of it trains
         p.requires_grad_(True)
-    opt = torch.optim.Adam(colour.parameters(), lr=fit.colour_lr)
+    opt = torch.optim.Adam(colour.parameters(), lr=fit.colour_lr, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.colour_iterations, eta_min=fit.colour_lr * 0.05)
     gen = torch.Generator().manual_seed(fit.seed + 1)
     bg = torch.as_tensor(background, dtype=points.dtype)
@@ -542,7 +602,8 @@ def load_raymarcher(path: Path, field: PointField | None = None) -> tuple[Raymar
     path = Path(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        config = RaymarcherConfig(**ckpt["config"])
+        # A fit from before the window head had none: it loads as it was fitted.
+        config = RaymarcherConfig(**{"window_head": False, **ckpt["config"]})
         scene = SceneBox.from_dict(ckpt["scene"])
         r = config.grid
         volume = FeatureVolume(scene, r, torch.zeros(r**3), torch.zeros(r**3), learned=config.learned,

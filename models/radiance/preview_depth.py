@@ -21,9 +21,10 @@ class DepthAgreement:
     """Over the rays the baseline renders opaque (opacity > 0.5), in box sides (the scene box's
     longest side = 1): the march's distance from the baseline's median depth (median, p90, p99),
     the fraction of those rays whose first surface (where the baseline first loses 5 % of the
-    light) lies outside the AVR window around the march's depth, and the fraction the march
-    ends behind that first surface by more than one AVR half-window (passed through a thin part
-    or into a concavity's far wall)."""
+    light) lies outside the AVR window around the march's depth (the march's own window when it
+    has one, else +/- avr_delta), and the fraction the march ends behind that first surface by
+    more than the window reaches in front of it (passed through a thin part or into a
+    concavity's far wall)."""
 
     opaque_rays: int
     median: float
@@ -54,8 +55,13 @@ def depth_agreement(field: PointField, marcher: Raymarcher, origins: Tensor, dir
     scene, unit = marcher.scene, marcher.unit
     if base is None:
         base = baseline_teacher(field, scene, origins, directions, samples, chunk)
-    t = torch.cat([marcher.march(origins[s:s + chunk], directions[s:s + chunk])["t"]
-                   for s in range(0, origins.shape[0], chunk)])
+    marches = [marcher.march(origins[s:s + chunk], directions[s:s + chunk]) for s in range(0, origins.shape[0], chunk)]
+    t = torch.cat([m["t"] for m in marches])
+    if all("window" in m for m in marches):  # the march's own window, as AVR renders it
+        window = torch.cat([m["window"] for m in marches]) / unit
+        ahead, behind = window[:, 0], window[:, 1]
+    else:
+        ahead = behind = torch.full_like(t, avr_delta)
     opaque = base.opacity > 0.5
     n = int(opaque.sum())
     if n == 0:
@@ -64,8 +70,9 @@ def depth_agreement(field: PointField, marcher: Raymarcher, origins: Tensor, dir
     err = (t - base.depth).abs()[opaque] / unit
     q = torch.quantile(err, torch.tensor([0.5, 0.9, 0.99]))
     gap = (t - base.front)[opaque] / unit
+    ahead, behind = ahead[opaque], behind[opaque]
     return DepthAgreement(
         opaque_rays=n, median=float(q[0]), p90=float(q[1]), p99=float(q[2]),
-        first_surface_outside_window=float((gap.abs() > avr_delta).float().mean()),
-        behind_first_surface=float((gap > avr_delta).float().mean()),
+        first_surface_outside_window=float(((gap > ahead) | (-gap > behind)).float().mean()),
+        behind_first_surface=float((gap > ahead).float().mean()),
     )

@@ -90,7 +90,7 @@ def test_a_filled_window_that_misses_the_surface_takes_the_raymarchers_colour(sp
     with torch.no_grad():
         rm = render_raymarcher(sphere_field, marcher, o, d, bg)
         fg = rm["opacity"] > 0.5
-        narrow = dict(samples=2, delta=1e-4)
+        narrow = dict(samples=2, delta=1e-4, window="fixed")
         plain = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow, fill=False))
         filled = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow, fill=True))
     assert float(plain["opacity"][fg].mean()) < 0.2  # the window holds little of the surface
@@ -117,3 +117,36 @@ def test_the_fill_blends_in_the_raymarcher_by_the_share_of_light_the_window_miss
     assert torch.allclose(filled["rgb"], want, atol=1e-5)
     held = plain["opacity"] >= expected
     assert int(held.sum()) > 0 and torch.allclose(filled["rgb"][held], plain["rgb"][held], atol=1e-6)
+
+
+def test_the_learned_window_holds_the_light_where_the_field_puts_it(sphere_field, fitted):
+    """The march's window head is fitted to the stretch of each ray that holds the teacher's light:
+    on held-out rays AVR over it keeps the dense baseline's light and renders closer to it than
+    the fixed +/-delta window the head starts from."""
+    marcher, _ = fitted
+    o, d, _ = orbit_rays(2, 32, 24, seed=13)
+    bg = torch.ones(3)
+    with torch.no_grad():
+        m = marcher.march(o, d)
+        dense = render_volume_uniform(sphere_field, SCENE, o, d, 128, bg)
+        learned = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(fill=False))
+        fixed = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(fill=False, window="fixed"))
+    assert "window" in m and torch.all(m["window"] > 0)
+    opaque = dense["opacity"] > 0.5
+    assert not torch.allclose(m["window"][opaque], torch.full_like(m["window"][opaque], 0.08 * marcher.unit))
+    lost = float((dense["opacity"] - learned["opacity"])[opaque].mean())
+    assert lost < 0.02, lost
+    assert _psnr(learned["rgb"], dense["rgb"]) > _psnr(fixed["rgb"], dense["rgb"]) + 1.0
+
+
+def test_centred_edges_put_half_the_samples_on_each_side_finest_at_the_depth():
+    from radiance.renderers.avr import centred_edges
+
+    t, lo, hi = torch.tensor([1.0]), torch.tensor([0.9]), torch.tensor([1.3])
+    even = centred_edges(t, lo, hi, 8, 1.0)[0]
+    assert torch.allclose(even[[0, 4, 8]], torch.tensor([0.9, 1.0, 1.3]))
+    assert torch.allclose(even[:5].diff(), torch.full((4,), 0.025)) and torch.allclose(even[4:].diff(), torch.full((4,), 0.075))
+    warped = centred_edges(t, lo, hi, 8, 1.5)[0]
+    gaps = warped.diff()
+    assert torch.allclose(warped[[0, 4, 8]], torch.tensor([0.9, 1.0, 1.3])) and torch.all(gaps > 0)
+    assert gaps[3] < gaps[0] and gaps[4] < gaps[7]  # finest next to the depth

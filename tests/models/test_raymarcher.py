@@ -330,3 +330,47 @@ def test_a_bounded_march_cannot_step_past_a_thin_part_however_hard_it_is_pushed(
     at_plate = {k: (v - 0.3).abs() < 0.12 for k, v in ends.items()}
     assert float(at_plate[False].float().mean()) < 0.5, ends[False]
     assert bool(at_plate[True].all()), ends[True]
+
+
+def test_a_training_march_reads_the_volume_in_two_parts_with_the_same_values_and_gradients(sphere_field):
+    """While the learned channels train, the march reads fixed and learned channels apart (a
+    cheaper backward); it must give what one concatenated table gives, gradients included."""
+    volume = build_feature_volume(sphere_field, SCENE, small_marcher_config())
+    with torch.no_grad():
+        volume.learned.normal_()
+    points = torch.rand(300, 3) * (torch.tensor(SCENE.aabb_max) - torch.tensor(SCENE.aabb_min)) + torch.tensor(SCENE.aabb_min)
+    parts = volume.table()
+    assert isinstance(parts, tuple)  # grad is on and the learned channels train
+    split = volume.lookup(parts, points)
+    (split ** 2).sum().backward()
+    grad_split = volume.learned.grad.clone()
+    volume.learned.grad = None
+    whole = volume.lookup(torch.cat([volume.fixed, volume.learned], dim=-1), points)
+    (whole ** 2).sum().backward()
+    assert torch.allclose(split, whole) and torch.allclose(grad_split, volume.learned.grad)
+    with torch.no_grad():
+        assert torch.is_tensor(volume.table())  # what an exported graph reads: one table
+
+
+def test_the_teacher_renders_only_teacher_rays_of_the_pool(monkeypatch):
+    """FitConfig.teacher_rays: the field renders that many of the pool's rays for the march's
+    targets and the carving; the polish still sees the whole pool."""
+    import radiance.distill as distill
+
+    seen_counts = []
+    real = distill.teacher_targets
+
+    def counting(field, scene, origins, *args, **kwargs):
+        seen_counts.append(origins.shape[0])
+        return real(field, scene, origins, *args, **kwargs)
+
+    monkeypatch.setattr(distill, "teacher_targets", counting)
+    polished = []
+    real_polish = distill.polish_colour
+    monkeypatch.setattr(distill, "polish_colour", lambda m, o, *a, **k: polished.append(o.shape[0]) or real_polish(m, o, *a, **k))
+    field = SphereField(seed=3)
+    o, d, _ = orbit_rays(2, 16, 12)
+    fit = distill.FitConfig(iterations=3, batch=64, pool=384, teacher_rays=100, teacher_samples=16,
+                            colour_iterations=2, colour_batch=64)
+    distill.fit_raymarcher(field, SCENE, o, d, torch.rand(o.shape[0], 3), torch.ones(3), small_marcher_config(), fit)
+    assert seen_counts == [100] and polished == [384]

@@ -25,7 +25,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--colour-iterations", type=int,
                    help=f"steps of the colour copy's polish after the fit (default {FitConfig.colour_iterations}; 0: none)")
     p.add_argument("--fit-pool", type=int,
-                   help=f"training rays the fit draws from and carves the feature volume with (default {FitConfig.pool})")
+                   help=f"training rays the fit reads; the colour polish uses all of them (default {FitConfig.pool})")
+    p.add_argument("--teacher-rays", type=int,
+                   help="of the pool, the rays the field renders for the march's targets and the feature volume's "
+                        f"carving (default {FitConfig.teacher_rays}; 0: all)")
     p.add_argument("--colour", choices=("copy", "shared"),
                    help="where the Raymarcher reads colour: its own fine-tuned copy of the field (default) or the field")
     p.add_argument("--hidden", type=int, help=f"LSTM hidden size (default {RaymarcherConfig.hidden})")
@@ -35,6 +38,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avr-samples", type=int, default=AVRConfig.samples, help="AVR samples per ray")
     p.add_argument("--avr-delta", type=float, default=AVRConfig.delta,
                    help="AVR half-window in normalised units (the scene box's longest side = 1)")
+    p.add_argument("--avr-window", choices=("learned", "fixed"), default=AVRConfig.window,
+                   help="AVR renders the stretch the march says holds the light (learned, default) or "
+                        "its depth +/- --avr-delta (fixed)")
+    p.add_argument("--avr-gamma", type=float, default=AVRConfig.gamma,
+                   help="AVR's samples are finest at the march's depth and spread as |u|^gamma toward the "
+                        f"window's ends (1: evenly on each side; default {AVRConfig.gamma})")
     p.add_argument("--avr-fill", action=argparse.BooleanOptionalAction, default=AVRConfig.fill,
                    help="AVR gives the light its window misses the Raymarcher's colour (default "
                         f"{'on' if AVRConfig.fill else 'off'})")
@@ -47,7 +56,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print {renderer: path} as one JSON line (for services)")
 
 
+def avr_config(args: argparse.Namespace) -> AVRConfig:
+    try:
+        return AVRConfig(args.avr_samples, args.avr_delta, args.avr_fill, args.avr_window, args.avr_gamma)
+    except ValueError as exc:
+        raise RadianceError(f"--avr-*: {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
+    avr = avr_config(args)  # refused before the minutes of the fit, not after
     if args.threads:
         torch.set_num_threads(args.threads)
     fit = FitConfig() if args.fit_iterations is None else replace(FitConfig(), iterations=args.fit_iterations)
@@ -55,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
         if args.fit_pool < 1:
             raise RadianceError(f"--fit-pool must be at least 1, got {args.fit_pool}")
         fit = replace(fit, pool=args.fit_pool)
+    if args.teacher_rays is not None:
+        if args.teacher_rays < 0:
+            raise RadianceError(f"--teacher-rays must be 0 or more, got {args.teacher_rays}")
+        fit = replace(fit, teacher_rays=args.teacher_rays)
     if args.colour is not None:
         fit = replace(fit, colour=args.colour)
     if args.colour_iterations is not None:
@@ -72,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         marcher = replace(marcher, bounded=args.bounded)
     timings: dict[str, float] = {}
     paths = export_run(args.run, refit=args.refit, fit=fit, marcher_config=marcher,
-                       avr=AVRConfig(args.avr_samples, args.avr_delta, args.avr_fill), volume_samples=args.volume_samples,
+                       avr=avr, volume_samples=args.volume_samples,
                        renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()), timings_out=timings)
     if args.json:
         print(json.dumps({"onnx": {name: str(path) for name, path in paths.items()}, "timings": timings}))

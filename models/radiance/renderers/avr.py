@@ -7,6 +7,7 @@ never sample the field outside the window it was given.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -37,11 +38,32 @@ class AVRConfig:
     Torch, 3 held-out views at 160x120, dPSNR against the 96-sample baseline: cup -3.88 -> -0.13,
     spokes -0.67 -> -0.02, gear +0.04 -> +0.10; adding the whole gap in the Raymarcher's colour
     instead (no blend) gave -0.77, -0.29, -0.73 (README, Previews). One more field evaluation per
-    ray (the colour copy's)."""
+    ray (the colour copy's).
+
+    window: "learned" renders the stretch the march says holds the light (its window head: how
+    far in front of and behind its depth), "fixed" +/-delta. A Raymarcher without a window head
+    (fitted before it existed) gets +/-delta either way. The field spreads a glossy surface's
+    light deep along the ray and a matte one's narrowly: over the baseline's own [2 %, 98 %]
+    stretch of each ray, 16 samples scored +0.16 dB on the glossy object and on the gear, where
+    +/-0.08 scored -1.27 and +0.10, and +/-0.16 -6.97 and -5.15 (README, Previews).
+
+    gamma: the samples are spread half in front of the march's depth and half behind it, finest
+    at the depth (centred_edges; 1 is even spacing on each side). The learned window on the
+    glossy object reaches about twice as far behind the depth as in front of it: even spacing over
+    the whole window scored -0.90 dB there, half on each side -0.52, gamma 1.5 -0.33, gamma 2 -0.41
+    (torch, 3 held-out views at 160x120)."""
 
     samples: int = 16
     delta: float = 0.08
     fill: bool = True
+    window: str = "learned"
+    gamma: float = 1.5
+
+    def __post_init__(self) -> None:
+        if self.window not in ("learned", "fixed"):
+            raise ValueError(f"AVR window must be learned or fixed, got {self.window!r}")
+        if not 1.0 <= self.gamma <= 3.0:
+            raise ValueError(f"AVR gamma must be in [1, 3], got {self.gamma}")
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -58,10 +80,30 @@ def render_window(
 ) -> dict[str, Tensor]:
     """Volume-render `samples` evenly spaced intervals between t_lo and t_hi (N,) per ray. Rays with
     t_hi <= t_lo get zero-length intervals and so the background."""
-    n = origins.shape[0]
     span = torch.clamp(t_hi - t_lo, min=0.0)
     edges = torch.linspace(0.0, 1.0, samples + 1, dtype=origins.dtype, device=origins.device)
-    t_edges = t_lo.unsqueeze(-1) + span.unsqueeze(-1) * edges  # (N, S + 1)
+    return render_intervals(field, origins, directions, t_lo.unsqueeze(-1) + span.unsqueeze(-1) * edges, background)
+
+
+def centred_edges(t: Tensor, t_lo: Tensor, t_hi: Tensor, samples: int, gamma: float) -> Tensor:
+    """(N, samples + 1) interval edges from t_lo to t_hi per ray, half of the intervals on each
+    side of t, their edges at |u|^gamma of each side's length for u evenly spaced in [-1, 1]: finest
+    at t (gamma > 1), where the march puts the surface, coarser toward the window's ends. A window
+    that reaches far behind t (a glossy surface's light) then does not thin out the samples on
+    the surface itself."""
+    # A constant of the exported graph, computed here rather than traced.
+    steps = [-1.0 + 2.0 * k / samples for k in range(samples + 1)]
+    warp = torch.tensor([math.copysign(abs(u) ** gamma, u) for u in steps], dtype=t.dtype, device=t.device)
+    ahead = torch.clamp(t - t_lo, min=0.0).unsqueeze(-1)
+    behind = torch.clamp(t_hi - t, min=0.0).unsqueeze(-1)
+    return t.unsqueeze(-1) + torch.where(warp < 0, warp * ahead, warp * behind)
+
+
+def render_intervals(field: PointField, origins: Tensor, directions: Tensor, t_edges: Tensor,
+                     background: Tensor) -> dict[str, Tensor]:
+    """Volume-render the intervals between consecutive t_edges (N, S + 1, increasing) per ray,
+    one sample at each interval's middle."""
+    n, samples = origins.shape[0], t_edges.shape[1] - 1
     t_starts, t_ends = t_edges[:, :-1], t_edges[:, 1:]
     t_mid = 0.5 * (t_starts + t_ends)
     points = origins.unsqueeze(1) + t_mid.unsqueeze(-1) * directions.unsqueeze(1)
@@ -93,20 +135,24 @@ def render_avr(
     config: AVRConfig = AVRConfig(),
     skip_empty: bool = False,
 ) -> dict[str, Tensor]:
-    """AVR: march to a depth, then volume-render config.samples points in depth +/- delta (clipped to
-    the box span). Returns rgb, depth (the window's expected depth; far where nothing is hit),
+    """AVR: march to a depth, then volume-render config.samples points in the window around it (the
+    march's own, or depth +/- delta; see AVRConfig.window), clipped to the box span. Returns rgb, depth (the window's expected depth; far where nothing is hit),
     opacity. `skip_empty` renders only the rays the march finds something on (rays_to_render,
     the Raymarcher's skip_below); the rest are background."""
     m = marcher.march(origins, directions)
-    half = config.delta * marcher.unit
-    t_lo = torch.maximum(m["t"] - half, m["t0"])
-    t_hi = torch.minimum(m["t"] + half, m["t1"])
+    if config.window == "learned" and "window" in m:
+        ahead, behind = m["window"][:, 0], m["window"][:, 1]
+    else:
+        ahead = behind = torch.full_like(m["t"], config.delta * marcher.unit)
+    t_lo = torch.maximum(m["t"] - ahead, m["t0"])
+    t_hi = torch.minimum(m["t"] + behind, m["t1"])
     t_hi = torch.where(m["hit"], t_hi, t_lo)
     far = torch.full_like(m["t"], marcher.scene.far)
     def window(index: Tensor | None) -> dict[str, Tensor]:
         pick = (lambda x: x) if index is None else (lambda x: x.index_select(0, index))
         o, d = pick(origins), pick(directions)
-        out = render_window(field, o, d, pick(t_lo), pick(t_hi), config.samples, background)
+        edges = centred_edges(pick(m["t"]), pick(t_lo), pick(t_hi), config.samples, config.gamma)
+        out = render_intervals(field, o, d, edges, background)
         if config.fill:
             colour = marcher.colour if marcher.colour is not None else field
             _, c_march = colour.query(o + pick(m["t"]).unsqueeze(-1) * d, d)

@@ -6,6 +6,7 @@ unrolled step count so it exports to a static ONNX graph; it must never use grid
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Protocol
 
@@ -44,8 +45,9 @@ def ray_box(
     return t0, t1, t1 > t0
 
 
-def trilinear(table: Tensor, resolution: int, x01: Tensor) -> Tensor:
-    """Interpolate a dense vertex grid stored flat as table (R^3, C), index z * R^2 + y * R + x.
+def trilinear(table: Tensor | tuple[Tensor, ...], resolution: int, x01: Tensor) -> Tensor:
+    """Interpolate a dense vertex grid stored flat as table (R^3, C), index z * R^2 + y * R + x,
+    or as a tuple of such tables whose channels are read side by side.
 
     x01: (N, 3) in the unit cube (clamped). Uses index_select (exports to Gather, which accepts
     int64 and int32 alike) instead of grid_sample, which ONNX only has as a 5-D op.
@@ -61,7 +63,11 @@ def trilinear(table: Tensor, resolution: int, x01: Tensor) -> Tensor:
     corner = torch.tensor([dx + dy * r + dz * r * r for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)],
                           dtype=torch.int64, device=pos.device)
     idx = (base.unsqueeze(-1) + corner).reshape(-1)
-    vals = table.index_select(0, idx).reshape(pos.shape[0], 2, 2, 2, table.shape[1])  # (N, dz, dy, dx, C)
+    if isinstance(table, tuple):
+        rows = torch.cat([t.index_select(0, idx) for t in table], dim=-1)
+    else:
+        rows = table.index_select(0, idx)
+    vals = rows.reshape(pos.shape[0], 2, 2, 2, rows.shape[1])  # (N, dz, dy, dx, C)
     # Three lerps, x then y then z: a few small elementwise nodes. Weighting all eight corners and
     # summing them (a ReduceSum over a middle axis) cost onnxruntime five times as much.
     fx = frac[:, 0].reshape(-1, 1, 1, 1)
@@ -96,11 +102,23 @@ class FeatureVolume(nn.Module):
     def channels(self) -> int:
         return self.fixed.shape[1] + self.learned.shape[1]
 
-    def forward(self, points: Tensor) -> Tensor:
-        """points (N, 3) world -> (N, channels); channel 1 is the signed distance, channel 2 the
-        clearance when the volume has one (world units)."""
-        table = torch.cat([self.fixed, self.learned], dim=-1)
+    def table(self) -> Tensor | tuple[Tensor, Tensor]:
+        """What `lookup` reads: (R^3, channels), every channel side by side, built once per march
+        (a copy of the whole grid per read cost the fit a quarter of its time, and the exported
+        graph one Concat per step). While the learned channels train, the two parts stay apart:
+        each read's gradient is then a dense grid of the learned channels alone, not of all of
+        them, which halves what the fit's backward pass fills and adds per read."""
+        if torch.is_grad_enabled() and self.learned.requires_grad:
+            return self.fixed, self.learned
+        return torch.cat([self.fixed, self.learned], dim=-1)
+
+    def lookup(self, table: Tensor | tuple[Tensor, Tensor], points: Tensor) -> Tensor:
+        """points (N, 3) world -> (N, channels) from `table()`; channel 1 is the signed distance,
+        channel 2 the clearance when the volume has one (world units)."""
         return trilinear(table, self.resolution, (points - self.aabb_min) * self.inv_size)
+
+    def forward(self, points: Tensor) -> Tensor:
+        return self.lookup(self.table(), points)
 
 
 class LSTMCell(nn.Module):
@@ -142,7 +160,11 @@ class RaymarcherConfig:
     bounded: every step forward is at most the volume's clearance at its point plus
     overshoot (normalised units): the march cannot step past an occupied cell, whatever the
     sphere-tracing gain and the LSTM's correction ask for (a thin part, a cup's rim).
-    Needs a volume with a clearance channel."""
+    Needs a volume with a clearance channel.
+    window_head: the march also says where along the ray the light lies, as how far in front of
+    and behind its depth (`window`, world units, at least window_min normalised units each way),
+    from the same inputs as the opacity; AVR renders that stretch instead of a fixed one. It
+    starts at +/-window_init."""
 
     hidden: int = 8
     steps: int = 10
@@ -153,9 +175,17 @@ class RaymarcherConfig:
     skip_below: float = 1.0 / 255.0
     bounded: bool = False
     overshoot: float = 0.01
+    window_head: bool = True
+    window_min: float = 0.01
+    window_init: float = 0.08
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
+
+
+# The window head's outputs are in tenths of a box side (softplus is gentle around 1), so its
+# starting bias and its steps sit where Adam's learning rate suits them.
+_WINDOW_SCALE = 0.1
 
 
 class Raymarcher(nn.Module):
@@ -186,6 +216,13 @@ class Raymarcher(nn.Module):
         # misses almost linearly: the closest the ray came to occupied space, and how much of its
         # box span is left (a miss runs out at the exit).
         self.opacity_head = nn.Linear(config.hidden + volume.channels + 2, 1)
+        self.window_head = None
+        if config.window_head:
+            self.window_head = nn.Linear(config.hidden + volume.channels + 2, 2)
+            with torch.no_grad():  # softplus(bias) + window_min = window_init, both ways
+                self.window_head.weight.zero_()
+                x = max(config.window_init - config.window_min, 1e-3)
+                self.window_head.bias.fill_(math.log(math.expm1(x / _WINDOW_SCALE)))
         # Network inputs in normalised units: log density / 10, distance / box side; learned as is.
         if config.bounded and not volume.has_clearance:
             raise ValueError("a bounded march needs a feature volume with a clearance channel")
@@ -223,8 +260,9 @@ class Raymarcher(nn.Module):
         w_step = torch.cat([w[:, :n_feat], w[:, n_feat + 3 :]], dim=1)
         dir_gates = directions @ w[:, n_feat : n_feat + 3].t() + self.cell.x2g.bias
         inv_span = 1.0 / span
+        table = self.volume.table()
         for k in range(self.config.steps):
-            feats = self.volume(origins + t.unsqueeze(-1) * directions)
+            feats = self.volume.lookup(table, origins + t.unsqueeze(-1) * directions)
             distance = feats[:, 1:2]
             closest = distance if closest is None else torch.minimum(closest, distance)
             progress = ((t - t0) * inv_span).unsqueeze(-1)
@@ -235,12 +273,17 @@ class Raymarcher(nn.Module):
                 step = torch.minimum(step, feats[:, 2] + self.config.overshoot * self.unit)
             t_raw = t + step
             t = torch.minimum(torch.maximum(t_raw, t0), t1)
-        scaled = self.volume(origins + t.unsqueeze(-1) * directions) * self.feat_scale
+        scaled = self.volume.lookup(table, origins + t.unsqueeze(-1) * directions) * self.feat_scale
         closest = torch.minimum(closest * self.feat_scale[1], scaled[:, 1:2])  # in box sides
         left = ((t1 - t) / span).unsqueeze(-1)
-        logit = self.opacity_head(torch.cat([h, scaled, closest, left], dim=-1))[:, 0]
+        summary = torch.cat([h, scaled, closest, left], dim=-1)
+        logit = self.opacity_head(summary)[:, 0]
         opacity = torch.sigmoid(logit) * hit.to(origins.dtype)
-        return {"t": t, "t_raw": t_raw, "opacity": opacity, "hit": hit, "t0": t0, "t1": t1}
+        out = {"t": t, "t_raw": t_raw, "opacity": opacity, "hit": hit, "t0": t0, "t1": t1}
+        if self.window_head is not None:
+            reach = _WINDOW_SCALE * nn.functional.softplus(self.window_head(summary)) + self.config.window_min
+            out["window"] = reach * self.unit  # (N, 2): in front of t, behind it
+        return out
 
 
 def rays_to_render(march: dict[str, Tensor], skip_below: float) -> tuple[Tensor, Tensor]:
@@ -283,4 +326,7 @@ def render_raymarcher(
         depth = torch.where(m["hit"], m["t"], far)
     op = opacity.unsqueeze(-1)
     rgb = op * rgb_point + (1.0 - op) * background
-    return {"rgb": rgb, "depth": depth, "opacity": opacity, "t": m["t"], "t_raw": m["t_raw"], "hit": m["hit"]}
+    out = {"rgb": rgb, "depth": depth, "opacity": opacity, "t": m["t"], "t_raw": m["t_raw"], "hit": m["hit"]}
+    if "window" in m:
+        out["window"] = m["window"]
+    return out
