@@ -16,7 +16,7 @@ import pytest
 from hostd.dataset import load_dataset, sha256_file
 from hostd.jobs import JobStore
 
-from hostd_proc import HostdProc, alive, child_pids, wait_job
+from hostd_proc import HostdProc, alive, child_pids, radiance_children, wait_job
 
 ARCSCAN = str(Path(sys.executable).parent / "arcscan")
 SIZE = ["--size", "160x120"]
@@ -60,6 +60,12 @@ def test_embedded_hostd_scans_24_views_and_the_dataset_verifies(tmp_path):
         listing = subprocess.run([ARCSCAN, "scan", "list", "--data-dir", str(data)],
                                  capture_output=True, text=True, timeout=30)
         assert job_id in listing.stdout and "done" in listing.stdout
+        # hostd asks `radiance models` for its model list once at start, in the background; on a
+        # busy machine that child may outlive a short scan, so it is waited for, not counted.
+        deadline = time.monotonic() + 120
+        while radiance_children(hostd.proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert radiance_children(hostd.proc.pid) == []
         children = child_pids(hostd.proc.pid)
         assert len(children) == 2  # its mosquitto and its rig-sim
     finally:
