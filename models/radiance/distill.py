@@ -419,7 +419,9 @@ def denormals_flushed():
     """Compute with denormal floats flushed to zero for the duration (process-wide; off again
     after). Adam's first moments of the table rows a batch does not touch decay by 0.9 a step and
     reach denormal floats within a few hundred steps; x86 computes on those many times slower.
-    The colour polish's step took 35-50 ms of one core with them flushed, 63-67 ms without."""
+    The colour polish's step took 35-50 ms of one core with them flushed, 63-67 ms without. Only
+    the calling thread is flushed: torch's worker threads copy the setting when they start, so a
+    process that fits (`radiance export`) flushes before its first parallel op too."""
     torch.set_flush_denormal(True)
     try:
         yield

@@ -138,15 +138,3 @@ def test_the_learned_window_holds_the_light_where_the_field_puts_it(sphere_field
     assert lost < 0.02, lost
     assert _psnr(learned["rgb"], dense["rgb"]) > _psnr(fixed["rgb"], dense["rgb"]) + 1.0
 
-
-def test_centred_edges_put_half_the_samples_on_each_side_finest_at_the_depth():
-    from radiance.renderers.avr import centred_edges
-
-    t, lo, hi = torch.tensor([1.0]), torch.tensor([0.9]), torch.tensor([1.3])
-    even = centred_edges(t, lo, hi, 8, 1.0)[0]
-    assert torch.allclose(even[[0, 4, 8]], torch.tensor([0.9, 1.0, 1.3]))
-    assert torch.allclose(even[:5].diff(), torch.full((4,), 0.025)) and torch.allclose(even[4:].diff(), torch.full((4,), 0.075))
-    warped = centred_edges(t, lo, hi, 8, 1.5)[0]
-    gaps = warped.diff()
-    assert torch.allclose(warped[[0, 4, 8]], torch.tensor([0.9, 1.0, 1.3])) and torch.all(gaps > 0)
-    assert gaps[3] < gaps[0] and gaps[4] < gaps[7]  # finest next to the depth

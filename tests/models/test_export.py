@@ -116,7 +116,7 @@ def test_metadata_names_the_scene_and_quality(exported):
         assert meta["training_psnr"] == 31.5 and float(props["training_psnr"]) == 31.5
         assert json.loads(props["scene_box"])["aabb_max"] == [1.0, 1.0, 1.0]
     avr = json.loads({p.key: p.value for p in onnx.load(str(paths["avr"])).metadata_props}["arcscan"])["avr"]
-    assert avr == spec.avr.to_dict() and {"samples", "delta", "fill", "window", "gamma"} <= set(avr)
+    assert avr == spec.avr.to_dict() and {"samples", "delta", "fill", "window", "reach"} <= set(avr)
 
 
 def test_graphs_use_no_grid_sample_and_no_loops(exported):
@@ -193,7 +193,7 @@ def test_a_bad_avr_or_teacher_option_is_refused_before_any_work(tmp_path, capsys
     """Named in one line before the run is even read (the fit would take minutes first)."""
     from radiance.cli import main
 
-    for args, words in ((["--avr-gamma", "5"], "AVR gamma must be in [1, 3], got 5.0"),
+    for args, words in ((["--avr-samples", "0"], "AVR samples must be at least 1, got 0"),
                         (["--teacher-rays", "-1"], "--teacher-rays must be 0 or more, got -1")):
         assert main(["export", str(tmp_path), *args]) != 0
         err = capsys.readouterr().err

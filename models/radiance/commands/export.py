@@ -41,9 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avr-window", choices=("learned", "fixed"), default=AVRConfig.window,
                    help="AVR renders the stretch the march says holds the light (learned, default) or "
                         "its depth +/- --avr-delta (fixed)")
-    p.add_argument("--avr-gamma", type=float, default=AVRConfig.gamma,
-                   help="AVR's samples are finest at the march's depth and spread as |u|^gamma toward the "
-                        f"window's ends (1: evenly on each side; default {AVRConfig.gamma})")
+    p.add_argument("--avr-reach", type=float, default=AVRConfig.reach,
+                   help=f"the learned window's longest reach each way, normalised units (default {AVRConfig.reach})")
     p.add_argument("--avr-fill", action=argparse.BooleanOptionalAction, default=AVRConfig.fill,
                    help="AVR gives the light its window misses the Raymarcher's colour (default "
                         f"{'on' if AVRConfig.fill else 'off'})")
@@ -58,13 +57,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def avr_config(args: argparse.Namespace) -> AVRConfig:
     try:
-        return AVRConfig(args.avr_samples, args.avr_delta, args.avr_fill, args.avr_window, args.avr_gamma)
+        return AVRConfig(args.avr_samples, args.avr_delta, args.avr_fill, args.avr_window, args.avr_reach)
     except ValueError as exc:
         raise RadianceError(f"--avr-*: {exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
     avr = avr_config(args)  # refused before the minutes of the fit, not after
+    # Denormals flushed before torch starts its worker threads, which inherit the setting (the
+    # fit's own denormals_flushed reaches only the thread that calls it): the colour polish's
+    # step took 27 ms on 2 threads so, 42 ms with only the calling thread flushed, 66 ms with none.
+    torch.set_flush_denormal(True)
     if args.threads:
         torch.set_num_threads(args.threads)
     fit = FitConfig() if args.fit_iterations is None else replace(FitConfig(), iterations=args.fit_iterations)

@@ -7,7 +7,6 @@ never sample the field outside the window it was given.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -47,23 +46,31 @@ class AVRConfig:
     stretch of each ray, 16 samples scored +0.16 dB on the glossy object and on the gear, where
     +/-0.08 scored -1.27 and +0.10, and +/-0.16 -6.97 and -5.15 (README, Previews).
 
-    gamma: the samples are spread half in front of the march's depth and half behind it, finest
-    at the depth (centred_edges; 1 is even spacing on each side). The learned window on the
-    glossy object reaches about twice as far behind the depth as in front of it: even spacing over
-    the whole window scored -0.90 dB there, half on each side -0.52, gamma 1.5 -0.33, gamma 2 -0.41
-    (torch, 3 held-out views at 160x120)."""
+    reach: the learned window goes at most this far (normalised units) each way. Where the field
+    spreads a ray's light over more than 16 samples can hold (the cup's pale turntable, rendered
+    as fog along the whole ray), a shorter window and the fill do better than a window over all
+    of it. Torch, 3 held-out views at 160x120, on the same fits: glossy -0.66 dB unlimited, -0.44
+    at 0.12, -0.58 at 0.10, -1.16 fixed +/-0.08; cup -0.88, -0.14, -0.14, -0.23.
+
+    Evenly spaced over the window, not finest at the depth: with half the samples on each side,
+    spaced as |u|^1.5 toward the ends, the glossy object went from -0.90 to -0.33 dB, but the
+    cup from -0.55 to -1.64 (an earlier fit; README, Previews)."""
 
     samples: int = 16
     delta: float = 0.08
     fill: bool = True
     window: str = "learned"
-    gamma: float = 1.5
+    reach: float = 0.12
 
     def __post_init__(self) -> None:
         if self.window not in ("learned", "fixed"):
             raise ValueError(f"AVR window must be learned or fixed, got {self.window!r}")
-        if not 1.0 <= self.gamma <= 3.0:
-            raise ValueError(f"AVR gamma must be in [1, 3], got {self.gamma}")
+        if self.samples < 1:
+            raise ValueError(f"AVR samples must be at least 1, got {self.samples}")
+        if not self.delta > 0:
+            raise ValueError(f"AVR delta must be positive, got {self.delta}")
+        if not self.reach > 0:
+            raise ValueError(f"AVR reach must be positive, got {self.reach}")
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -83,20 +90,6 @@ def render_window(
     span = torch.clamp(t_hi - t_lo, min=0.0)
     edges = torch.linspace(0.0, 1.0, samples + 1, dtype=origins.dtype, device=origins.device)
     return render_intervals(field, origins, directions, t_lo.unsqueeze(-1) + span.unsqueeze(-1) * edges, background)
-
-
-def centred_edges(t: Tensor, t_lo: Tensor, t_hi: Tensor, samples: int, gamma: float) -> Tensor:
-    """(N, samples + 1) interval edges from t_lo to t_hi per ray, half of the intervals on each
-    side of t, their edges at |u|^gamma of each side's length for u evenly spaced in [-1, 1]: finest
-    at t (gamma > 1), where the march puts the surface, coarser toward the window's ends. A window
-    that reaches far behind t (a glossy surface's light) then does not thin out the samples on
-    the surface itself."""
-    # A constant of the exported graph, computed here rather than traced.
-    steps = [-1.0 + 2.0 * k / samples for k in range(samples + 1)]
-    warp = torch.tensor([math.copysign(abs(u) ** gamma, u) for u in steps], dtype=t.dtype, device=t.device)
-    ahead = torch.clamp(t - t_lo, min=0.0).unsqueeze(-1)
-    behind = torch.clamp(t_hi - t, min=0.0).unsqueeze(-1)
-    return t.unsqueeze(-1) + torch.where(warp < 0, warp * ahead, warp * behind)
 
 
 def render_intervals(field: PointField, origins: Tensor, directions: Tensor, t_edges: Tensor,
@@ -141,7 +134,8 @@ def render_avr(
     the Raymarcher's skip_below); the rest are background."""
     m = marcher.march(origins, directions)
     if config.window == "learned" and "window" in m:
-        ahead, behind = m["window"][:, 0], m["window"][:, 1]
+        most = config.reach * marcher.unit
+        ahead, behind = m["window"][:, 0].clamp(max=most), m["window"][:, 1].clamp(max=most)
     else:
         ahead = behind = torch.full_like(m["t"], config.delta * marcher.unit)
     t_lo = torch.maximum(m["t"] - ahead, m["t0"])
@@ -151,8 +145,7 @@ def render_avr(
     def window(index: Tensor | None) -> dict[str, Tensor]:
         pick = (lambda x: x) if index is None else (lambda x: x.index_select(0, index))
         o, d = pick(origins), pick(directions)
-        edges = centred_edges(pick(m["t"]), pick(t_lo), pick(t_hi), config.samples, config.gamma)
-        out = render_intervals(field, o, d, edges, background)
+        out = render_window(field, o, d, pick(t_lo), pick(t_hi), config.samples, background)
         if config.fill:
             colour = marcher.colour if marcher.colour is not None else field
             _, c_march = colour.query(o + pick(m["t"]).unsqueeze(-1) * d, d)

@@ -163,8 +163,8 @@ class RaymarcherConfig:
     Needs a volume with a clearance channel.
     window_head: the march also says where along the ray the light lies, as how far in front of
     and behind its depth (`window`, world units, at least window_min normalised units each way),
-    from the same inputs as the opacity; AVR renders that stretch instead of a fixed one. It
-    starts at +/-window_init."""
+    from the same inputs as the opacity (detached: fitting it leaves the march alone); AVR renders
+    that stretch instead of a fixed one. It starts at +/-window_init."""
 
     hidden: int = 8
     steps: int = 10
@@ -281,7 +281,9 @@ class Raymarcher(nn.Module):
         opacity = torch.sigmoid(logit) * hit.to(origins.dtype)
         out = {"t": t, "t_raw": t_raw, "opacity": opacity, "hit": hit, "t0": t0, "t1": t1}
         if self.window_head is not None:
-            reach = _WINDOW_SCALE * nn.functional.softplus(self.window_head(summary)) + self.config.window_min
+            # A read-out of the march: its loss must not move the march (detached), which it did
+            # through the shared state (the cup's Raymarcher lost 0.6 dB).
+            reach = _WINDOW_SCALE * nn.functional.softplus(self.window_head(summary.detach())) + self.config.window_min
             out["window"] = reach * self.unit  # (N, 2): in front of t, behind it
         return out
 
