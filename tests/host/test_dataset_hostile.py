@@ -102,30 +102,53 @@ def test_a_transforms_json_stating_a_huge_image_is_refused(tmp_path):
 
 
 MEASURE = textwrap.dedent("""
-    import json, resource, sys
+    import json, os, sys, threading, time
     from pathlib import Path
     from hostd.dataset import DatasetError, load_dataset
     from radiance.data.loader import load_dataset as radiance_load
     from radiance.errors import RadianceError
     from PIL import Image
 
-    def peak_mb():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    PAGE = os.sysconf("SC_PAGE_SIZE")
+
+    def rss_mb():
+        return int(Path("/proc/self/statm").read_text().split()[1]) * PAGE / 2**20
+
+    def grew_mb(fn):
+        # The most the resident memory rose above where it was while fn ran, sampled every ms
+        # (the process's lifetime peak would hide it behind whatever importing torch touched).
+        start, peak, done = rss_mb(), [0.0], threading.Event()
+        def watch():
+            while not done.is_set():
+                peak[0] = max(peak[0], rss_mb() - start)
+                time.sleep(0.001)
+        watcher = threading.Thread(target=watch)
+        watcher.start()
+        try:
+            fn()
+        finally:
+            peak[0] = max(peak[0], rss_mb() - start)
+            done.set()
+            watcher.join()
+        return peak[0]
 
     folder, bomb, control = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "1"
     out = {}
     for name, load, error in (("hostd", load_dataset, DatasetError), ("radiance", radiance_load, RadianceError)):
-        before = peak_mb()
-        try:
-            load(folder)
-        except error as exc:
-            out[name] = {"grew_mb": peak_mb() - before, "error": str(exc)}
+        caught = {}
+        def attempt():
+            try:
+                load(folder)
+            except error as exc:
+                caught["error"] = str(exc)
+        out[name] = {"grew_mb": grew_mb(attempt), **caught}
     if control:  # what decoding it costs: proves the measurement would see it
-        before = peak_mb()
         Image.MAX_IMAGE_PIXELS = None
-        with Image.open(bomb) as im:
-            im.load()
-        out["decoded"] = {"grew_mb": peak_mb() - before}
+        def decode():
+            with Image.open(bomb) as im:
+                im.load()
+                return im.size
+        out["decoded"] = {"grew_mb": grew_mb(decode)}
     print(json.dumps(out))
 """)
 
@@ -139,7 +162,7 @@ def test_refusing_a_bomb_costs_neither_reader_the_memory_of_decoding_it(tmp_path
     out = json.loads(run.stdout.strip().splitlines()[-1])
     assert out["decoded"]["grew_mb"] > 100, out  # decoding the bomb takes its 144 MB
     for reader in ("hostd", "radiance"):
-        assert "12000x12000" in out[reader]["error"], out
+        assert "12000x12000" in out[reader].get("error", ""), (reader, out)
         assert out[reader]["grew_mb"] < 20, out
 
 
