@@ -57,7 +57,7 @@ def test_rig_colmap_brings_the_hobby_rigs_poses_closer_to_the_truth(refined):
         assert after["rotation_deg"]["median"] < 0.8 * before["rotation_deg"]["median"], where
     before, after = report["truth_registered"]["before"]["aligned"], report["truth_registered"]["after"]["aligned"]
     # Centres: measured 8.6 -> 7.0-7.6 mm, and 8.58 -> 8.34 in one clean-clone run; COLMAP's
-    # result varies from run to run, so only that they do not get worse (the rotations above are
+    # result varies from run to run, so only that they get no worse than 0.25 mm (the rotations above are
     # what this small scan's refinement must improve).
     assert after["centre_mm"]["median"] < before["centre_mm"]["median"] + 0.25
     # Back on the rig's frame at its metric scale.
