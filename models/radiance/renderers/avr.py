@@ -87,16 +87,10 @@ def render_window(
 ) -> dict[str, Tensor]:
     """Volume-render `samples` evenly spaced intervals between t_lo and t_hi (N,) per ray. Rays with
     t_hi <= t_lo get zero-length intervals and so the background."""
+    n = origins.shape[0]
     span = torch.clamp(t_hi - t_lo, min=0.0)
     edges = torch.linspace(0.0, 1.0, samples + 1, dtype=origins.dtype, device=origins.device)
-    return render_intervals(field, origins, directions, t_lo.unsqueeze(-1) + span.unsqueeze(-1) * edges, background)
-
-
-def render_intervals(field: PointField, origins: Tensor, directions: Tensor, t_edges: Tensor,
-                     background: Tensor) -> dict[str, Tensor]:
-    """Volume-render the intervals between consecutive t_edges (N, S + 1, increasing) per ray,
-    one sample at each interval's middle."""
-    n, samples = origins.shape[0], t_edges.shape[1] - 1
+    t_edges = t_lo.unsqueeze(-1) + span.unsqueeze(-1) * edges  # (N, S + 1)
     t_starts, t_ends = t_edges[:, :-1], t_edges[:, 1:]
     t_mid = 0.5 * (t_starts + t_ends)
     points = origins.unsqueeze(1) + t_mid.unsqueeze(-1) * directions.unsqueeze(1)
