@@ -119,9 +119,12 @@ class CameraConfig:
 class SimConfig:
     """The simulated rig: ``true_geometry`` (an error-set name such as ``"hobby"`` or a TOML
     file with a ``[true_geometry]`` table, hostd.geometry.RigErrors) makes the sim camera see an
-    imperfect rig; scans then keep its truth in transforms_true.json. Empty: a perfect rig."""
+    imperfect rig; scans then keep its truth in transforms_true.json. Empty: a perfect rig.
+    ``camera_fault_file``: while that file exists the sim camera's reads fail as a USB camera's
+    do with its cable pulled (``unplugged``) or hiccuping (``glitch N``: the next N reads)."""
 
     true_geometry: str = ""
+    camera_fault_file: str = ""
 
 
 @dataclass
@@ -316,6 +319,8 @@ def check(config: Config) -> Config:
             load_rig_errors(config.sim.true_geometry)
         except GeometryError as exc:
             raise ConfigError(f"sim.true_geometry: {exc}") from None
+    if config.sim.camera_fault_file and config.camera.kind != "sim":
+        raise ConfigError(f"sim.camera_fault_file needs camera.kind 'sim', not {config.camera.kind!r}")
     if config.log_format not in ("text", "json"):
         raise ConfigError(f"log_format {config.log_format!r} must be 'text' or 'json'")
     if not config.broker.embedded:

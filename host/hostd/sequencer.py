@@ -2,7 +2,9 @@
 
 It drives one job from the job store to an end (done, paused, cancelled, stopped, failed) and
 survives every interruption by resuming from the store: a frame counts only once its file is on
-disk and its sha256 is recorded, and is never captured twice. It never plans and never speaks
+disk and its sha256 is recorded, and is never captured twice. A camera that gives no frame is
+retried where the rig stands (CameraRetry); one that stays silent fails the capture stage, and
+`resume` goes on from that frame. It never plans and never speaks
 MQTT itself (the rig client does), and it never deletes a frame already written.
 """
 
@@ -16,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from hostd.cameras.base import Camera, CameraError
+from hostd.cameras.base import Camera, CameraError, CameraReadError
 from hostd.config import RigConfig
 from hostd.dataset import ScanSink, sha256_file  # ScanSink: the scans' dataset sink, from here as before
 from hostd.errors import HostdError
@@ -46,6 +48,27 @@ _AT_POSE_DEG = 0.05
 _STATE_WAIT_S = 2.0  # real seconds for the state after `arrived` to say idle at the pose
 
 
+@dataclass(frozen=True)
+class CameraRetry:
+    """How a grab that gave no frame (CameraReadError) is retried at the same pose: `tries`
+    grabs in all, the first wait `first` s, each next one `factor` times longer, at most `cap`.
+    The defaults give a USB camera ~3 s to come back from a hiccup (each try after a failed
+    read opens the device again), well under what a person checking the cable would take."""
+
+    tries: int = 5
+    first: float = 0.1
+    factor: float = 3.0
+    cap: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.tries < 1 or self.first < 0 or self.factor < 1 or self.cap < 0:
+            raise ValueError(f"camera retry needs tries >= 1, first >= 0, factor >= 1, cap >= 0: {self}")
+
+    def waits(self) -> list[float]:
+        """The seconds slept before each try after the first."""
+        return [min(self.cap, self.first * self.factor ** k) for k in range(self.tries - 1)]
+
+
 class ScanAborted(HostdError):
     """The scan ended before its last frame; ``state`` is the job state to record."""
 
@@ -72,8 +95,10 @@ class Sequencer:
 
     def __init__(self, store: JobStore, rig: Any, camera: Camera,
                  sink_factory: Callable[[Job, Camera], Any], rig_config: RigConfig | None = None,
-                 progress: Callable[[dict[str, Any]], None] | None = None) -> None:
+                 progress: Callable[[dict[str, Any]], None] | None = None,
+                 camera_retry: CameraRetry | None = None) -> None:
         self.store, self.rig, self.camera = store, rig, camera
+        self.camera_retry = camera_retry or CameraRetry()
         self.sink_factory = sink_factory
         self.cfg = rig_config or RigConfig()
         self.progress = progress or (lambda info: None)
@@ -261,6 +286,8 @@ class Sequencer:
                  extra={"job": job.id, "state": "running", "done": job.written, "total": job.total})
         try:
             sink = self.sink_factory(job, self.camera)
+            if isinstance(sink, ScanSink) and sink.rig_id is None:
+                sink.rig_id = self.rig.rig_id  # the dataset records its rig, which a calibration checks
             with self.camera.scan(job.id):  # no live-view frame while the scan captures
                 self._run(job, sink, control)
         except ScanAborted as exc:
@@ -341,8 +368,8 @@ class Sequencer:
             t_arrived = time.monotonic()
             why = self._at_pose(pose)
             if why is None:
-                capture = self.camera.capture(float(arrived.get("arc", pose.arc)),
-                                              float(arrived.get("table", pose.table)))
+                capture = self._grab(pose, control, job, float(arrived.get("arc", pose.arc)),
+                                     float(arrived.get("table", pose.table)))
                 try:
                     changed = self._config_change()
                 except RigError as exc:
@@ -360,6 +387,43 @@ class Sequencer:
             self._check(control)
         raise ScanAborted("paused", f"pose {pose.index}: {why} at every one of "
                           f"{_MAX_ATTEMPTS_PER_POSE} captures; resume the job to retry")
+
+    def _grab(self, pose: Pose, control: JobControl, job: Job, arc: float, table: float) -> Any:
+        """One frame from the camera, retried by `camera_retry` while it gives none; the rig
+        is not moved meanwhile. A camera still silent after the last try fails the capture
+        stage (every earlier frame kept; `resume` starts again at this pose)."""
+        waits = self.camera_retry.waits()
+        t0 = time.monotonic()
+        for attempt in range(len(waits) + 1):
+            try:
+                capture = self.camera.capture(arc, table)
+            except CameraReadError as exc:
+                last = exc
+                if attempt == len(waits):
+                    break
+                log.warning("pose %d: %s; trying again in %.1f s (%d of %d)", pose.index, exc,
+                            waits[attempt], attempt + 2, len(waits) + 1,
+                            extra={"job": job.id, "index": pose.index, "reason": str(exc)})
+                self._report(job, "waiting", note=f"camera {self.camera.name}: no frame; trying again")
+                self._sleep(control, waits[attempt])
+                continue
+            if attempt:
+                log.info("pose %d: camera %s answered again after %d failed grabs", pose.index,
+                         self.camera.name, attempt, extra={"job": job.id, "index": pose.index})
+            return capture
+        raise ScanAborted("failed", f"camera {self.camera.name} not answering ({last}; "
+                          f"{len(waits) + 1} tries in {time.monotonic() - t0:.1f} s): check the "
+                          f"cable, then resume the job; frame {pose.index} is taken next")
+
+    def _sleep(self, control: JobControl, seconds: float) -> None:
+        """Wait, ending early (ScanAborted) on a pause, cancel or shutdown."""
+        deadline = time.monotonic() + seconds
+        while True:
+            self._check(control)
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            control.cancel.wait(min(left, 0.05))
 
     def _motion_seconds(self, frm: tuple[float, float], to: tuple[float, float]) -> float:
         from hostd.planner import pose_time

@@ -1,6 +1,6 @@
 """Cameras: the USB camera's V4L2 handling and settings against a device double (the hardware
 edge), the sim camera rendering the real simulated world at the pose it is given (and its
-exposure setting), and the lock a scan holds the camera by."""
+exposure setting), a lost USB device opened again, and the lock a scan holds the camera by."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hostd.cameras import make_camera
-from hostd.cameras.base import CameraBusy, CameraError, CameraSettingError
+from hostd.cameras.base import CameraBusy, CameraError, CameraReadError, CameraSettingError
 from hostd.cameras.sim import SimCamera
 from hostd.cameras.usb import V4L2_EXPOSURE_MANUAL, UsbCamera
 from hostd.config import CameraConfig
@@ -103,12 +103,38 @@ def test_usb_camera_refuses_a_resolution_it_cannot_deliver():
 
 
 def test_usb_camera_that_cannot_open_or_stops_giving_frames_says_so():
-    with pytest.raises(CameraError, match="cannot be opened"):
+    with pytest.raises(CameraReadError, match="cannot be opened"):
         UsbCamera(3, opener=lambda d: FakeV4L2(opened=False)).open()
     dev = FakeV4L2(fail_after=6)
     cam = UsbCamera(0, warmup_frames=5, drain_frames=4, opener=lambda d: dev).open()
-    with pytest.raises(CameraError, match="stopped delivering frames"):
+    with pytest.raises(CameraReadError, match="stopped delivering frames"):
         cam.capture(0, 0)
+
+
+def test_usb_camera_that_loses_its_device_raises_a_read_error_and_opens_it_again_next_time():
+    devices = [FakeV4L2(fail_after=6), FakeV4L2(opened=False), FakeV4L2()]
+    opened = []
+
+    def opener(device):
+        opened.append(devices[len(opened)])
+        return opened[-1]
+
+    cam = UsbCamera(0, warmup_frames=5, drain_frames=0, opener=opener).open()
+    cam.capture(0, 0)  # read 6
+    with pytest.raises(CameraReadError, match=r"USB camera 0 gave no frame \(capture\)"):
+        cam.capture(0, 0)
+    assert not devices[0].opened  # the dead handle is let go
+    with pytest.raises(CameraReadError, match="USB camera 0 cannot be opened"):
+        cam.capture(0, 0)  # the cable still out
+    frame = cam.capture(0, 0)  # plugged back in: opened again, warmed up, a frame
+    assert len(opened) == 3 and devices[2].reads == 6 and frame.rgb.shape == (480, 640, 3)
+    assert cam.name == "usb 0"
+
+
+def test_usb_camera_never_opened_is_not_opened_by_a_capture():
+    with pytest.raises(CameraError, match="USB camera 0 is not open") as err:
+        UsbCamera(0, opener=lambda d: FakeV4L2()).capture(0, 0)
+    assert not isinstance(err.value, CameraReadError)
 
 
 def test_sim_camera_renders_the_world_at_the_reported_pose():

@@ -22,6 +22,12 @@ class CameraError(HostdError):
     """A camera that cannot open or deliver a frame; the scan pauses on it."""
 
 
+class CameraReadError(CameraError):
+    """The camera gave no frame: a failed read, or a device gone that does not open again (a
+    pulled cable, a USB hiccup). Every camera raises this one type for it, so the sequencer can
+    tell it from a camera set up wrong, and retry it."""
+
+
 class CameraBusy(CameraError):
     """A scan holds the camera (`owner`: its job id, None when it was another live-view
     frame); a live view or a setting must wait."""
@@ -96,6 +102,11 @@ class Camera:
     """Base class; ``capture(arc, table)`` gets the pose the rig *reported* after arriving."""
 
     kind = "base"
+
+    @property
+    def name(self) -> str:
+        """The camera as messages name it ("sim", "usb /dev/video0")."""
+        return self.kind
 
     def open(self) -> "Camera":
         return self
@@ -184,6 +195,9 @@ class Camera:
         raise CameraSettingError(f"the {self.kind} camera has no settings")
 
     def capture(self, arc: float, table: float) -> Capture:
+        """One frame at the pose the rig reported; CameraReadError when no frame came (the
+        caller may try again: a camera whose device went away opens it again on the next
+        call, so a cable plugged back in is found without a restart)."""
         raise NotImplementedError
 
     def close(self) -> None:

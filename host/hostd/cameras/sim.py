@@ -6,30 +6,69 @@ images come from where the camera really is (hostd.geometry.TrueRig: the true ra
 zeros, servo response, backlash and lens), while `intrinsics` stays the configured camera; each
 capture's info carries the truth (`truth`) for the dataset's transforms_true.json. Its one
 setting is an exposure in stops: the world's light is scaled by 2 ** stops, the room's colour in
-the dataset's `background` with it. It never moves the rig and never writes files.
+the dataset's `background` with it. With `fault_file` it has a cable to pull, for tests and
+the soak: while that file exists its reads fail as a USB camera's do (CameraReadError), every
+one (`unplugged`, or an empty file) or the next N after each write of the file (`glitch N`).
+It never moves the rig and never writes files.
 """
 
 from __future__ import annotations
 
+import os
 import time
+from pathlib import Path
 from typing import Any
 
-from hostd.cameras.base import Camera, Capture, Control
+from hostd.cameras.base import Camera, CameraError, CameraReadError, Capture, Control
 from hostd.geometry import Intrinsics, RigErrors, RigGeometry, TrueRig, camera_to_world
 
 
 EXPOSURE = Control("exposure", "Exposure", lo=-3.0, hi=3.0, step=0.1, unit="stops")
 
 
+class FaultFile:
+    """The sim camera's cable: `fail()` says why this read fails, or None. The file is read at
+    each call; `glitch N` makes the next N reads fail once per version of the file (a new write,
+    best by rename, is a new glitch), after which reads succeed while it stays."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self._version: tuple | None = None
+        self._left = 0
+
+    def fail(self) -> str | None:
+        try:
+            st = os.stat(self.path)
+            text = self.path.read_text(errors="replace")[:64].strip()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:  # the file is there but unreadable: as good as a pulled cable
+            return f"unplugged: {self.path} ({exc.strerror})"
+        if text in ("", "unplugged"):
+            return f"unplugged: {self.path}"
+        word, _, count = text.partition(" ")
+        if word != "glitch" or not count.strip().isdigit() or int(count) < 1:
+            raise CameraError(f"sim.camera_fault_file {self.path} says {text!r}; write 'unplugged' "
+                              "or 'glitch N' (N >= 1) in it, or remove it")
+        version = (st.st_ino, st.st_mtime_ns, st.st_size, text)
+        if version != self._version:
+            self._version, self._left = version, int(count)
+        if self._left <= 0:
+            return None
+        self._left -= 1
+        return f"glitch, {int(count) - self._left} of {int(count)}: {self.path}"
+
+
 class SimCamera(Camera):
     """``object_name`` picks the simulated object and ``seed`` its member of the family;
-    ``noise`` adds read noise like a real sensor; ``true_errors`` makes the rig imperfect."""
+    ``noise`` adds read noise like a real sensor; ``true_errors`` makes the rig imperfect;
+    ``fault_file`` (a path, "" for none) fails its reads on cue (FaultFile)."""
 
     kind = "sim"
 
     def __init__(self, width: int = 640, height: int = 480, seed: int = 0, noise: bool = True,
                  geometry: RigGeometry | None = None, object_name: str = "gear",
-                 true_errors: RigErrors | None = None) -> None:
+                 true_errors: RigErrors | None = None, fault_file: Path | str = "") -> None:
         from hostd.simworld.objects import make_object
 
         self.width, self.height, self.seed, self.noise = width, height, seed, noise
@@ -39,6 +78,7 @@ class SimCamera(Camera):
         self._world = None
         self._frames = 0
         self.exposure_stops = 0.0
+        self.fault = FaultFile(fault_file) if fault_file else None
 
     def open(self) -> "SimCamera":
         if self._world is None:
@@ -51,6 +91,9 @@ class SimCamera(Camera):
         from hostd.simworld.scene import RenderOptions
 
         self.open()
+        why = self.fault.fail() if self.fault else None
+        if why:  # before anything counts: a failed read leaves the next frame as it would be
+            raise CameraReadError(f"sim camera gave no frame ({why})")
         # The reported pose can sit a hair outside the soft limits (step rounding).
         info: dict[str, Any] = {"camera": "sim", "seed": self.seed}
         if self.true_rig is None:

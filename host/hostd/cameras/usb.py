@@ -3,7 +3,8 @@
 It owns the device handle only; it never moves the rig, and it never hands out a frame that
 was exposed while the rig was still moving (buffered frames are drained first). Its settings
 are the V4L2 controls OpenCV reaches (exposure, focus, gain, white balance and their automatic
-modes), each only where the driver answers for it.
+modes), each only where the driver answers for it. A failed read (a pulled cable, a USB hiccup)
+releases the handle and raises CameraReadError; the next capture opens the device again.
 """
 
 from __future__ import annotations
@@ -14,7 +15,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from hostd.cameras.base import Camera, CameraBusy, CameraError, CameraSettingError, Capture, Control
+from hostd.cameras.base import (
+    Camera,
+    CameraBusy,
+    CameraError,
+    CameraReadError,
+    CameraSettingError,
+    Capture,
+    Control,
+)
 from hostd.geometry import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -71,14 +80,19 @@ class UsbCamera(Camera):
         self.exposure_locked = False
         self._controls: dict[str, Control] = {}
         self._known: dict[str, Any] = {}
+        self._lost = False  # the device went away mid-use: capture opens it again
+
+    @property
+    def name(self) -> str:
+        return f"usb {self.device}"
 
     def open(self) -> "UsbCamera":
         import cv2
 
         cap = self._opener(self.device)
         if cap is None or not cap.isOpened():
-            raise CameraError(f"USB camera {self.device} cannot be opened (is it plugged in, "
-                              "and is the user in the `video` group?)")
+            raise CameraReadError(f"USB camera {self.device} cannot be opened (is it plugged in, "
+                                  "and is the user in the `video` group?)")
         cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
         cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
         # One buffered frame where the driver allows it; draining covers the rest.
@@ -91,6 +105,7 @@ class UsbCamera(Camera):
         self._cap = cap
         for _ in range(self.warmup_frames):
             self._read("warm-up")
+        self._lost = False
         if self.exposure is not None:
             ok = cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, V4L2_EXPOSURE_MANUAL)
             ok = cap.set(cv2.CAP_PROP_EXPOSURE, float(self.exposure)) and ok
@@ -161,17 +176,28 @@ class UsbCamera(Camera):
     def _read(self, why: str) -> np.ndarray:
         ok, frame = self._cap.read()
         if not ok or frame is None:
-            raise CameraError(f"USB camera {self.device} gave no frame ({why}); check the cable")
+            self._drop()
+            raise CameraReadError(f"USB camera {self.device} gave no frame ({why})")
         return frame
+
+    def _drop(self) -> None:
+        """Let go of a handle that failed a read: V4L2 does not deliver again on a handle whose
+        device went away, so the next capture opens the device afresh."""
+        self.close()
+        self._lost = True
 
     def capture(self, arc: float, table: float) -> Capture:
         import cv2
 
         if self._cap is None:
-            raise CameraError(f"USB camera {self.device} is not open")
+            if not self._lost:
+                raise CameraError(f"USB camera {self.device} is not open")
+            log.info("USB camera %s: opening it again after a failed read", self.device)
+            self.open()
         for _ in range(self.drain_frames):
             if not self._cap.grab():
-                raise CameraError(f"USB camera {self.device} stopped delivering frames")
+                self._drop()
+                raise CameraReadError(f"USB camera {self.device} stopped delivering frames")
         t = time.time()
         bgr = self._read("capture")
         if bgr.shape[:2] != (self.height, self.width):
