@@ -32,6 +32,12 @@ OUTPUTS = {"volume": ("rgb", "depth", "opacity"), "raymarcher": ("rgb", "depth")
 METADATA_KEY = "arcscan"
 FORMAT_VERSION = 1
 OPSET = 18
+# How the graphs are captured. "trace" (torch's TorchScript-based exporter) writes each of the three
+# graphs in about a second; "dynamo" (torch.export) took ~10 s for each, with outputs equal to 1e-5
+# and the same onnxruntime speed (gear run, 19200 rays: Raymarcher 92.0 vs 92.3 ms, AVR 508 vs
+# 536 ms). The graphs have no data-dependent control flow, so a trace captures them whole; the ray
+# count stays dynamic either way. "dynamo" is kept for the day torch drops the TorchScript exporter.
+EXPORTERS = ("trace", "dynamo")
 
 
 class VolumeGraph(nn.Module):
@@ -136,34 +142,61 @@ def metadata(spec: PreviewSpec, renderer: str) -> dict[str, Any]:
     return meta
 
 
-def export_graph(graph: nn.Module, renderer: str, meta: dict[str, Any], path: Path, scene: SceneBox) -> Path:
-    """Export one graph with a dynamic ray count and write it (metadata included) atomically."""
+def _without_extra_state(module: nn.Module, state: dict, prefix: str, local_metadata: dict) -> None:
+    """State-dict hook: the trace reads the graph's state dict as tensors, and a field's extra state
+    (its sampling generator, saved for resuming) is a dict."""
+    for key in [k for k in state if k.endswith("_extra_state")]:
+        del state[key]
+
+
+def capture_graph(graph: nn.Module, renderer: str, scene: SceneBox, exporter: str = "trace") -> Any:
+    """The ONNX ModelProto of one graph with a dynamic ray count (`exporter`: see EXPORTERS)."""
+    import io
+
     import onnx
 
+    if exporter not in EXPORTERS:
+        raise RadianceError(f"unknown ONNX exporter {exporter!r}; choose from {', '.join(EXPORTERS)}")
     origins, directions = example_rays(scene)
-    n = torch.export.Dim("n_rays", min=1)
-    t = time.monotonic()
-    # The exporter's passes log every folded initializer at INFO; keep the run's log readable.
-    logging.getLogger("onnx_ir").setLevel(logging.WARNING)
-    logging.getLogger("onnxscript").setLevel(logging.WARNING)
+    names = {"input_names": ["origins", "directions"], "output_names": list(OUTPUTS[renderer]),
+             "opset_version": OPSET, "verbose": False}
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        if exporter == "trace":
+            hook = graph.register_state_dict_post_hook(_without_extra_state)
+            try:
+                buffer = io.BytesIO()
+                torch.onnx.export(graph, (origins, directions), buffer, dynamo=False,
+                                  dynamic_axes={"origins": {0: "n_rays"}, "directions": {0: "n_rays"}}, **names)
+            finally:
+                hook.remove()
+            return onnx.load_from_string(buffer.getvalue())
+        # The exporter's passes log every folded initializer at INFO; keep the run's log readable.
+        logging.getLogger("onnx_ir").setLevel(logging.WARNING)
+        logging.getLogger("onnxscript").setLevel(logging.WARNING)
+        n = torch.export.Dim("n_rays", min=1)
         program = torch.onnx.export(
             graph,
             (origins, directions),
             dynamo=True,
-            input_names=["origins", "directions"],
-            output_names=list(OUTPUTS[renderer]),
             dynamic_shapes={"origins": {0: n}, "directions": {0: n}},
-            opset_version=OPSET,
             # The exporter's own optimiser took 3x as long to write these graphs and they then
             # rendered ~30 % slower in onnxruntime (which folds and fuses at load anyway), with
             # identical outputs (Raymarcher and AVR of a spokes scan: 90/131 s vs 33/36 s to export,
             # 474/2735 ms vs 329/2015 ms a 160x120 frame).
             optimize=False,
-            verbose=False,
+            **names,
         )
-    model = program.model_proto
+        return program.model_proto
+
+
+def export_graph(graph: nn.Module, renderer: str, meta: dict[str, Any], path: Path, scene: SceneBox,
+                 exporter: str = "trace") -> Path:
+    """Export one graph with a dynamic ray count and write it (metadata included) atomically."""
+    import onnx
+
+    t = time.monotonic()
+    model = capture_graph(graph, renderer, scene, exporter)
     props = {METADATA_KEY: json.dumps(meta)}
     # Flat keys too, so a tool that only lists metadata strings sees the essentials.
     props.update({
@@ -182,14 +215,16 @@ def export_graph(graph: nn.Module, renderer: str, meta: dict[str, Any], path: Pa
     return path
 
 
-def export_previews(spec: PreviewSpec, out_dir: Path, renderers: tuple[str, ...] = RENDERERS) -> dict[str, Path]:
+def export_previews(spec: PreviewSpec, out_dir: Path, renderers: tuple[str, ...] = RENDERERS,
+                    exporter: str = "trace") -> dict[str, Path]:
     """Write out_dir/{volume,raymarcher,avr}.onnx (or the `renderers` named); returns the paths."""
     unknown = sorted(set(renderers) - set(RENDERERS))
     if unknown:
         raise RadianceError(f"unknown renderer(s) {', '.join(unknown)}; choose from {', '.join(RENDERERS)}")
     out_dir = Path(out_dir)
     graphs = build_graphs(spec)
-    return {r: export_graph(graphs[r], r, metadata(spec, r), out_dir / f"{r}.onnx", spec.scene) for r in renderers}
+    return {r: export_graph(graphs[r], r, metadata(spec, r), out_dir / f"{r}.onnx", spec.scene, exporter)
+            for r in renderers}
 
 
 # -- run directories ---------------------------------------------------------------------------
@@ -279,6 +314,7 @@ def export_run(
     volume_samples: int | None = None,
     renderers: tuple[str, ...] = RENDERERS,
     timings_out: dict[str, float] | None = None,
+    exporter: str = "trace",
 ) -> dict[str, Path]:
     """Fit the previews on RUN's trained field if needed (RUN/previews/raymarcher.pt), then write
     RUN/onnx/{volume,raymarcher,avr}.onnx. `timings_out`, if given, receives the seconds of each
@@ -335,7 +371,7 @@ def export_run(
     }
     spec = PreviewSpec(point_field, marcher, dataset.scene, tuple(dataset.background), int(baseline["samples"]), avr, info)
     t = time.monotonic()
-    paths = export_previews(spec, layout.onnx_dir, renderers)
+    paths = export_previews(spec, layout.onnx_dir, renderers, exporter)
     timings = {**timings, "graphs_s": round(time.monotonic() - t, 1), "total_s": round(time.monotonic() - t_export, 1)}
     log.info("export of %s: %s", run_dir, ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items()))
     if timings_out is not None:

@@ -91,6 +91,24 @@ def test_graphs_that_skip_empty_rays_run_when_every_ray_or_none_is_empty(exporte
     assert np.all(depth < SCENE.far - 0.5)
 
 
+def test_the_dynamo_exporter_writes_the_same_graph_as_the_trace(exported):
+    """The trace is the default (seconds, not minutes); torch.export stays selectable for the day the
+    TorchScript exporter goes, and must give the same renders."""
+    from radiance.errors import RadianceError
+    from radiance.export import capture_graph
+
+    _, paths, graphs, spec = exported
+    traced = ort.InferenceSession(str(paths["raymarcher"]), providers=["CPUExecutionProvider"])
+    model = capture_graph(graphs["raymarcher"], "raymarcher", spec.scene, exporter="dynamo")
+    dynamo = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    o, d = _random_rays(300, 5)
+    feed = {"origins": o.numpy(), "directions": d.numpy()}
+    for a, b in zip(traced.run(None, feed), dynamo.run(None, feed)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=TOL)
+    with pytest.raises(RadianceError, match="unknown ONNX exporter 'jit'; choose from trace, dynamo"):
+        capture_graph(graphs["raymarcher"], "raymarcher", spec.scene, exporter="jit")
+
+
 def test_origins_and_directions_stay_separate_inputs(exported):
     """torch.export merges example inputs that are the same tensor; the graph would then read one
     array for both. Feeding rays whose origins differ from their directions proves it did not."""

@@ -13,7 +13,7 @@ import torch
 
 from radiance.distill import FitConfig
 from radiance.errors import RadianceError
-from radiance.export import RENDERERS, export_run
+from radiance.export import EXPORTERS, RENDERERS, export_run
 from radiance.renderers.avr import AVRConfig
 from radiance.renderers.raymarcher import RaymarcherConfig
 
@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="march steps never pass an occupied cell of the feature volume "
                         f"(default {'on' if RaymarcherConfig.bounded else 'off'})")
     p.add_argument("--only", default=",".join(RENDERERS), help="comma-separated renderers to export (default all)")
+    p.add_argument("--onnx-exporter", choices=EXPORTERS, default="trace",
+                   help="how the graphs are captured: traced (default, about a second a graph) or by "
+                        "torch.export (dynamo, ~10x slower, same renders)")
     p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
     p.add_argument("--json", action="store_true", help="print {renderer: path} as one JSON line (for services)")
 
@@ -97,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
     timings: dict[str, float] = {}
     paths = export_run(args.run, refit=args.refit, fit=fit, marcher_config=marcher,
                        avr=avr, volume_samples=args.volume_samples,
-                       renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()), timings_out=timings)
+                       renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()), timings_out=timings,
+                       exporter=args.onnx_exporter)
     if args.json:
         print(json.dumps({"onnx": {name: str(path) for name, path in paths.items()}, "timings": timings}))
         return 0
