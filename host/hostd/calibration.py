@@ -62,6 +62,9 @@ class RigCalibration:
     sigma: dict[str, float]
     held: dict[str, str]
     report: dict[str, Any] = field(default_factory=dict)
+    rig: str | None = None  # the rig id the scan was taken on (the calibration file records it)
+    # The geometry the rig was built to, that its errors are against (the simulator holds it).
+    base: dict[str, Any] | None = None
 
     @property
     def errors(self) -> RigErrors:
@@ -72,8 +75,9 @@ class RigCalibration:
 
     @property
     def geometry(self) -> RigGeometry:
-        """The configured geometry with the fit applied (backlash is not part of the kinematics:
-        a pose from (arc, table) alone cannot know the direction the axis came from)."""
+        """The configured geometry with the fit applied. The backlash is the whole lost motion
+        (the model replays the scan without the believed geometry's own), so it replaces it; a
+        pose applies it with the direction its axis came from (`camera_to_world`'s approach)."""
         g, v = self.believed, self.values
         if g.servo_gain or g.servo_curve_deg:
             raise CalibrationError("rig calibrate: the scan's geometry already has a servo response; "
@@ -81,7 +85,9 @@ class RigCalibration:
         x, y, z = g.arc_centre_mm
         return replace(g, arc_zero_deg=g.arc_zero_deg + v["arc_zero_deg"],
                        arc_centre_mm=(x + v["arc_centre_x_mm"], y + v["arc_centre_y_mm"], z),
-                       servo_gain=v["servo_gain"], servo_curve_deg=v["servo_curve_deg"])
+                       servo_gain=v["servo_gain"], servo_curve_deg=v["servo_curve_deg"],
+                       arc_backlash_deg=max(v["arc_backlash_deg"], 0.0),
+                       servo_backlash_deg=max(v["servo_backlash_deg"], 0.0), calibration=None)
 
 
 def _model(believed: RigGeometry, p: np.ndarray, angles: list[tuple[float, float]]) -> np.ndarray:
@@ -287,21 +293,26 @@ def write_config(out: Path | str, geometry: RigGeometry, calibration: dict[str, 
 
 def calibration_table(cal: RigCalibration, scan: str, poses: str) -> dict[str, Any]:
     """The `[calibration]` table: source, fitted deltas and their 1-sigma, what was held, backlash."""
+    if not cal.rig:
+        raise CalibrationError(f"rig calibrate: {scan} records no rig id (arcscan.rig); give the rig it was "
+                               f"taken on with --rig ID (hostd refuses a calibration of another rig)")
     return {
-        "scan": scan, "poses": poses, "views": cal.report["views"], "views_used": cal.report["used"],
+        "rig": cal.rig, "scan": scan, "poses": poses, "views": cal.report["views"], "views_used": cal.report["used"],
         "residual_centre_mm": cal.report["residual"]["centre_mm_median"],
         "residual_rotation_deg": cal.report["residual"]["rotation_deg_median"],
-        "note": "fitted: deltas against the scan's geometry; arc_backlash_deg and servo_backlash_deg are not "
-                "applied by the kinematics (they depend on the direction each axis came from)",
+        "note": "fitted: deltas against the scan's geometry, except the backlash (the whole lost motion, applied "
+                "with each move's direction); base_geometry: what the rig was built to",
         "fitted": {k: v for k, v in cal.values.items() if k not in cal.held},
         "sigma": {k: v for k, v in cal.sigma.items() if k not in cal.held},
         "held": dict(cal.held),
+        "base_geometry": cal.base or cal.believed.to_dict(),
     }
 
 
-def calibrate_scan(folder: Path | str, poses: str | None = None) -> tuple[RigCalibration, Path]:
+def calibrate_scan(folder: Path | str, poses: str | None = None, rig: str | None = None) -> tuple[RigCalibration, Path]:
     """Fit the rig to a scan's refined poses (`poses`, default transforms_refined.json; only
-    the views it marks registered count). Returns the fit and the poses file it used."""
+    the views it marks registered count). `rig`: the rig id, where the scan records none (a
+    synthesised one); refused when it records another. Returns the fit and the poses file it used."""
     from hostd.dataset import DatasetError, load_dataset
     from hostd.geometry import GeometryError
     from hostd.poses_refine import REFINED
@@ -327,6 +338,16 @@ def calibrate_scan(folder: Path | str, poses: str | None = None) -> tuple[RigCal
         believed = RigGeometry.from_dict(dataset.meta["geometry"])
     except GeometryError as exc:
         raise CalibrationError(f"{folder}: arcscan.geometry: {exc}") from None
+    recorded = dataset.meta.get("rig")
+    source_kind = dataset.meta.get("source")
+    if recorded is None and isinstance(source_kind, dict) and source_kind.get("kind") == "synth":
+        recorded = "sim"  # `arcscan synth` renders the simulated rig, hostd's default rig id
+    if rig and recorded and rig != recorded:
+        raise CalibrationError(f"{folder}: the scan was taken on rig {recorded!r}, not {rig!r} (--rig)")
+    source = dataset.meta.get("calibration")
+    base = source.get("base") if isinstance(source, dict) else None
     targets = {f.file_path: f.transform_matrix for f in refined.frames
                if f.arcscan.get("refine", {}).get("registered", True)}
-    return fit_rig(dataset.frames, targets, believed), path
+    cal = fit_rig(dataset.frames, targets, believed)
+    cal.rig, cal.base = rig or recorded, base if isinstance(base, dict) else None
+    return cal, path

@@ -361,9 +361,14 @@ def check(config: Config) -> Config:
         from hostd.geometry import RigGeometry
 
         try:
-            RigGeometry.from_dict(config.geometry)
+            geometry = RigGeometry.from_dict(config.geometry)
         except HostdError as exc:
             raise ConfigError(f"[geometry]: {exc}") from None
+        source = geometry.calibration
+        if source and source["rig"] != config.rig.id:
+            raise ConfigError(f"[geometry]: geometry.calibration: {source['path']}: [calibration] rig is "
+                              f"{source['rig']!r}, but this hostd drives rig {config.rig.id!r} (rig.id); "
+                              f"calibrate this rig, or point at its own calibration")
     return config
 
 
@@ -387,6 +392,10 @@ def load(path: Path | str | None = None, data_dir: Path | str | None = None,
         if data_dir is not None:
             table.pop("data_dir", None)  # the command line wins
         _apply(config, table, f"{candidate.name}: ")
+        calibration = config.geometry.get("calibration")
+        if isinstance(calibration, str) and not Path(calibration).expanduser().is_absolute():
+            # A calibration file beside the config is named relative to it, not to where hostd starts.
+            config.geometry = {**config.geometry, "calibration": str(candidate.parent / calibration)}
         break
     if overrides:
         _apply(config, overrides, "")

@@ -417,20 +417,30 @@ def write_scan_index(folder: Path | str, intrinsics: Intrinsics, geometry: Any, 
     `table_cmd`, `captured_at`, `alpha_path`/`alpha_sha256` when there is an alpha; further
     `info` keys go into the frame's arcscan block, except `truth` (the true pose and angles
     `ScanSink` keeps), which goes to transforms_true.json when `truth` is given. The pose
-    comes from the reported angles. Every image is checked against its sha256 first, so the
-    index is written last and only over intact frames.
+    comes from the reported angles; with a geometry that has backlash, also from the direction
+    each axis approached them from, replayed over the frames in index (capture) order (recorded
+    as the frame's `approach`). Every image is checked against its sha256 first, so the index is
+    written last and only over intact frames.
     """
-    from hostd.geometry import RigGeometry, camera_to_world
+    from hostd.geometry import RigGeometry, approach_directions, camera_to_world
 
     folder = Path(folder)
     geometry = geometry or RigGeometry()
-    entries, true_frames, highest = [], [], -1
-    for row in sorted(rows, key=lambda r: r.index):
+    rows = sorted(rows, key=lambda r: r.index)
+    for row in rows:
         if not row.file or not row.sha256:
             raise DatasetError(f"{folder}: frame {row.index} was never written; resume the scan first")
+    reported = [(float((row.info or {}).get("arc", row.arc)), float((row.info or {}).get("table", row.table)))
+                for row in rows]
+    lash = bool(geometry.arc_backlash_deg or geometry.servo_backlash_deg)
+    approaches = approach_directions(reported) if lash else [None] * len(rows)
+    entries, true_frames, highest = [], [], -1
+    for row, (arc, table), approach in zip(rows, reported, approaches):
         info = dict(row.info or {})
-        arc, table = float(info.pop("arc", row.arc)), float(info.pop("table", row.table))
-        c2w = camera_to_world(arc, table, geometry, check_limits=False)
+        info.pop("arc", None), info.pop("table", None)
+        if approach is not None:
+            info["approach"] = list(approach)
+        c2w = camera_to_world(arc, table, geometry, check_limits=False, approach=approach)
         _check_image(folder / row.file, f"frame {row.index}", intrinsics, row.sha256)
         files = {"file_path": str(row.file), "sha256": row.sha256}
         for key in ("alpha_path", "alpha_sha256"):
@@ -463,12 +473,13 @@ class ScanSink:
     simulated imperfect rig, transforms_true.json) at `finish`, from the job store's rows, so a
     folder without an index is an unfinished scan."""
 
-    def __init__(self, scan_dir: Path | str, camera: Any, geometry: Any = None) -> None:
+    def __init__(self, scan_dir: Path | str, camera: Any, geometry: Any = None, rig_id: str | None = None) -> None:
         from hostd.geometry import RigGeometry
 
         self.scan_dir = Path(scan_dir)
         self.camera = camera
         self.geometry = geometry or RigGeometry()
+        self.rig_id = rig_id  # recorded as arcscan.rig, so a calibration from this scan knows its rig
         self.truth: Truth | None = camera.truth()
         self._writer = DatasetWriter(self.scan_dir, camera.intrinsics, [], {}, 0)
 
@@ -491,9 +502,15 @@ class ScanSink:
         return files["file_path"], files["sha256"], info
 
     def finish(self, rows: list[Any]) -> Path:
-        """transforms.json, written last, with poses from the *reported* angles."""
-        return write_scan_index(self.scan_dir, self.camera.intrinsics, self.geometry, rows,
-                                meta={"camera": self.camera.kind, "source": "hostd", **self.camera.scene_info()},
+        """transforms.json, written last, with poses from the *reported* angles (and, where the
+        geometry has backlash, the direction of each move); `calibration` names the calibration
+        file the geometry came from (path, sha256, rig)."""
+        meta: dict[str, Any] = {"camera": self.camera.kind, "source": "hostd", **self.camera.scene_info()}
+        if self.rig_id:
+            meta["rig"] = self.rig_id
+        if self.geometry.calibration:
+            meta["calibration"] = dict(self.geometry.calibration)
+        return write_scan_index(self.scan_dir, self.camera.intrinsics, self.geometry, rows, meta=meta,
                                 truth=self.truth)
 
 

@@ -180,7 +180,12 @@ class RigGeometry:
     * `servo_gain`, `servo_curve_deg`: the turntable servo's response, as `arcscan rig calibrate`
       fits it: the true table angle is t (1 + gain) + curve sin(pi (t - min) / (max - min)) + the
       zero, for a reported t (`servo_angle`); both 0 on an ideal servo.
+    * `arc_backlash_deg`, `servo_backlash_deg`: each axis's lost motion; the axis stops half of
+      it short of the target in the direction it came from, so a pose knows it only with that
+      direction (`camera_to_world`'s `approach`, `approach_directions`); >= 0, 0 on an ideal rig.
     * `camera`: the intrinsics; `limits`: the motion limits (not a calibration).
+    * `calibration`: where the values came from when hostd's `[geometry] calibration = FILE`
+      named a file (`path`, `sha256`, `rig`); not a parameter (not compared, not in `to_dict`).
     """
 
     arc_radius_mm: float = 600.0
@@ -191,6 +196,9 @@ class RigGeometry:
     table_zero_deg: float = 0.0
     servo_gain: float = 0.0
     servo_curve_deg: float = 0.0
+    arc_backlash_deg: float = 0.0
+    servo_backlash_deg: float = 0.0
+    calibration: Mapping[str, Any] | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         c = tuple(self.arc_centre_mm)
@@ -198,8 +206,11 @@ class RigGeometry:
             raise GeometryError(f"geometry: arc_centre_mm must be [x, y, z], got {self.arc_centre_mm!r}")
         object.__setattr__(self, "arc_centre_mm", tuple(_finite("arc_centre_mm", v) for v in c))
         object.__setattr__(self, "arc_radius_mm", _finite("arc_radius_mm", self.arc_radius_mm, positive=True))
-        for name in ("arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg"):
+        for name in ("arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg", *_BACKLASH_KEYS):
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
+        for name in _BACKLASH_KEYS:
+            if getattr(self, name) < 0:
+                raise GeometryError(f"geometry: {name} is lost motion and must be >= 0, got {getattr(self, name)!r}")
         if not -0.5 < self.servo_gain < 0.5:
             raise GeometryError(f"geometry: servo_gain is a fraction and must be within (-0.5, 0.5), got {self.servo_gain!r}")
         # The response must keep rising across the travel, or a table angle has two readings.
@@ -238,6 +249,7 @@ class RigGeometry:
     def to_dict(self) -> dict[str, Any]:
         """Plain values for a dataset's metadata or a TOML file ([geometry] section)."""
         d = asdict(self)
+        d.pop("calibration")
         d["arc_centre_mm"] = list(self.arc_centre_mm)
         d["limits"] = self.limits.angles()
         return d
@@ -248,10 +260,18 @@ class RigGeometry:
 
         The camera is given by one of: `hfov_deg` (default 30), `focal_mm` + `sensor_width_mm`
         (+ `sensor_height_mm`), or a calibration `fl_x`, `fl_y`, `cx`, `cy` (+ `k1 k2 p1 p2`).
+        `calibration = FILE` alone instead: the `[geometry]` of a file `arcscan rig calibrate`
+        wrote (`load_calibration`), with where it came from in `calibration`.
         """
         table = dict(table)
+        if "calibration" in table:
+            others = sorted(set(table) - {"calibration"})
+            if others:
+                raise GeometryError(f"geometry: calibration names a file whose [geometry] is the whole geometry; "
+                                    f"remove {others[0]!r} (or edit the file) rather than giving both")
+            return load_calibration(table["calibration"])
         known = {"arc_radius_mm", "arc_centre_mm", "arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg",
-                 "camera", "limits"}
+                 *_BACKLASH_KEYS, "camera", "limits"}
         _refuse_unknown("geometry", table, known)
         camera = _camera_from_dict(dict(table.get("camera", {})))
         lim_t = dict(table.get("limits", {}))
@@ -261,10 +281,13 @@ class RigGeometry:
             kwargs["arc_radius_mm"] = table["arc_radius_mm"]
         if "arc_centre_mm" in table:
             kwargs["arc_centre_mm"] = tuple(table["arc_centre_mm"])
-        for name in ("arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg"):
+        for name in ("arc_zero_deg", "table_zero_deg", "servo_gain", "servo_curve_deg", *_BACKLASH_KEYS):
             if name in table:
                 kwargs[name] = table[name]
         return cls(**kwargs)
+
+
+_BACKLASH_KEYS = ("arc_backlash_deg", "servo_backlash_deg")
 
 
 def _refuse_unknown(where: str, table: Mapping[str, Any], known: set[str]) -> None:
@@ -315,6 +338,53 @@ def load_geometry(path: Path | str | None = None, section: str = "geometry") -> 
         raise GeometryError(f"{path}: {exc}") from None
 
 
+def load_calibration(path: Path | str) -> RigGeometry:
+    """The geometry of a calibration file (what `arcscan rig calibrate` writes: `[geometry]` and
+    a `[calibration]` record naming the `rig` it calibrates and the `base_geometry` the rig was
+    built to), with `calibration` set to its path, sha256, rig id and base. Every problem names
+    the file and the field."""
+    import hashlib
+
+    if not isinstance(path, (str, Path)) or not str(path):
+        raise GeometryError(f"geometry.calibration must be the path of a calibration file, got {path!r}")
+    path = Path(path).expanduser()
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise GeometryError(f"geometry.calibration: {path}: calibration file is missing") from None
+    except OSError as exc:
+        raise GeometryError(f"geometry.calibration: {path}: cannot read it ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise GeometryError(f"geometry.calibration: {path}: corrupt, not valid TOML ({exc})") from None
+    for section in ("geometry", "calibration"):
+        if not isinstance(data.get(section), dict):
+            raise GeometryError(f"geometry.calibration: {path}: no [{section}] table (not a file arcscan rig "
+                                f"calibrate wrote)")
+    rig = data["calibration"].get("rig")
+    if not isinstance(rig, str) or not rig:
+        raise GeometryError(f"geometry.calibration: {path}: [calibration] rig is missing (the rig id it calibrates; "
+                            f"arcscan rig calibrate --rig ID writes it)")
+    if "calibration" in data["geometry"]:
+        raise GeometryError(f"geometry.calibration: {path}: [geometry] calibration: a calibration file cannot "
+                            f"name another one")
+    try:
+        geometry = RigGeometry.from_dict(data["geometry"])
+    except GeometryError as exc:
+        raise GeometryError(f"geometry.calibration: {path}: [geometry] {str(exc).removeprefix('geometry: ')}") from None
+    record: dict[str, Any] = {"path": str(path.resolve()), "sha256": hashlib.sha256(raw).hexdigest(), "rig": rig}
+    base = data["calibration"].get("base_geometry")
+    if base is not None:
+        try:
+            RigGeometry.from_dict(base)
+        except (GeometryError, TypeError, ValueError) as exc:
+            raise GeometryError(f"geometry.calibration: {path}: [calibration.base_geometry] "
+                                f"{str(exc).removeprefix('geometry: ')}") from None
+        record["base"] = base
+    return replace(geometry, calibration=record)
+
+
 _IDEAL = RigGeometry()
 
 
@@ -342,9 +412,35 @@ def arc_direction(arc_deg: float, table_deg: float, geometry: RigGeometry | None
     return (-math.sin(a) * math.sin(t), -math.sin(a) * math.cos(t), math.cos(a))
 
 
+def backlash_shift(geometry: RigGeometry, approach: tuple[float, float] | None) -> tuple[float, float]:
+    """(arc, table) degrees each axis stops short by when it came from `approach` (+1 up, -1
+    down, per axis): half its lost motion against the direction moved; (0, 0) without `approach`."""
+    if approach is None:
+        return 0.0, 0.0
+    return -0.5 * geometry.arc_backlash_deg * approach[0], -0.5 * geometry.servo_backlash_deg * approach[1]
+
+
+def approach_directions(angles: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The direction (+1 / -1 per axis) each of the rig's (arc, table) stops was approached from,
+    visited in this order: an axis that does not move keeps the direction it last moved in, and
+    the first stop counts as approached upward (the simulated rig's rule, `TrueRig`)."""
+    out, last, direction = [], [None, None], [1.0, 1.0]
+    for stop in angles:
+        for axis in (0, 1):
+            value = float(stop[axis])
+            if last[axis] is not None and abs(value - last[axis]) > 1e-9:
+                direction[axis] = 1.0 if value > last[axis] else -1.0
+            last[axis] = value
+        out.append((direction[0], direction[1]))
+    return out
+
+
 def camera_to_world(arc_deg: float, table_deg: float, geometry: RigGeometry | None = None,
-                    check_limits: bool = True) -> np.ndarray:
+                    check_limits: bool = True, approach: tuple[float, float] | None = None) -> np.ndarray:
     """4x4 camera-to-world (OpenGL camera, metres) with the rig at (arc, table) degrees.
+
+    `approach` (each axis's direction of arrival, `approach_directions`) applies the geometry's
+    backlash; without it the pose is the one of an axis without lost motion.
 
     The limits apply to the angles given (the rig's); the pose to the true angles (plus the
     zeros). At table 0 the camera sits at arc_centre + Rx(arc) @ (0, 0, R), axes Rx(arc); the
@@ -355,10 +451,11 @@ def camera_to_world(arc_deg: float, table_deg: float, geometry: RigGeometry | No
     arc, table = _finite("arc", arc_deg), _finite("table", table_deg)
     if check_limits:
         g.limits.check(arc, table)
-    r_arc = rot_x(arc + g.arc_zero_deg)
+    lash_arc, lash_table = backlash_shift(g, approach)
+    r_arc = rot_x(arc + lash_arc + g.arc_zero_deg)
     centre = g.arc_centre_m
     position = centre + r_arc @ np.array([0.0, 0.0, g.arc_radius_mm / MM_PER_M])
-    r_table = rot_z(-(g.servo_angle(table) + g.table_zero_deg))
+    r_table = rot_z(-(g.servo_angle(table) + lash_table + g.table_zero_deg))
     c2w = np.eye(4)
     c2w[:3, :3] = r_table @ r_arc
     c2w[:3, 3] = r_table @ position
@@ -561,7 +658,11 @@ class TrueRig:
     def __init__(self, believed: RigGeometry, errors: RigErrors) -> None:
         self.believed = believed
         self.errors = errors
-        self.geometry = errors.apply(believed)
+        # The errors are against the geometry the rig was built to. A believed geometry from a
+        # calibration file names that one (its `base`), so calibrating changes what the rig is
+        # believed to be, never what it is.
+        base = (believed.calibration or {}).get("base")
+        self.geometry = errors.apply(believed if not base else RigGeometry.from_dict(base))
         self._last: list[float | None] = [None, None]
         self._direction = [1.0, 1.0]
 

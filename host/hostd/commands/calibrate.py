@@ -32,6 +32,9 @@ def register_rig(rig_sub: argparse._SubParsersAction) -> None:
                    help="refined poses file in the folder (default transforms_refined.json)")
     p.add_argument("--out", default=None, metavar="FILE",
                    help="geometry config to write, a new .toml file (default FOLDER/geometry_calibrated.toml)")
+    p.add_argument("--rig", default=None, metavar="ID",
+                   help="the rig id the scan was taken on, where the scan records none (a synthesised scan); "
+                        "hostd refuses a calibration of another rig")
     p.add_argument("--json", action="store_true", help="print the fit as one JSON object")
     p.set_defaults(func=run_rig_calibrate)
 
@@ -53,6 +56,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--geometry", default=None, metavar="FILE",
                    help="geometry config whose [geometry] the result keeps (e.g. a rig calibrate output)")
     p.add_argument("--out", required=True, metavar="FILE", help="geometry config to write, a new .toml file")
+    p.add_argument("--rig", default=None, metavar="ID",
+                   help="the rig id the camera is on (default: the --geometry file's [calibration] rig); "
+                        "hostd's [geometry] calibration = FILE needs it")
     p.add_argument("--json", action="store_true", help="print the fit as one JSON object")
     p.set_defaults(func=run_camera_calibrate)
 
@@ -60,8 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _header(what: str, source: str) -> str:
     now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     return (f"arcscan {what} from {source}, {now}\n"
-            "[geometry] is what the next scans read: copy it into hostd's config, or pass this file to\n"
-            "arcscan synth --geometry; [calibration] records the fit.")
+            "[geometry] is what the next scans read: hostd's [geometry] calibration = \"THIS FILE\", or\n"
+            "arcscan synth --geometry THIS FILE; [calibration] records the fit.")
 
 
 def run_rig_calibrate(args: argparse.Namespace) -> int:
@@ -69,10 +75,10 @@ def run_rig_calibrate(args: argparse.Namespace) -> int:
 
     folder = Path(args.folder)
     out = output_path(args.out or folder / CALIBRATED)  # refuse at once, not after the fit
-    cal, poses = calibrate_scan(folder, args.poses)
+    cal, poses = calibrate_scan(folder, args.poses, args.rig)
     geometry = cal.geometry
-    path = write_config(out, geometry, calibration_table(cal, str(folder), poses.name),
-                        _header("rig calibrate", str(folder)))
+    table = calibration_table(cal, str(folder), poses.name)  # refuses a scan without a rig id
+    path = write_config(out, geometry, table, _header("rig calibrate", str(folder)))
     if args.json:
         print(json.dumps({"written": str(path), "values": cal.values, "sigma": cal.sigma, "held": cal.held,
                           "report": cal.report, "geometry": geometry.to_dict()}))
@@ -87,7 +93,8 @@ def run_rig_calibrate(args: argparse.Namespace) -> int:
         print(f"{name:<22}{cal.values[name]:>+12.4f}{cal.sigma[name]:>10.4f}  {unit}")
     for name, why in cal.held.items():
         print(f"{name:<22}{'held':>12}{'':>10}  {why}")
-    print("backlash is recorded in [calibration], not applied to the poses (it depends on the direction moved)")
+    print(f"rig {cal.rig}: point hostd at it with [geometry] calibration = \"{path}\"; the backlash is applied "
+          f"with each move's direction")
     return 0
 
 
@@ -103,9 +110,19 @@ def run_camera_calibrate(args: argparse.Namespace) -> int:
         raise HostdError(f"--squares must be XxY (e.g. 7x5), got {args.squares!r}") from None
     board = Board(nx, ny, args.square_mm, args.marker_mm, args.dictionary)
     believed = load_geometry(args.geometry)
+    prior = _calibration_record(args.geometry)
     result = calibrate_photos([Path(p) for p in args.photos], board)
     geometry = replace(believed, camera=result.intrinsics)
-    path = write_config(out, geometry, result.table(), _header("camera calibrate", f"{len(args.photos)} photos"))
+    table = result.table()
+    # A rig calibration's record goes on (its rig id, what the rig was built to), so the file
+    # stays one hostd can point at.
+    rig = args.rig or prior.get("rig")
+    if rig:
+        table["rig"] = rig
+    table["base_geometry"] = prior.get("base_geometry") or believed.to_dict()
+    if prior:
+        table["rig_calibration"] = {k: v for k, v in prior.items() if k not in ("rig", "base_geometry")}
+    path = write_config(out, geometry, table, _header("camera calibrate", f"{len(args.photos)} photos"))
     if args.json:
         print(json.dumps({"written": str(path), **result.table()}))
         return 0
@@ -115,3 +132,16 @@ def run_camera_calibrate(args: argparse.Namespace) -> int:
     for name in ("fl_x", "fl_y", "cx", "cy", "k1", "k2", "p1", "p2"):
         print(f"{name:<6}{getattr(cam, name):>14.5f} +- {s[name]:.5f}")
     return 0
+
+
+def _calibration_record(path: str | None) -> dict:
+    """The `[calibration]` table of a geometry file (empty when it has none or no file is given)."""
+    import tomllib
+
+    if path is None:
+        return {}
+    try:
+        table = tomllib.loads(Path(path).read_text()).get("calibration", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}  # load_geometry has already read it or said what is wrong
+    return table if isinstance(table, dict) else {}
