@@ -69,6 +69,7 @@ def test_a_scan_on_the_imperfect_rig_keeps_the_believed_poses_and_the_truth_besi
     assert truth.meta["errors"] == load_rig_errors(errors_file).to_dict()
     # The believed poses are the configured kinematics of the reported angles, with no truth in them.
     doc = json.loads((job.scan_dir / "transforms.json").read_text())
+    assert doc["arcscan"].pop("rig") == RIG  # the rig id, which happens to say "truth"
     assert "truth" not in json.dumps(doc)
     previous, direction = None, 1.0
     for b, t in zip(believed.frames, truth.frames):
