@@ -28,7 +28,7 @@ import time
 from typing import Any, Callable, Mapping
 
 
-from hostd.config import MESH_FORMATS, MESH_RESOLUTIONS
+from hostd.config import MESH_FORMATS, MESH_RESOLUTIONS, POSES_INTRINSICS
 from hostd.errors import HostdError, shown
 from hostd.jobs import FINAL, MAY_WRITE, Job, JobError, new_job_id
 from hostd.mqttclient import new_client, tls_failure
@@ -50,7 +50,8 @@ MAX_ID_CHARS = 64
 CHANGING_OPS = ("start", "train", "pause", "resume", "cancel")
 REMEMBERED_ACKS = 512
 # The training settings a request may give (the `train` object of start, the top level of train).
-TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export", "mesh", "poses")
+TRAIN_KEYS = ("model", "minutes", "steps", "downscale", "set", "evaluate", "export", "mesh", "poses",
+              "poses_intrinsics")
 # How a training gets its poses: "rig" (the kinematic ones, no poses stage) or a refinement.
 POSES_METHODS = ("rig", "colmap", "rig+colmap")
 # The mesh settings a request may give (`"mesh": true` or an object of these).
@@ -237,6 +238,14 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
         raise ApiError("E_FIELD", f"{where}.poses must be one of {', '.join(POSES_METHODS)}, got {shown(poses)}")
     if poses != "rig":  # left out for the kinematic poses, as mesh is when off
         out["poses"] = poses
+    fit = value.get("poses_intrinsics", defaults.poses_intrinsics)
+    if fit not in POSES_INTRINSICS:
+        raise ApiError("E_FIELD", f"{where}.poses_intrinsics must be one of {', '.join(POSES_INTRINSICS)}, "
+                       f"got {shown(fit)}")
+    if "poses_intrinsics" in value and poses == "rig":
+        raise ApiError("E_FIELD", f"{where}.poses_intrinsics needs a poses stage ({where}.poses colmap or rig+colmap)")
+    if fit != "focal" and poses != "rig":  # left out for the default, so a job reads as before
+        out["poses_intrinsics"] = fit
     return out
 
 

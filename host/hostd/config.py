@@ -27,6 +27,8 @@ RUNTIME_FILE = "hostd.json"
 # against these at the request.
 MESH_FORMATS = ("stl", "ply", "glb")
 MESH_RESOLUTIONS = (8, 1024)
+# What a poses stage may fit of the camera: hostd.poses_refine.INTRINSICS, kept here so reading a config imports no refinement.
+POSES_INTRINSICS = ("focal", "principal")
 CONFIG_FILE = "hostd.toml"
 _RIG_ID_RE = re.compile(r"[a-z0-9-]{1,32}")
 
@@ -160,6 +162,9 @@ class PipelineConfig:
     # Poses the training uses: "rig" (the kinematic ones) or a `poses` stage before it that refines
     # them ("rig+colmap", "colmap"; arcscan poses refine); a refused refinement keeps the rig's.
     poses: str = "rig"
+    # What the poses stage fits of the camera (arcscan poses refine --intrinsics): "focal", or
+    # "principal" (the principal point too, rig+colmap only).
+    poses_intrinsics: str = "focal"
 
 
 @dataclass
@@ -338,6 +343,9 @@ def check(config: Config) -> Config:
     pipe = config.pipeline
     if pipe.poses not in ("rig", "colmap", "rig+colmap"):
         raise ConfigError(f"pipeline.poses {pipe.poses!r} must be one of rig, colmap, rig+colmap")
+    if pipe.poses_intrinsics not in POSES_INTRINSICS:
+        raise ConfigError(f"pipeline.poses_intrinsics {pipe.poses_intrinsics!r} must be one of "
+                          f"{', '.join(POSES_INTRINSICS)}")
     if not pipe.minutes > 0:
         raise ConfigError(f"pipeline.minutes {pipe.minutes} must be > 0")
     if pipe.downscale < 1:

@@ -98,8 +98,10 @@ class StageRunner:
         py = [self.python, "-m", "radiance"]
         threads = ["--threads", str(self.threads())]
         if stage == "poses":
+            fit = training.get("poses_intrinsics", "focal")
             return [self.python, "-m", "hostd.cli", "poses", "refine", str(job.scan_dir),
-                    "--method", training["poses"], "--out", refined_name(training["poses"]), "--json",
+                    "--method", training["poses"], "--out", refined_name(training["poses"], fit), "--json",
+                    "--workdir", str(poses_workdir(job)), *(["--intrinsics", fit] if fit != "focal" else []),
                     *threads]
         if stage == "train":
             budget = (["--steps", str(training["steps"])] if "steps" in training
@@ -144,13 +146,21 @@ class StageRunner:
         unit = {"unit": "step" if "steps" in (job.request.get("train") or {}) else "s"} if stage == "train" else {}
         self._report(job, stage, done=0, total=self._total(job, stage), **unit)
         reused = _reuse_refined(job) if stage == "poses" else None
+        # COLMAP's working files: left by a hostd killed in the stage, so cleared before it runs
+        # again, and removed however it ends (done, refused, paused, cancelled).
+        work = poses_workdir(job) if stage == "poses" else None
         try:
+            if work is not None:
+                _remove_tree(work, job)
             if reused is not None:
                 outcome, error, result = "done", None, reused
             else:
                 outcome, error, result = self._run_child(job, stage, control)
         except OSError as exc:
             outcome, error, result = "failed", f"cannot start {'arcscan' if stage == 'poses' else 'radiance'}: {exc}", {}
+        finally:
+            if work is not None:
+                _remove_tree(work, job)
         if stage == "poses" and outcome == "failed":
             # Training goes on with the kinematic poses; the record says why they were kept.
             outcome, result = "skipped", {**result, "poses": "transforms.json"}
@@ -298,9 +308,25 @@ class StageRunner:
                                                     "size", "threshold", "resolution", "pieces")})
 
 
-def refined_name(method: str) -> str:
-    """The poses file a job's poses stage writes in the scan folder, one per method."""
-    return "transforms_refined.json" if method == "rig+colmap" else f"transforms_refined_{method}.json"
+def refined_name(method: str, intrinsics: str = "focal") -> str:
+    """The poses file a job's poses stage writes in the scan folder, one per method (and camera fit)."""
+    return ("transforms_refined" + ("" if method == "rig+colmap" else f"_{method}")
+            + ("" if intrinsics == "focal" else f"_{intrinsics}") + ".json")
+
+
+def poses_workdir(job: Job) -> Path:
+    """Where a job's poses stage keeps COLMAP's database and model: in the job's run folder (not
+    /tmp, where a killed stage's would stay), only while the stage runs."""
+    assert job.run_dir is not None
+    return job.run_dir / "poses-colmap"
+
+
+def _remove_tree(path: Path, job: Job) -> None:
+    import shutil
+
+    if path.exists():
+        shutil.rmtree(path, ignore_errors=True)
+        log.info("job %s: removed %s", job.id, path)
 
 
 def training_data(job: Job) -> Path:
@@ -328,8 +354,9 @@ def poses_summary(report: dict[str, Any]) -> dict[str, Any]:
 def _reuse_refined(job: Job) -> dict[str, Any] | None:
     """The summary of poses a poses stage already wrote with the job's method (a stage run again
     after a restart, or a new training of the same scan), or None: refinement never replaces a file."""
-    method = (job.request.get("train") or {}).get("poses")
-    path = job.scan_dir / refined_name(method or "")
+    training = job.request.get("train") or {}
+    method = training.get("poses")
+    path = job.scan_dir / refined_name(method or "", training.get("poses_intrinsics", "focal"))
     if not method or not path.is_file():
         return None
     try:
