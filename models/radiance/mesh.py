@@ -1,6 +1,7 @@
 """The scanned object as a triangle mesh: density on a grid through a trained field, carved where
-the training cameras see through it (radiance.mesh_carve), marching cubes, the largest piece,
-vertex colours from the field, written as STL/PLY (mm) or glTF (m).
+the training cameras see through it (radiance.mesh_carve), marching cubes, the pieces large enough
+to be the object's (keep_pieces), vertex colours from the field, written as STL/PLY (mm) or glTF
+(m).
 
 Reads a run and its dataset's recorded object box; it must never train or change the run, and it
 never imports hostd (the turntable is known only through the box the dataset records).
@@ -12,9 +13,10 @@ import json
 import logging
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -58,6 +60,9 @@ DEFAULT_CARVE = 0.15
 DEFAULT_CARVE_VIEWS = 32
 DEFAULT_CARVE_AGREE = 2
 
+# Pieces kept besides the largest: those with at least this fraction of its surface area.
+DEFAULT_MIN_PIECE = 0.02
+
 
 @dataclass(frozen=True)
 class MeshOptions:
@@ -72,6 +77,8 @@ class MeshOptions:
     carve: optical depth from a training camera short of which a point is outside (None: no
     carving); carve_views: how many training views carve; carve_agree: how many of them must see
     a point as outside.
+    min_piece: keep every connected piece with at least this fraction of the largest piece's
+    surface area (1 = the largest only).
     smooth: Taubin smoothing iterations (0 = none). faces: decimate to about this many triangles.
     chunk: points per field evaluation; bounds the memory a grid of any size needs.
     """
@@ -84,6 +91,7 @@ class MeshOptions:
     carve: float | None = DEFAULT_CARVE
     carve_views: int = DEFAULT_CARVE_VIEWS
     carve_agree: int = DEFAULT_CARVE_AGREE
+    min_piece: float = DEFAULT_MIN_PIECE
     smooth: int = 0
     faces: int | None = None
     chunk: int = 1 << 18
@@ -328,11 +336,49 @@ def close_box(levels: np.ndarray) -> np.ndarray:
     return levels
 
 
+class Phases:
+    """Wall and CPU seconds (time.process_time: every thread of the process) per named phase,
+    summed over each time the phase runs; in the order the phases first ran."""
+
+    def __init__(self) -> None:
+        self._wall: dict[str, float] = {}
+        self._cpu: dict[str, float] = {}
+        self._open: dict[str, tuple[float, float]] = {}
+
+    def start(self, name: str) -> None:
+        self._open[name] = (time.perf_counter(), time.process_time())
+
+    def stop(self, name: str) -> None:
+        w, c = self._open.pop(name)
+        self._wall[name] = self._wall.get(name, 0.0) + time.perf_counter() - w
+        self._cpu[name] = self._cpu.get(name, 0.0) + time.process_time() - c
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        self.start(name)
+        try:
+            yield
+        finally:
+            self.stop(name)
+
+    def wall_s(self) -> dict[str, float]:
+        return {**{k: round(v, 3) for k, v in self._wall.items()}, "total": round(sum(self._wall.values()), 3)}
+
+    def cpu_s(self) -> dict[str, float]:
+        return {**{k: round(v, 3) for k, v in self._cpu.items()}, "total": round(sum(self._cpu.values()), 3)}
+
+
 # -- the surface ----------------------------------------------------------------------------------
 
 
-def _largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Faces of the connected piece with the most faces, vertices renumbered; and how many pieces."""
+def keep_pieces(vertices: np.ndarray, faces: np.ndarray, min_piece: float
+                ) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The connected pieces whose surface area is at least `min_piece` times the largest piece's
+    (the largest always), vertices renumbered; and how many pieces there were and were kept.
+
+    Area rather than volume or face count: a chair's leg or a wheel's spoke that the field joins to
+    the rest only through a neck too thin for the grid is a long piece with little volume but a
+    large surface; fog left floating in the box is small on every count."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -341,12 +387,16 @@ def _largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
     cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
     count, label = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
     face_label = label[faces[:, 0]]
-    keep = face_label == np.bincount(face_label).argmax()
-    faces = faces[keep]
+    tri = vertices[faces]
+    area = np.bincount(face_label, weights=0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                                                                  axis=1), minlength=count)
+    chosen = area >= min_piece * area.max()
+    chosen[int(area.argmax())] = True
+    faces = faces[chosen[face_label]]
     used = np.unique(faces)
     remap = np.full(n, -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces], int(count)
+    return vertices[used], remap[faces], int(count), int(chosen.sum())
 
 
 def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
@@ -415,9 +465,10 @@ def extract_mesh(run_dir: Path | str, options: MeshOptions | None = None, checkp
     options = options or MeshOptions()
     run_dir = Path(run_dir)
     _check(options)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     cfg = read_config(run_dir)
     model, dataset, ckpt = load_run(run_dir, checkpoint)
+    load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
     model.eval()
     points = _point_field(model, run_dir)
     occupancy = getattr(model, "grid", None)
@@ -429,11 +480,12 @@ def extract_mesh(run_dir: Path | str, options: MeshOptions | None = None, checkp
     cameras = Cameras(dataset.c2w[train], dataset.intrinsics[train], dataset.width, dataset.height)
     mesh = mesh_from_field(points, dataset.scene, options, recorded, skip, name=str(run_dir), cameras=cameras)
     mesh.info = {"run": str(run_dir), "model": cfg.model, "step": int(ckpt.get("step", 0)), **mesh.info}
-    mesh.info["timing_s"] = {"load": round(time.perf_counter() - t0 - mesh.info["timing_s"]["total"], 3),
-                             **mesh.info["timing_s"]}
+    mesh.info["timing_s"] = {"load": round(load_s, 3), **mesh.info["timing_s"]}
     mesh.info["timing_s"]["total"] = round(time.perf_counter() - t0, 3)
-    log.info("mesh of %s: %d faces from %d pieces in %.1f s", run_dir, len(mesh.faces), mesh.info["pieces"],
-             mesh.info["timing_s"]["total"])
+    mesh.info["cpu_s"] = {"load": round(load_cpu, 3), **mesh.info["cpu_s"]}
+    mesh.info["cpu_s"]["total"] = round(time.process_time() - c0, 3)
+    log.info("mesh of %s: %d faces, %d of %d pieces in %.1f s", run_dir, len(mesh.faces), mesh.info["pieces_kept"],
+             mesh.info["pieces"], mesh.info["timing_s"]["total"])
     return mesh
 
 
@@ -449,6 +501,9 @@ def _check(options: MeshOptions) -> None:
         raise RadianceError(f"--smooth must be 0 or more, got {options.smooth}")
     if options.carve is not None and not (math.isfinite(options.carve) and options.carve > 0):
         raise RadianceError(f"--carve must be a positive optical depth (or off), got {options.carve}")
+    if not (math.isfinite(options.min_piece) and 0 < options.min_piece <= 1):
+        raise RadianceError(f"--min-piece must be a fraction of the largest piece's area in (0, 1], "
+                            f"got {options.min_piece}")
     if options.carve_views < 1:
         raise RadianceError(f"--carve-views must be at least 1, got {options.carve_views}")
     if not 1 <= options.carve_agree <= options.carve_views:
@@ -465,11 +520,12 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
     (radiance.mesh_carve.Cameras, the training views) carve the surface where rendering puts it
     when options.carve is set; without them nothing is carved."""
     _check(options)
-    t0 = time.perf_counter()
+    clock = Phases()
     threshold = DEFAULT_THRESHOLD if options.threshold is None else float(options.threshold)
     lo, hi, source = extraction_box(np.asarray(scene.aabb_min), np.asarray(scene.aabb_max), options, recorded)
     grid = Grid.around(lo, hi, options.resolution)
-    levels, top, low = log_density_grid(field_.density, grid, options.chunk, skip)
+    with clock("grid"):
+        levels, top, low = log_density_grid(field_.density, grid, options.chunk, skip)
     name = f"{name} at threshold {threshold:g}"
     if low > threshold:
         raise RadianceError(f"{name}: no surface, the density is above the threshold all over the box "
@@ -482,15 +538,18 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         views = mesh_carve.pick_views(len(cameras.c2w), options.carve_views)
         cameras = mesh_carve.Cameras(cameras.c2w[views], cameras.intrinsics[views], cameras.width, cameras.height)
         # Before inside_levels, which overwrites the log densities the rays are marched through.
-        depths = [mesh_carve.median_depths(levels, grid.origin, grid.voxel, cameras, v, options.carve)
-                  for v in range(len(views))]
+        with clock("carving"):
+            depths = [mesh_carve.median_depths(levels, grid.origin, grid.voxel, cameras, v, options.carve)
+                      for v in range(len(views))]
         carving = {"views": len(views), "agree": min(options.carve_agree, len(views)),
                    "depth_s": round(time.perf_counter() - t_c, 3)}
-    levels = inside_levels(levels, grid, threshold, options.hidden)
+    with clock("levels"):
+        levels = inside_levels(levels, grid, threshold, options.hidden)
     if carving is not None:
         from scipy import ndimage
 
         t_c = time.perf_counter()
+        clock.start("carving")
         # Only what is inside or near it can change sign; well outside (e^-3 of the threshold's
         # density and of the hidden depth) stays outside.
         near = ndimage.binary_dilation(levels > -3.0, iterations=2)
@@ -506,20 +565,23 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
                         options.carve)
         del kept
         carving["project_s"] = round(time.perf_counter() - t_c, 3)
+        clock.stop("carving")
         del near, depths
+    clock.start("levels")
     base = settle_base(levels, grid, recorded) if options.box is None and recorded is not None else 0
     levels = close_box(levels)
-    t_grid = time.perf_counter()
     if float(levels.max()) <= 0:
         raise RadianceError(f"{name}: no surface, nothing in the box is above the threshold or hidden from "
                             f"outside (highest density {top:.3g}); pass a lower --threshold")
     filled = fill_cavities(levels)
-    verts, faces = surface_from_levels(levels, grid)
+    clock.stop("levels")
+    with clock("marching_cubes"):
+        verts, faces = surface_from_levels(levels, grid)
     del levels
     if len(faces) == 0:
         raise RadianceError(f"{name}: the level set is empty")
-    verts, faces, pieces = _largest_component(verts, faces)
-    t_mc = time.perf_counter()
+    clock.start("cleanup")
+    verts, faces, pieces, kept = keep_pieces(verts, faces, options.min_piece)
     import trimesh
 
     # No vertex merging: marching cubes already shares vertices, and merging two that lie closer
@@ -530,9 +592,11 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
     if options.faces is not None and len(mesh.faces) > options.faces:
         v, f = _simplify(np.asarray(mesh.vertices), np.asarray(mesh.faces), options.faces)
         mesh = trimesh.Trimesh(v, f, process=False)
-    colours = vertex_colours(field_.query, np.array(mesh.vertices), np.array(mesh.vertex_normals), grid.cell,
-                             options.chunk)
-    t_end = time.perf_counter()
+    watertight = bool(mesh.is_watertight)
+    clock.stop("cleanup")
+    with clock("colours"):
+        colours = vertex_colours(field_.query, np.array(mesh.vertices), np.array(mesh.vertex_normals), grid.cell,
+                                 options.chunk)
     info = {
         "threshold": threshold,
         "hidden": options.hidden,
@@ -544,12 +608,14 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         "box": [lo.tolist(), hi.tolist()],
         "box_source": source,
         "pieces": pieces,
+        "pieces_kept": kept,
+        "min_piece": options.min_piece,
         "cavity_points_filled": filled,
         "base_layers_settled": base,
         "smooth": options.smooth,
-        "watertight": bool(mesh.is_watertight),
-        "timing_s": {"grid": round(t_grid - t0, 3), "surface": round(t_mc - t_grid, 3),
-                     "finish": round(t_end - t_mc, 3), "total": round(t_end - t0, 3)},
+        "watertight": watertight,
+        "timing_s": clock.wall_s(),
+        "cpu_s": clock.cpu_s(),
     }
     return Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), colours, info)
 

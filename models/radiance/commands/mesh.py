@@ -45,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--box", type=_box, metavar="X0,Y0,Z0,X1,Y1,Z1",
                    help="extract within this box (world units); default the object box the scan records, "
                         "cut at the turntable's top plane")
+    p.add_argument("--min-piece", type=float, default=MeshOptions.min_piece,
+                   help=f"keep every piece with at least this fraction of the largest piece's surface area "
+                        f"(default {MeshOptions.min_piece:g}; 1 = the largest only)")
     p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations (default 0)")
     p.add_argument("--faces", type=int, help="decimate to about this many triangles")
     p.add_argument("--checkpoint", type=Path, help="mesh this checkpoint instead of the run's latest")
@@ -59,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     options = MeshOptions(resolution=args.resolution, threshold=args.threshold, hidden=args.hidden, box=args.box,
                           carve=args.carve or None, carve_views=args.carve_views, carve_agree=args.carve_agree,
-                          smooth=args.smooth, faces=args.faces)
+                          min_piece=args.min_piece, smooth=args.smooth, faces=args.faces)
     mesh = extract_mesh(args.run, options, checkpoint=args.checkpoint)
     unit = write_mesh(mesh, args.out)
     scale = 1000.0 if unit == "mm" else 1.0
@@ -71,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                           "watertight": bool(info["watertight"]),
                           "size": [round(scale * float(e), 4) for e in mesh.vertices.max(0) - mesh.vertices.min(0)],
                           "threshold": info["threshold"], "resolution": info["resolution"],
-                          "pieces": info["pieces"], "mesh_s": info["timing_s"]["total"]}))
+                          "pieces": info["pieces"], "pieces_kept": info["pieces_kept"], "mesh_s": info["timing_s"]["total"]}))
         return 0
     print(f"{len(mesh.faces)} faces, {'watertight' if info['watertight'] else 'not watertight'}, {size} {unit} "
           f"(threshold {info['threshold']:g}, {info['resolution']} points across {info['box_source']}) "
