@@ -8,12 +8,15 @@ Faults: hostd kill -9 and SIGTERM, hostd frozen (SIGSTOP), broker restart and br
 rig-sim kill -9 (power cut), reboot (clean stop) and frozen (a stalled socket: past its
 keepalive the broker drops it), an e-stop from another client, and a full disk: the scans
 folder is a size-limited tmpfs the soak mounts (as root; without, that kind is left out and
-said so), filled for 0.5-3 s by a file the soak then deletes. After the run: each job in a
+said so), filled for 0.5-3 s by a file the soak then deletes; and camera faults through the
+sim camera's fault file ([sim] camera_fault_file): a glitch (the next 1-3 reads fail, which
+hostd rides out) and the cable pulled for 0.5-5 s (past hostd's ~3 s of retries the capture
+fails naming the camera; `--faults camera` names both). After the run: each job in a
 named final state; every frame the store says is written is on disk once with its sha256, no
 image the store does not know; done scans load as verified datasets; no temp file; no process
 left. The soak only restarts what it broke and resumes what an operator would (after an e-stop:
-reset, then resume; after a full disk, once the space is back, resume the jobs it failed); it
-never touches the data dir but to fill and empty the disk.
+reset, then resume; after a full disk or a pulled cable, once the space or the camera is back,
+resume the jobs it failed); it never touches the data dir but to fill and empty the disk.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from pathlib import Path
 
 from hostd import protocol
 from hostd.api import ApiClient
+from hostd.atomic import atomic_write_text
 from hostd.broker import EmbeddedBroker
 from hostd.config import read_runtime
 from hostd.dataset import DatasetError, load_dataset, sha256_file
@@ -46,7 +50,10 @@ from hostd.rig.sim import RigSim
 VENV_BIN = Path(sys.executable).parent
 FINAL = ("done", "failed", "cancelled")
 FAULTS = ("hostd_kill9", "hostd_sigterm", "hostd_freeze", "broker_restart", "broker_freeze",
-          "rig_kill9", "rig_reboot", "rig_freeze", "estop", "disk_full")
+          "rig_kill9", "rig_reboot", "rig_freeze", "estop", "disk_full",
+          "camera_glitch", "camera_unplug")
+# A name for several kinds at once, in --faults.
+GROUPS = {"camera": ("camera_glitch", "camera_unplug")}
 LABELS = {
     "hostd_kill9": "hostd kill -9", "hostd_sigterm": "hostd SIGTERM",
     "hostd_freeze": "hostd frozen 0.2-2 s", "broker_restart": "broker restart",
@@ -54,12 +61,23 @@ LABELS = {
     "rig_reboot": "rig-sim reboot (clean)", "rig_freeze": "rig-sim frozen 0.2-4 s (stalled link)",
     "estop": "e-stop, then reset + resume",
     "disk_full": "disk full 0.5-3 s, then resume",
+    "camera_glitch": "camera glitch (the next 1-3 reads fail)",
+    "camera_unplug": "camera unplugged 0.5-5 s, then resume",
 }
 DISK_FULL = "disk full"  # how hostd's job record names it (hostd.errors.disk_full)
+CAMERA_GONE = "capture: camera "  # and a camera that stopped answering (hostd.sequencer)
 
 
-def _failed_by_disk(job: dict) -> bool:
-    return job["state"] == "failed" and DISK_FULL in (job.get("error") or "")
+def _failed_by(job: dict) -> str | None:
+    """The fault a failed job names that the soak fixes and resumes: "disk" or "camera"."""
+    error = job.get("error") or ""
+    if job["state"] != "failed":
+        return None
+    if DISK_FULL in error:
+        return "disk"
+    if error.startswith(CAMERA_GONE) and "not answering" in error:
+        return "camera"
+    return None
 
 
 def mount_tmpfs(folder: Path, size: str) -> str | None:
@@ -103,8 +121,9 @@ def fill_disk(folder: Path, name: str = ".filler") -> Path:
 class Hostd:
     """`hostd run` on the soak's broker and rig; started and waited on until its API answers."""
 
-    def __init__(self, data: Path, broker: str, rig_id: str, time_scale: float) -> None:
-        self.data, self.broker = data, broker
+    def __init__(self, data: Path, broker: str, rig_id: str, time_scale: float,
+                 camera_fault: Path) -> None:
+        self.data, self.broker, self.camera_fault = data, broker, camera_fault
         self.args = [str(VENV_BIN / "hostd"), "run", "--data-dir", str(data), "--broker", broker,
                      "--rig", "mqtt", "--rig-id", rig_id, "--time-scale", f"{time_scale:g}",
                      "--size", "160x120", "--http", "off"]
@@ -114,7 +133,8 @@ class Hostd:
     def start(self, timeout: float = 90.0, wait: bool = True) -> None:
         """Start it; with `wait`, until it has written its runtime file (its API is up)."""
         self.data.mkdir(parents=True, exist_ok=True)
-        (self.data / "hostd.toml").write_text("[pipeline]\ntrain = false\n")
+        (self.data / "hostd.toml").write_text(f"[pipeline]\ntrain = false\n[sim]\n"
+                                              f"camera_fault_file = {json.dumps(str(self.camera_fault))}\n")
         with (self.data / "hostd-soak.log").open("ab") as log:
             self.proc = subprocess.Popen(self.args, stdout=log, stderr=subprocess.STDOUT,
                                          start_new_session=True)
@@ -216,6 +236,8 @@ class Soak:
         self.scans = work / "data" / "scans"
         self.scans_mounted = False
         self.skipped: dict[str, str] = {}
+        self.camera_fault = work / "camera.fault"  # outside the data dir: the cable, not the disk
+        self.replug_at: float | None = None  # when a pulled cable goes back in
 
     # ------------------------------------------------------------------ processes
     def start(self) -> None:
@@ -230,7 +252,7 @@ class Soak:
                           log_path=self.work / "rig-sim.log")
         self.sim.start()
         self.hostd = Hostd(self.work / "data", self.broker.address, self.rig_id,
-                           self.args.time_scale)
+                           self.args.time_scale, self.camera_fault)
         self.hostd.start()
         self.watch = RigWatch(self.broker, self.rig_id)
 
@@ -292,6 +314,13 @@ class Soak:
                 time.sleep(rng.uniform(0.5, 3.0))
             finally:
                 filler.unlink()
+        elif kind == "camera_glitch":
+            # Left in place: each hostd start meets it once more, like a flaky cable.
+            atomic_write_text(self.camera_fault, f"glitch {rng.randint(1, 3)}\n")
+        elif kind == "camera_unplug":
+            # Not waited out here: other faults may come while the cable is out.
+            atomic_write_text(self.camera_fault, "unplugged\n")
+            self.replug_at = time.monotonic() + rng.uniform(0.5, 5.0)
         self.faults[kind] += 1
         self.pending.append((kind, time.monotonic()))
 
@@ -304,8 +333,15 @@ class Soak:
             os.kill(pid, signal.SIGCONT)
 
     # ------------------------------------------------------------------ the operator
+    def replug(self, now: bool = False) -> None:
+        """Put a pulled camera cable back once its time is up (`now`: at once)."""
+        if self.replug_at is not None and (now or time.monotonic() >= self.replug_at):
+            self.camera_fault.unlink(missing_ok=True)
+            self.replug_at = None
+
     def tend(self, submit: bool) -> list[dict]:
         """Resume what stopped, keep the queue full, note progress; the job records."""
+        self.replug(now=not submit)  # the drain injects nothing, and leaves nothing unplugged
         for proc, name in ((self.hostd.proc, "hostd"), (self.sim.proc, "rig-sim"),
                            (self.broker.proc, "broker")):
             if proc is None or proc.poll() is not None:
@@ -326,11 +362,14 @@ class Soak:
         stuck = [j for j in jobs if j["state"] in ("stopped", "paused")]
         if stuck and self.watch.mode in ("estop", "fault"):
             self.watch.send("reset")
-        # A job a full disk failed: the soak has already given the space back.
-        stuck += [j for j in jobs if _failed_by_disk(j)]
+        # A job a full disk failed: the soak has already given the space back; one the camera
+        # failed, once the cable is back in.
+        stuck += [j for j in jobs if _failed_by(j) == "disk"
+                  or (_failed_by(j) == "camera" and self.replug_at is None)]
         for j in stuck:
             if self.request("resume", job=j["job"]) is not None:
-                self.resumes[j["state"]] += 1
+                why = _failed_by(j)
+                self.resumes[f"failed ({why})" if why else j["state"]] += 1
         active = [j for j in jobs if j["state"] not in FINAL]
         if submit and len(active) < self.args.depth:
             n = len(self.submitted)
@@ -358,7 +397,7 @@ class Soak:
         while time.monotonic() < drain_end:
             jobs = self.tend(submit=False)
             if jobs and len(jobs) >= len(self.submitted) and all(
-                    j["state"] in FINAL and not _failed_by_disk(j) for j in jobs):
+                    j["state"] in FINAL and not _failed_by(j) for j in jobs):
                 break
             time.sleep(0.2)
         wall = time.monotonic() - t0
@@ -414,8 +453,8 @@ class Soak:
         temp = [str(p) for p in data.rglob("*.tmp")]
         orphans = _processes_naming(str(data), str(self.work / "broker"), self.rig_id)
         unfinished = sum(n for s, n in states.items() if s not in FINAL)
-        # A job a full disk failed was to be resumed: left failed, it is unfinished too.
-        unfinished += sum(1 for j in jobs if _failed_by_disk({"state": j.state, "error": j.error}))
+        # A job a full disk or the camera failed was to be resumed: left failed, it is unfinished too.
+        unfinished += sum(1 for j in jobs if _failed_by({"state": j.state, "error": j.error}))
         return {
             "seed": self.args.seed, "wall_s": round(wall, 1), "time_scale": self.args.time_scale,
             "rig_hours": round(wall * self.args.time_scale / 3600, 2),
@@ -425,13 +464,32 @@ class Soak:
                            for k, v in self.recovery.items()},
             "unrecovered_at_end": len(self.pending),
             "jobs": dict(states), "jobs_total": len(jobs), "unfinished": unfinished,
-            "resumes": dict(self.resumes), "frames": frames, "lost": lost,
+            "resumes": dict(self.resumes),
+            "camera": _camera_log(data / "hostd-soak.log"), "frames": frames, "lost": lost,
             "duplicated": duplicated, "inconsistent": inconsistent, "bad_datasets": bad_datasets,
             "temp_files": len(temp), "orphans": len(orphans), "hostd_starts": self.hostd.starts,
             "notes": self.notes, "problems": problems[:20], "skipped": self.skipped,
             "ok": not (lost or duplicated or inconsistent or bad_datasets or temp or orphans
                        or unfinished or self.notes),
         }
+
+
+def _camera_log(log: Path) -> dict[str, int]:
+    """What hostd's log says it did about the camera: grabs retried, poses where the camera
+    answered again, captures failed because it did not."""
+    out = {"retried": 0, "answered_again": 0, "failed": 0}
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        if "camera gave no frame" in line and "trying again" in line:
+            out["retried"] += 1
+        elif "answered again after" in line:
+            out["answered_again"] += 1
+        elif ": failed (camera " in line and "not answering" in line:
+            out["failed"] += 1
+    return out
 
 
 def _processes_naming(*needles: str) -> list[int]:
@@ -471,6 +529,11 @@ def print_table(r: dict) -> None:
     jobs = ", ".join(f"{n} {s}" for s, n in sorted(r["jobs"].items()))
     print(f"jobs: {r['jobs_total']} ({jobs}); resumed {sum(r['resumes'].values())} times; "
           f"frames {r['frames']}")
+    if any(k.startswith("camera") for k in r["faults"]):
+        cam = r["camera"]
+        print(f"camera: hostd retried {cam['retried']} grabs, the camera answered again at "
+              f"{cam['answered_again']} poses, {cam['failed']} captures failed naming it "
+              f"(resumed {r['resumes'].get('failed (camera)', 0)} times)")
     print(f"lost {r['lost']}, duplicated {r['duplicated']}, store inconsistent {r['inconsistent']}, "
           f"datasets failing {r['bad_datasets']}, unfinished {r['unfinished']}, "
           f"temp files {r['temp_files']}, orphan processes {r['orphans']}")
@@ -497,10 +560,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keep", action="store_true", help="keep the temp folder")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
     args = p.parse_args(argv)
-    args.faults = [f.strip() for f in args.faults.split(",") if f.strip()]
+    args.faults = list(dict.fromkeys(k for f in args.faults.split(",") if f.strip()
+                                     for k in GROUPS.get(f.strip(), (f.strip(),))))
     unknown = sorted(set(args.faults) - set(FAULTS))
     if unknown:
-        p.error(f"unknown fault {unknown[0]!r}; known: {', '.join(FAULTS)}")
+        p.error(f"unknown fault {unknown[0]!r}; known: {', '.join(FAULTS + tuple(GROUPS))}")
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="arcscan-soak-"))
     soak = Soak(args, work)
     try:

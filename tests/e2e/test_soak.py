@@ -1,6 +1,6 @@
 """The soak, short: bench/soak.py for 25 s of faults (each kind at least once) drawn from a fixed seed (hostd, broker and
-rig-sim killed, frozen and restarted, an e-stop, a full disk), then every job must have ended with every
-frame on disk once, nothing left behind."""
+rig-sim killed, frozen and restarted, an e-stop, a full disk, a camera glitch and a pulled camera cable), then every job
+must have ended with every frame on disk once, nothing left behind."""
 
 from __future__ import annotations
 
