@@ -2,23 +2,31 @@
 graph on onnxruntime, the JPEG), per renderer and size, on a run's exported previews.
 
     python bench/web_preview.py --run RUN [--threads 2] [--frames 20] [--sizes 160x120,320x240]
-    python bench/web_preview.py --run RUN --serve [--screenshots docs]
+    python bench/web_preview.py --run RUN --serve [--in-flight 1,2] [--screenshots docs]
     python bench/web_preview.py --url http://127.0.0.1:8080/ --job JOB
 
-The first form runs hostd.web.preview in this process (the work alone). The others drive a
-hostd's /ws/preview like the page does, one view in flight at a time, and count the frames that
-come back (the work plus the socket): --serve starts a hostd on a scratch data dir whose job
-store records RUN as a finished training job, with its mesh when RUN/mesh/part.<stl|ply|glb>
-exists (and --screenshots writes its training, preview and mesh views with chromium, on a desktop
-and a 390 x 844 phone); --url uses a running hostd. Prints a table; exits 1 when the Raymarcher at
-160x120 is under --target fps.
+The first form runs hostd.web.preview in this process (the work alone). --serve does that too,
+then starts a hostd on a scratch data dir whose job store records RUN as a finished training
+job (with its mesh when RUN/mesh/part.<stl|ply|glb> exists) and drives its /ws/preview like the
+page does: --in-flight views asked for ahead (the page keeps 2), each answered frame counted.
+--screenshots also writes its training, preview and mesh views with chromium, on a desktop and
+a 390 x 844 phone; --url drives a running hostd instead.
+
+Prints a table of fps and CPU ms a frame (this process's for the work alone; hostd's, all its
+threads, read from /proc, through the socket), and one of each step's median wall and CPU ms:
+the steps hostd's frame metadata reports, plus the request's way in (client send to hostd's
+reader) and the frame's way out (JPEG ready to the client holding it), both on the one
+monotonic clock of this machine. Exits 1 when the Raymarcher at 160x120 is under --target fps
+(through the socket when --serve, else in process).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
+import os
 import shutil
 import signal
 import statistics
@@ -28,7 +36,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from hostd.web.preview import RENDERERS, Renderer, encode_jpeg
+from hostd.web.preview import RENDERERS, Renderer, Stages, encode_jpeg
+
+
+RECV_S = 120  # no frame for this long: hostd is stuck
+STEPS = ("request in", "queued", "open", "rays", "cull", "graph", "compose", "encode", "frame out")
 
 
 def views(n: int, el: float) -> list[tuple[float, float]]:
@@ -36,47 +48,96 @@ def views(n: int, el: float) -> list[tuple[float, float]]:
     return [(3.0 * k, el + 5.0 * ((k // 10) % 2)) for k in range(n)]
 
 
+def median(values: list[float]) -> float | None:
+    return statistics.median(values) if values else None
+
+
+def summary(totals: list[float], wall: float, cpu_s: float | None, steps: dict[str, list[list[float]]],
+            asked: int) -> dict:
+    """The row of one measurement: seconds per frame in `totals`, `wall` seconds for all of
+    them, `cpu_s` CPU seconds spent (None: unknown), each step's [wall ms, cpu ms] per frame,
+    of `asked` views asked for (the rest were dropped for newer ones)."""
+    n = len(totals)
+    return {"dropped": asked - n, "frame_ms": 1000 * statistics.median(totals), "p90_ms": 1000 * sorted(totals)[int(0.9 * (n - 1))],
+            "fps": n / wall, "cpu_ms": None if cpu_s is None else 1000 * cpu_s / n,
+            "steps": {k: (median([v[0] for v in vs]), median([v[1] for v in vs if v[1] is not None]))
+                      for k, vs in steps.items()}}
+
+
 def local(run: Path, renderer: str, size: tuple[int, int], threads: int, frames: int) -> dict:
     r = Renderer(run / "onnx" / f"{renderer}.onnx", threads)
     el = float(r.camera["elevation_deg"])
     w, h = size
     r.frame(0.0, el, w, h)  # the session's first run allocates
-    graph, total = [], []
+    totals, steps = [], {}
+    cpu0, start = time.process_time(), time.perf_counter()
     for az, e in views(frames, el):
         t = time.perf_counter()
-        img, graph_s = r.frame(az, e, w, h)
-        encode_jpeg(img)
-        total.append(time.perf_counter() - t)
-        graph.append(graph_s)
-    return {"graph_ms": 1000 * statistics.median(graph), "frame_ms": 1000 * statistics.median(total),
-            "p90_ms": 1000 * sorted(total)[int(0.9 * (len(total) - 1))], "fps": frames / sum(total)}
+        st = Stages()
+        img, _ = r.frame(az, e, w, h, st)
+        with st("encode"):
+            encode_jpeg(img)
+        totals.append(time.perf_counter() - t)
+        for k, v in st.as_dict().items():
+            steps.setdefault(k, []).append(v)
+    return summary(totals, time.perf_counter() - start, time.process_time() - cpu0, steps, frames)
 
 
-async def remote(url: str, job: str, renderer: str, size: tuple[int, int], frames: int) -> dict:
+def process_cpu(pid: int | None) -> float | None:
+    """CPU seconds process `pid` has used, all its threads (None where /proc has no answer)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, TypeError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def remote(url: str, job: str, renderer: str, size: tuple[int, int], frames: int, in_flight: int,
+                 pid: int | None = None) -> dict:
+    """Drive /ws/preview with up to `in_flight` views asked for ahead until `frames` frames came."""
     import websockets
 
     ws_url = url.replace("http", "ws", 1).rstrip("/") + f"/ws/preview?job={job}"
     w, h = size
     async with websockets.connect(ws_url, max_size=None) as ws:
-        async def one(az: float, el: float) -> dict:
-            await ws.send(json.dumps({"az": az, "el": el, "w": w, "h": h, "renderer": renderer}))
-            meta = json.loads(await ws.recv())
+        sent: dict[int, float] = {}
+
+        async def ask(seq: int, az: float, el: float) -> None:
+            sent[seq] = time.perf_counter()
+            await ws.send(json.dumps({"seq": seq, "az": az, "el": el, "w": w, "h": h, "renderer": renderer}))
+
+        async def frame() -> tuple[dict, float]:
+            meta = json.loads(await asyncio.wait_for(ws.recv(), RECV_S))
             if meta.get("type") == "error":
                 raise SystemExit(f"hostd refused the preview: {meta['err']}: {meta['msg']}")
-            await ws.recv()
-            return meta
+            await asyncio.wait_for(ws.recv(), RECV_S)
+            return meta, time.perf_counter()
 
-        await one(0.0, 30.0)
-        graph, total = [], []
-        start = time.perf_counter()
-        for az, el in views(frames, 30.0):
-            t = time.perf_counter()
-            meta = await one(az, el)
-            total.append(time.perf_counter() - t)
-            graph.append(meta["render_ms"] / 1000)
+        await ask(1, 0.0, 30.0)  # the renderer's session opens (~1 s) and allocates
+        await frame()
+        drag = views(frames, 30.0)
+        last_seq = frames + 1
+        totals, steps = [], {}
+        cpu0, start = process_cpu(pid), time.perf_counter()
+        asked, answered, last = 1, 1, None
+        while answered < last_seq:
+            while asked < last_seq and asked - answered < in_flight:
+                asked += 1
+                await ask(asked, *drag[asked - 2])
+            meta, got = await frame()
+            answered = meta["seq"]  # hostd dropped any view before it that it had not started
+            # A frame's time: since it was asked for, or since the one before came (pipelined).
+            totals.append(got - max(sent[answered], last if last is not None else 0.0))
+            last = got
+            record = dict(meta["stages"])
+            record["request in"] = [1000 * (meta["t_received"] - sent[answered]), None]
+            record["queued"] = [meta["queued_ms"], None]
+            record["frame out"] = [1000 * (got - meta["t_ready"]), None]
+            for k, v in record.items():
+                steps.setdefault(k, []).append(v)
         wall = time.perf_counter() - start
-    return {"graph_ms": 1000 * statistics.median(graph), "frame_ms": 1000 * statistics.median(total),
-            "p90_ms": 1000 * sorted(total)[int(0.9 * (len(total) - 1))], "fps": frames / wall}
+        cpu1 = process_cpu(pid)
+    return summary(totals, wall, None if cpu0 is None or cpu1 is None else cpu1 - cpu0, steps, frames)
 
 
 def serve(run: Path, data: Path) -> tuple[subprocess.Popen, str, str]:
@@ -188,18 +249,25 @@ def main() -> int:
     p.add_argument("--sizes", default="160x120,320x240")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (local only)")
     p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--in-flight", default="1,2", help="through the socket: views asked for ahead, each "
+                   "a row (the page keeps 2)")
     p.add_argument("--target", type=float, default=10.0, help="fps the Raymarcher must reach at 160x120")
     args = p.parse_args()
     if args.url and not args.job:
         p.error("--url needs --job")
     if args.screenshots and not args.serve:
         p.error("--screenshots needs --serve")
+    try:
+        if not all(int(k) >= 1 for k in args.in_flight.split(",")):
+            raise ValueError
+    except ValueError:
+        p.error(f"--in-flight must be whole numbers from 1, comma-separated, got {args.in_flight!r}")
     proc, scratch = None, None
     if args.serve:
         scratch = Path(tempfile.mkdtemp(prefix="web-preview-"))
         proc, args.url, args.job = serve(args.run, scratch / "data")
     try:
-        return measure(args)
+        return measure(args, proc.pid if proc is not None else None)
     finally:
         if proc is not None:
             if args.screenshots:
@@ -209,27 +277,53 @@ def main() -> int:
             shutil.rmtree(scratch, ignore_errors=True)
 
 
-def measure(args: argparse.Namespace) -> int:
+def fmt(value: float | None, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def measure(args: argparse.Namespace, pid: int | None = None) -> int:
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     renderers = args.renderers.split(",")
+    flights = [int(v) for v in args.in_flight.split(",")]
+    load = os.getloadavg()
+    print(f"web preview, {args.frames} dragged views each, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print("| renderer | size | where | frame ms (median) | frame ms (p90) | fps | CPU ms a frame | views dropped |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     rows = []
-    where = f"hostd at {args.url}" if args.url else f"in process, {args.threads} threads"
-    print(f"web preview, {args.frames} dragged views each, {where}")
-    print("| renderer | size | graph ms (median) | frame ms (median) | frame ms (p90) | fps |")
-    print("| --- | --- | --- | --- | --- | --- |", flush=True)
     for renderer in renderers:
         for size in sizes:
+            plan = []
+            if args.run is not None:
+                plan.append((f"in process, {args.threads} threads",
+                             lambda: local(args.run, renderer, size, args.threads, args.frames)))
             if args.url:
-                row = asyncio.run(remote(args.url, args.job, renderer, size, args.frames))
-            else:
-                row = local(args.run, renderer, size, args.threads, args.frames)
-            rows.append((renderer, size, row))
-            print(f"| {renderer} | {size[0]}x{size[1]} | {row['graph_ms']:.1f} | {row['frame_ms']:.1f} | "
-                  f"{row['p90_ms']:.1f} | {row['fps']:.1f} |", flush=True)
-    target = next((r for n, s, r in rows if n == "raymarcher" and s == (160, 120)), None)
-    if target is not None:
-        ok = target["fps"] >= args.target
-        print(f"raymarcher 160x120: {target['fps']:.1f} fps, target {args.target:g}: {'met' if ok else 'MISSED'}")
+                for k in flights:
+                    plan.append((f"hostd socket, {k} in flight", functools.partial(
+                        lambda k: asyncio.run(remote(args.url, args.job, renderer, size, args.frames, k, pid)), k)))
+            for where, fn in plan:
+                row = fn()
+                rows.append((renderer, size, where, row))
+                print(f"| {renderer} | {size[0]}x{size[1]} | {where} | {row['frame_ms']:.1f} | {row['p90_ms']:.1f} | "
+                      f"{row['fps']:.1f} | {fmt(row['cpu_ms'])} | {row['dropped']} |", flush=True)
+    print()
+    print("median ms a frame per step, wall / CPU (CPU: the step's thread; graph: the whole process, "
+          "onnxruntime's pool included)")
+    print("| renderer | size | where | " + " | ".join(STEPS) + " |")
+    print("| --- " * (3 + len(STEPS)) + "|")
+    for renderer, size, where, row in rows:
+        cells = []
+        for step in STEPS:
+            wall, cpu = row["steps"].get(step, (None, None))
+            cells.append("" if wall is None else f"{wall:.1f}" + ("" if cpu is None else f" / {cpu:.1f}"))
+        print(f"| {renderer} | {size[0]}x{size[1]} | {where} | " + " | ".join(cells) + " |")
+    load = os.getloadavg()
+    print(f"load average after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    targets = [r for n, s, where, r in rows if n == "raymarcher" and s == (160, 120)]
+    if targets:
+        fps = targets[-1]["fps"]
+        ok = fps >= args.target
+        print(f"raymarcher 160x120 ({[w for n, s, w, r in rows if n == 'raymarcher' and s == (160, 120)][-1]}): "
+              f"{fps:.1f} fps, target {args.target:g}: {'met' if ok else 'MISSED'}")
         return 0 if ok else 1
     return 0
 

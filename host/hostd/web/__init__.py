@@ -9,6 +9,7 @@ job's own scan and run folders (images, by name inside them).
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import math
@@ -34,6 +35,7 @@ from hostd.errors import HostdError
 from hostd.jobs import JobError
 from hostd.web.mesh import MeshCache
 from hostd.web.preview import RENDERERS, SIZE_RANGE, PreviewError, Previews, encode_jpeg
+from hostd.web.preview import Stages as PreviewStages, Worker as PreviewWorker
 from hostd.rig import RigError
 from hostd.rig.errors import RigOffline, RigRefused
 
@@ -87,25 +89,34 @@ class _Hub:
             loop.call_soon_threadsafe(queue.put_nowait, text)
 
 
+def listen_socket(host: str, port: int) -> socket.socket:
+    """The page's listening TCP socket. IPPROTO_TCP is named, not left 0: asyncio turns Nagle
+    off (TCP_NODELAY) only on accepted sockets whose proto says TCP, and with Nagle on, a
+    preview frame's JPEG waited ~40 ms behind its metadata message for the client's delayed ACK."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise HostdError(f"web page: cannot listen on {host}:{port}: {exc.strerror}; "
+                         "pick another with --http HOST:PORT or turn it off with --http off") from None
+    sock.listen(64)
+    return sock
+
+
 class WebServer:
     """`service` is hostd's Service (its rig client, JobApi and job store)."""
 
     def __init__(self, service: Any, host: str, port: int, token: str | None) -> None:
         self.service, self.host, self.token = service, host, token
         self.hub = _Hub()
-        self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            self.sock.bind((host, port))
-        except OSError as exc:
-            self.sock.close()
-            raise HostdError(f"web page: cannot listen on {host}:{port}: {exc.strerror}; "
-                             "pick another with --http HOST:PORT or turn it off with --http off") from None
-        self.sock.listen(64)
+        self.sock = listen_socket(host, port)
         self.port = self.sock.getsockname()[1]
         self.server = None
         self.thread: threading.Thread | None = None
         self.previews = Previews(service.config.pipeline.threads or None)
+        self.preview_worker: PreviewWorker | None = None  # started by the first preview socket
         self._sheets: dict[str, tuple[float, bytes]] = {}  # job -> (transforms.json mtime, PNG)
         self._meshes = MeshCache()
         self.app = Starlette(routes=[
@@ -159,6 +170,8 @@ class WebServer:
             self.server.should_exit = True
         if self.thread is not None:
             self.thread.join(timeout=10)
+        if self.preview_worker is not None:
+            self.preview_worker.close()
         self.sock.close()
 
     # ------------------------------------------------------------ the token
@@ -534,8 +547,10 @@ class WebServer:
 
     async def preview_ws(self, websocket: WebSocket) -> None:
         """Orbit views of a job's trained object: the page sends {"az", "el", "w", "h",
-        "renderer"}; each is answered by a text {"type": "frame", ...} and the JPEG as bytes.
-        Requests that pile up while one renders are dropped for the newest."""
+        "renderer", "seq"}; each is answered by a text {"type": "frame", "seq", ...} and the
+        JPEG as bytes. Frames render on the preview worker (one thread) while the one before
+        is being sent, so a client may keep two views in flight; a view still waiting when a
+        newer one comes is dropped for it (no answer: the next frame's seq says which it was)."""
         await websocket.accept()
         job_id = websocket.query_params.get("job", "")
         try:
@@ -546,47 +561,73 @@ class WebServer:
             await websocket.send_text(json.dumps({"type": "error", "err": exc.code, "msg": exc.msg}))
             await websocket.close(code=4404)
             return
-        latest: dict[str, Any] = {}
-        wake = asyncio.Event()
+        if self.preview_worker is None:
+            self.preview_worker = PreviewWorker()
+        worker, run_dir, owner = self.preview_worker, Path(job.run_dir), object()
+        loop = asyncio.get_running_loop()
+        answers: asyncio.Queue = asyncio.Queue()  # error dicts and frame futures, in request order
 
         async def read() -> None:
             while True:
                 text = await websocket.receive_text()
+                received = time.perf_counter()
                 try:
-                    latest["req"] = _view_request(text)
+                    req = _view_request(text)
                 except WebError as exc:
-                    await websocket.send_text(json.dumps({"type": "error", "err": exc.code, "msg": exc.msg}))
+                    answers.put_nowait({"type": "error", "err": exc.code, "msg": exc.msg})
                     continue
-                wake.set()
+                future = worker.submit(owner, functools.partial(self._preview_frame, run_dir, req, received))
+                answers.put_nowait(asyncio.wrap_future(future, loop=loop))
 
         reader = asyncio.create_task(read())
         try:
-            while not reader.done():
-                waiter = asyncio.create_task(wake.wait())
-                await asyncio.wait({reader, waiter}, return_when=asyncio.FIRST_COMPLETED)
-                waiter.cancel()
-                if reader.done():
+            while True:
+                getter = asyncio.ensure_future(answers.get())
+                await asyncio.wait({reader, getter}, return_when=asyncio.FIRST_COMPLETED)
+                if not getter.done():
+                    getter.cancel()
                     break
-                wake.clear()
-                req = latest.pop("req")
-                try:
-                    renderer = await run_in_threadpool(self.previews.get, Path(job.run_dir), req["renderer"])
-                    t = time.perf_counter()
-                    img, graph_s = await run_in_threadpool(renderer.frame, req["az"], req["el"], req["w"], req["h"])
-                    data = await run_in_threadpool(encode_jpeg, img)
-                    total_s = time.perf_counter() - t
-                except PreviewError as exc:
-                    await websocket.send_text(json.dumps({"type": "error", "err": "E_PREVIEW", "msg": str(exc)}))
+                answer = getter.result()
+                if not isinstance(answer, dict):
+                    await asyncio.wait({reader, answer}, return_when=asyncio.FIRST_COMPLETED)
+                    if not answer.done():
+                        break
+                    if answer.cancelled():
+                        continue  # a newer view replaced it
+                    if isinstance(answer.exception(), PreviewError):
+                        answer = {"type": "error", "err": "E_PREVIEW", "msg": str(answer.exception())}
+                if isinstance(answer, dict):
+                    await websocket.send_text(json.dumps(answer))
                     continue
-                await websocket.send_text(json.dumps({
-                    "type": "frame", "renderer": req["renderer"], "w": req["w"], "h": req["h"],
-                    "az": req["az"], "el": req["el"], "render_ms": round(graph_s * 1000, 1),
-                    "frame_ms": round(total_s * 1000, 1)}))
+                meta, data = answer.result()
+                await websocket.send_text(json.dumps(meta))
                 await websocket.send_bytes(data)
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
             reader.cancel()
+            if reader.done() and not reader.cancelled():
+                reader.exception()  # the client went away: nothing to report
+            worker.drop(owner)
+
+    def _preview_frame(self, run_dir: Path, req: dict[str, Any], received: float) -> tuple[dict[str, Any], bytes]:
+        """One view, on the preview worker: the frame's metadata and its JPEG. The metadata
+        carries each step's [wall ms, CPU ms] and, for a client on this machine (the bench),
+        hostd's monotonic clock (`time.perf_counter`) when the request came and the JPEG was
+        ready."""
+        start = time.perf_counter()
+        stages = PreviewStages()
+        with stages("open"):
+            renderer = self.previews.get(run_dir, req["renderer"])
+        img, graph_s = renderer.frame(req["az"], req["el"], req["w"], req["h"], stages)
+        with stages("encode"):
+            data = encode_jpeg(img)
+        done = time.perf_counter()
+        meta = {"type": "frame", "seq": req["seq"], "renderer": req["renderer"], "w": req["w"], "h": req["h"],
+                "az": req["az"], "el": req["el"], "render_ms": round(graph_s * 1000, 1),
+                "frame_ms": round((done - start) * 1000, 1), "queued_ms": round((start - received) * 1000, 2),
+                "stages": stages.as_dict(), "t_received": received, "t_ready": done}
+        return meta, data
 
     # ------------------------------------------------------------ live
 
@@ -628,7 +669,7 @@ def _view_request(text: str) -> dict[str, Any]:
         raise WebError(400, "E_PARSE", f"preview request is not JSON: {exc}") from None
     if not isinstance(body, dict):
         raise WebError(400, "E_PARSE", "preview request must be a JSON object")
-    extra = set(body) - {"az", "el", "w", "h", "renderer"}
+    extra = set(body) - {"az", "el", "w", "h", "renderer", "seq"}
     if extra:
         raise WebError(400, "E_FIELD", f"unknown field {sorted(extra)[0]!r} in a preview request")
     out: dict[str, Any] = {"renderer": body.get("renderer", "raymarcher")}
@@ -647,6 +688,10 @@ def _view_request(text: str) -> dict[str, Any]:
             raise WebError(400, "E_FIELD", f"{key} must be {SIZE_RANGE[0]}-{SIZE_RANGE[1]} pixels, "
                            f"got {str(value)[:40]}")
         out[key] = value
+    seq = body.get("seq", 0)
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2 ** 53:
+        raise WebError(400, "E_FIELD", f"seq must be a whole number from 0, got {str(seq)[:40]}")
+    out["seq"] = seq
     return out
 
 

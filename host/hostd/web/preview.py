@@ -8,6 +8,7 @@ box, near/far, background and the training cameras' orbit), so this never import
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -15,7 +16,8 @@ import threading
 import time
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any
+from concurrent.futures import Future
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -25,6 +27,7 @@ RENDERERS = ("raymarcher", "avr", "volume")
 FORMAT_VERSION = 1
 METADATA_KEY = "arcscan"
 SIZE_RANGE = (16, 640)
+SIZES_KEPT = 4  # frame sizes whose camera-frame directions a renderer keeps
 
 
 class PreviewError(HostdError):
@@ -82,10 +85,12 @@ class Renderer:
         self.hi = np.asarray(meta["scene_box"]["aabb_max"], np.float32)
         self.near, self.far = float(meta["near"]), float(meta["far"])
         self.lock = threading.Lock()  # one frame at a time: the session's threads are the CPU
+        self._dirs: dict[tuple[int, int], np.ndarray] = {}
 
-    def rays(self, az_deg: float, el_deg: float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel-centre rays of a camera on the training cameras' orbit (radius, centre, field of
-        view from the metadata) at azimuth/elevation, looking at the centre (OpenGL camera)."""
+    def pose(self, az_deg: float, el_deg: float) -> tuple[np.ndarray, np.ndarray]:
+        """The eye and the camera-to-world rotation (columns right, up, back) of a camera on the
+        training cameras' orbit (radius, centre from the metadata) at azimuth/elevation, looking
+        at the centre (OpenGL camera)."""
         cam = self.camera
         centre = np.asarray(cam["centre"], np.float64)
         up = np.asarray(cam.get("up", [0.0, 0.0, 1.0]), np.float64)
@@ -98,38 +103,101 @@ class Renderer:
             right = np.cross(fwd, np.array([1.0, 0.0, 0.0]))
         right /= np.linalg.norm(right)
         true_up = np.cross(right, fwd)
-        focal = 0.5 * width / math.tan(0.5 * math.radians(float(cam["fov_x_deg"])))
-        ys, xs = np.meshgrid(np.arange(height, dtype=np.float32), np.arange(width, dtype=np.float32),
-                             indexing="ij")
-        d_cam = np.stack([(xs + 0.5 - 0.5 * width) / focal, -(ys + 0.5 - 0.5 * height) / focal,
-                          -np.ones_like(xs)], -1).reshape(-1, 3)
-        rot = np.stack([right, true_up, -fwd], axis=1).astype(np.float32)
-        d = d_cam @ rot.T
-        d /= np.linalg.norm(d, axis=-1, keepdims=True)
-        o = np.broadcast_to(eye.astype(np.float32), d.shape)
-        return np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)
+        return eye.astype(np.float32), np.stack([right, true_up, -fwd], axis=1).astype(np.float32)
 
-    def _hits(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Rays that cross the scene box within [near, far]; the rest are background."""
+    def directions(self, width: int, height: int) -> np.ndarray:
+        """Unit pixel-centre directions in the camera's frame, (height * width, 3) float32,
+        made once per size (read-only: every pose only rotates them)."""
+        key = (width, height)
+        dirs = self._dirs.get(key)
+        if dirs is None:
+            focal = 0.5 * width / math.tan(0.5 * math.radians(float(self.camera["fov_x_deg"])))
+            ys, xs = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64),
+                                 indexing="ij")
+            d = np.stack([(xs + 0.5 - 0.5 * width) / focal, -(ys + 0.5 - 0.5 * height) / focal,
+                          -np.ones_like(xs)], -1).reshape(-1, 3)
+            dirs = (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
+            dirs.flags.writeable = False
+            while len(self._dirs) >= SIZES_KEPT:
+                self._dirs.pop(next(iter(self._dirs)))
+            self._dirs[key] = dirs
+        return dirs
+
+    def rays(self, az_deg: float, el_deg: float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel-centre rays (origins, unit directions), (height * width, 3) float32 each, of
+        the orbit camera at azimuth/elevation (see `pose`)."""
+        eye, rot = self.pose(az_deg, el_deg)
+        d = self.directions(width, height) @ rot.T
+        return np.ascontiguousarray(np.broadcast_to(eye, d.shape)), d
+
+    def _hits(self, eye: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Rays from `eye` along `d` that cross the scene box within [near, far]; the rest are
+        background. One axis at a time on columns (numpy's reductions over a last axis of 3
+        cost ~30x more); a ray parallel to a slab that starts on its plane gets NaN there, and
+        fmin/fmax leave it to the other axes."""
+        t0 = np.full(len(d), self.near, np.float32)
+        t1 = np.full(len(d), self.far, np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / np.where(np.abs(d) < 1e-9, 1e-9, d)
-            ta, tb = (self.lo - o) * inv, (self.hi - o) * inv
-        t0 = np.maximum(np.minimum(ta, tb).max(-1), self.near)
-        t1 = np.minimum(np.maximum(ta, tb).min(-1), self.far)
+            for k in range(3):
+                inv = 1.0 / d[:, k]
+                ta, tb = (self.lo[k] - eye[k]) * inv, (self.hi[k] - eye[k]) * inv
+                np.fmax(t0, np.fmin(ta, tb), out=t0)
+                np.fmin(t1, np.fmax(ta, tb), out=t1)
         return np.flatnonzero(t1 > t0)
 
-    def frame(self, az_deg: float, el_deg: float, width: int, height: int) -> tuple[np.ndarray, float]:
-        """RGB uint8 (height, width, 3) and the seconds the graph took."""
-        o, d = self.rays(az_deg, el_deg, width, height)
-        rgb = np.tile(self.background, (o.shape[0], 1))
-        hit = self._hits(o, d)
+    def frame(self, az_deg: float, el_deg: float, width: int, height: int,
+              stages: Stages | None = None) -> tuple[np.ndarray, float]:
+        """RGB uint8 (height, width, 3) and the seconds the graph took; `stages` (if given)
+        gets each step's wall and CPU time."""
+        stages = stages if stages is not None else Stages()
+        with stages("rays"):
+            eye, rot = self.pose(az_deg, el_deg)
+            d = self.directions(width, height) @ rot.T
+        with stages("cull"):
+            hit = self._hits(eye, d)
+            everything = len(hit) == len(d)
+            if not everything:
+                d = d[hit]
+            o = np.ascontiguousarray(np.broadcast_to(eye, d.shape))
         with self.lock:
             t = time.perf_counter()
-            if len(hit):
-                rgb[hit] = self.session.run(["rgb"], {"origins": o[hit], "directions": d[hit]})[0]
+            with stages("graph", process=True):
+                out = self.session.run(["rgb"], {"origins": o, "directions": d})[0] if len(d) else None
             seconds = time.perf_counter() - t
-        img = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
+        with stages("compose"):
+            if everything:
+                rgb = out
+            else:
+                rgb = np.empty((width * height, 3), np.float32)
+                rgb[:] = self.background
+                if out is not None:
+                    rgb[hit] = out
+            img = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
         return img, seconds
+
+
+class Stages:
+    """Wall and CPU milliseconds of a frame's named steps, in the order they ran. A step's CPU
+    is its thread's (`time.thread_time`), or with `process=True` the whole process's, for a
+    step that runs on other threads too (onnxruntime's pool)."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str, process: bool = False) -> Iterator[None]:
+        clock = time.process_time if process else time.thread_time
+        w, c = time.perf_counter(), clock()
+        try:
+            yield
+        finally:
+            self.wall[name] = self.wall.get(name, 0.0) + 1000.0 * (time.perf_counter() - w)
+            self.cpu[name] = self.cpu.get(name, 0.0) + 1000.0 * (clock() - c)
+
+    def as_dict(self) -> dict[str, list[float]]:
+        """{step: [wall ms, cpu ms]}, rounded to 0.01 ms (what a frame's metadata carries)."""
+        return {k: [round(self.wall[k], 2), round(self.cpu[k], 2)] for k in self.wall}
 
 
 class Previews:
@@ -152,6 +220,63 @@ class Previews:
                     self._loaded.popitem(last=False)
             self._loaded.move_to_end(key)
             return self._loaded[key]
+
+
+class Worker:
+    """One thread that renders every preview frame hostd makes (the cores are the renderer's:
+    two frames at once only slow both). Each client (`owner`) has at most one frame waiting:
+    a newer `submit` replaces the one not yet started, whose future is cancelled, so a drag
+    never queues stale views. Waiting owners take turns in the order they asked."""
+
+    def __init__(self, name: str = "preview") -> None:
+        self._cond = threading.Condition()
+        self._waiting: OrderedDict[Any, tuple[Callable[[], Any], Future]] = OrderedDict()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, owner: Any, fn: Callable[[], Any]) -> Future:
+        future: Future = Future()
+        with self._cond:
+            if self._closed:
+                raise PreviewError("the preview worker has stopped")
+            stale = self._waiting.pop(owner, None)
+            self._waiting[owner] = (fn, future)
+            self._cond.notify()
+        if stale is not None:
+            stale[1].cancel()
+        return future
+
+    def drop(self, owner: Any) -> None:
+        """Forget `owner`'s waiting frame (its client went away)."""
+        with self._cond:
+            stale = self._waiting.pop(owner, None)
+        if stale is not None:
+            stale[1].cancel()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            waiting, self._waiting = list(self._waiting.values()), OrderedDict()
+            self._cond.notify()
+        for _, future in waiting:
+            future.cancel()
+        self._thread.join(timeout=30)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._waiting and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                _, (fn, future) = self._waiting.popitem(last=False)
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn())
+            except BaseException as exc:  # the client gets it; the worker goes on
+                future.set_exception(exc)
 
 
 def encode_jpeg(img: np.ndarray, quality: int = 85) -> bytes:

@@ -5,10 +5,14 @@ import { $, fillJobPicker, jobs, onJob, stage } from "./core.js";
 let visible = false;
 let ws = null, wsJob = null;
 let view = { az: 0, el: 30 };
-let inFlight = false, dirty = false;
+// Two views in flight: hostd renders the next while it sends this one. A view hostd drops for
+// a newer one gets no answer; a frame's seq says which request it answers.
+const IN_FLIGHT = 2;
+let seq = 0, answered = 0, dirty = false;
 let meta = null;
-const trips = [];  // ms from asking for a view to drawing it, the last few: the fps a drag gets
-let sentAt = 0;
+const sentAt = new Map();  // seq -> when it was asked for
+const gaps = [];  // ms a frame took since it was asked for or the last was drawn (the later): the fps a drag gets
+let lastDrawn = 0, drawnSeq = 0;
 
 function picker() {
   return fillJobPicker($("preview-job"), (j) => {
@@ -24,11 +28,17 @@ function size() {
 
 function send() {
   if (!ws || ws.readyState !== WebSocket.OPEN) return;
-  if (inFlight) { dirty = true; return; }
-  inFlight = true;
+  if (seq - answered >= IN_FLIGHT) { dirty = true; return; }
   dirty = false;
-  sentAt = performance.now();
-  ws.send(JSON.stringify({ az: view.az, el: view.el, renderer: $("preview-renderer").value, ...size() }));
+  seq += 1;
+  sentAt.set(seq, performance.now());
+  ws.send(JSON.stringify({ seq, az: view.az, el: view.el, renderer: $("preview-renderer").value, ...size() }));
+}
+
+function answer(n) {
+  // Everything up to n is answered (or was dropped for a newer view).
+  answered = Math.max(answered, n);
+  for (const k of sentAt.keys()) if (k <= answered) sentAt.delete(k);
 }
 
 function connect() {
@@ -37,7 +47,7 @@ function connect() {
   if (ws) ws.close();
   ws = null;
   wsJob = job;
-  inFlight = false;
+  seq = 0; answered = 0; sentAt.clear(); lastDrawn = 0; drawnSeq = 0; meta = null;
   if (!job) { $("preview-note").textContent = "no job has exported previews yet"; return; }
   $("preview-note").textContent = "";
   const proto = location.protocol === "https:" ? "wss" : "ws";
@@ -53,29 +63,35 @@ function connect() {
       const m = JSON.parse(msg.data);
       if (m.type === "error") {
         $("preview-note").textContent = `${m.err}: ${m.msg}`;
-        inFlight = false;
+        answer(seq);
+        if (dirty) send();
       } else meta = m;
       return;
     }
+    const m = meta;  // the next frame's metadata may come while this one decodes
+    meta = null;
+    if (!m) return;
+    const asked = sentAt.get(m.seq);
+    answer(m.seq);
+    if (dirty) send();
     const bitmap = await createImageBitmap(msg.data);
+    if (m.seq < drawnSeq || sock !== ws) return;  // a later view is already drawn
+    drawnSeq = m.seq;
     const canvas = $("preview");
     const ctx = canvas.getContext("2d");
     ctx.imageSmoothingEnabled = true;
     ctx.drawImage(bitmap, 0, 0, canvas.width, canvas.height);
-    trips.push(performance.now() - sentAt);
-    if (trips.length > 10) trips.shift();
-    const trip = [...trips].sort((a, b) => a - b)[Math.floor(trips.length / 2)];
-    const fps = 1000 / Math.max(trip, 1);
-    if (meta) {
-      $("preview-fps").textContent = `${meta.renderer} ${meta.w}×${meta.h}: ${meta.render_ms.toFixed(0)} ms a frame` +
-        ` (${(1000 / Math.max(meta.frame_ms, 1)).toFixed(1)} fps on the host), ${fps.toFixed(1)} fps here`;
-      canvas.dataset.az = String(meta.az);
-      canvas.dataset.el = String(meta.el);
-      canvas.dataset.renderer = meta.renderer;
-    }
+    const now = performance.now();
+    gaps.push(now - Math.max(lastDrawn, asked ?? now));
+    lastDrawn = now;
+    if (gaps.length > 10) gaps.shift();
+    const gap = [...gaps].sort((a, b) => a - b)[Math.floor(gaps.length / 2)];
+    $("preview-fps").textContent = `${m.renderer} ${m.w}×${m.h}: ${m.render_ms.toFixed(0)} ms a frame` +
+      ` (${(1000 / Math.max(m.frame_ms, 1)).toFixed(1)} fps on the host), ${(1000 / Math.max(gap, 1)).toFixed(1)} fps here`;
+    canvas.dataset.az = String(m.az);
+    canvas.dataset.el = String(m.el);
+    canvas.dataset.renderer = m.renderer;
     canvas.dataset.frames = String(Number(canvas.dataset.frames || 0) + 1);
-    inFlight = false;
-    if (dirty) send();
   };
 }
 
