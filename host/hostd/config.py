@@ -27,7 +27,8 @@ RUNTIME_FILE = "hostd.json"
 # against these at the request.
 MESH_FORMATS = ("stl", "ply", "glb")
 MESH_RESOLUTIONS = (8, 1024)
-# What a poses stage may fit of the camera: hostd.poses_refine.INTRINSICS, kept here so reading a config imports no refinement.
+# What a poses stage may fit of the camera (hostd.poses_refine.INTRINSICS; here, so that reading a
+# config imports no refinement).
 POSES_INTRINSICS = ("focal", "principal")
 CONFIG_FILE = "hostd.toml"
 _RIG_ID_RE = re.compile(r"[a-z0-9-]{1,32}")
