@@ -1,7 +1,8 @@
 """Camera faults at the hardware edge and what the sequencer does about them: the sim camera's
 fault file (a pulled cable, a hiccup) failing reads as a USB camera's do, and the retry policy
 against the in-process rig double and the real sim camera: a glitch is ridden out where the rig
-stands, a camera that stays silent fails the capture naming it, and `resume` finishes the scan."""
+stands, a camera that stays silent fails the capture naming it, and `resume` finishes the scan;
+a USB camera (against a V4L2 double) that drops off the bus mid-scan is opened again."""
 
 from __future__ import annotations
 
@@ -165,3 +166,24 @@ def test_a_pause_during_the_retries_ends_them_at_once(tmp_path):
     seq.progress = progress
     paused = seq.run(job.id, control)
     assert paused.state == "paused" and paused.written == 2, paused
+
+
+def test_a_usb_camera_that_drops_off_the_bus_mid_scan_is_opened_again_and_the_scan_ends_done(tmp_path):
+    from hostd.cameras.usb import UsbCamera
+    from test_cameras import FakeV4L2
+
+    # Warm-up 2 + 3 frames, then the device is gone; once it does not even open; then it is back.
+    devices = [FakeV4L2((320, 240), fail_after=5), FakeV4L2(opened=False), FakeV4L2((320, 240))]
+    opened = []
+
+    def opener(device):
+        opened.append(devices[min(len(opened), 2)])
+        return opened[-1]
+
+    cam = UsbCamera("/dev/video0", 320, 240, warmup_frames=2, drain_frames=0, opener=opener).open()
+    rig = FakeRig()
+    store, job, seq, _ = _setup(tmp_path, rig, cam, views=6, holdout=0)
+    seq.camera_retry = FAST
+    assert seq.run(job.id).state == "done"
+    _check_complete(store, job)
+    assert opened == devices and len(rig.moves) == 6
