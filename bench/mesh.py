@@ -3,11 +3,13 @@
 watertightness and extraction time; writes a rendering of the mesh next to a photo of the scan.
 
 Usage: .venv/bin/python bench/mesh.py RUN [--resolution 256] [--thresholds 150] [--hidden 0.3]
-       [--carve 0,0.15] [--smooth 0] [--threads 2] [--samples 200000] [--report-dir DIR]
+       [--carve 0,0.15] [--silhouettes 0,32] [--min-piece 1,0.02] [--smooth 0] [--threads 2] [--samples 200000]
+       [--report-dir DIR]
 RUN must be trained on an `arcscan synth` scan (or a sim-camera scan): its transforms.json names
 the gear (`arcscan.source.gear`) or another simulated object (`arcscan.source.object` and
 `seed`). Distances are from surface samples of one mesh to the other mesh's surface (exact
-point-to-triangle, Open3D), both ways. Writes mesh.json and mesh.png (photo | mesh, the lowest
+point-to-triangle, Open3D), both ways. Prints the wall and CPU seconds of each phase of each
+extraction with the load average around it. Writes mesh.json and mesh.png (photo | mesh, the lowest
 held-out view) to RUN/bench, or to --report-dir.
 """
 
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import resource
 import sys
 from dataclasses import replace
@@ -175,6 +178,10 @@ def main(argv: list[str] | None = None) -> int:
                     "default the command's default")
     ap.add_argument("--carve-agree", type=int, default=MeshOptions.carve_agree)
     ap.add_argument("--carve-views", type=int, default=MeshOptions.carve_views)
+    ap.add_argument("--silhouettes", default="", help="comma-separated numbers of mask views that carve, "
+                    "0 = off; default the command's default")
+    ap.add_argument("--min-piece", default="", help="comma-separated fractions of the largest piece's area a "
+                    "piece needs to be kept; default the command's default")
     ap.add_argument("--smooth", type=int, default=0)
     ap.add_argument("--faces", type=int)
     ap.add_argument("--samples", type=int, default=200_000, help="surface samples on each mesh")
@@ -193,22 +200,29 @@ def main(argv: list[str] | None = None) -> int:
         first: Mesh | None = None
         hiddens = [float(h) for h in args.hidden.split(",") if h] or [MeshOptions.hidden]
         carves = [float(c) or None for c in args.carve.split(",") if c] or [MeshOptions.carve]
-        for t, hid, cv in ((t, h, c) for t in thresholds for h in hiddens for c in carves):
+        pieces = [float(p) for p in args.min_piece.split(",") if p] or [MeshOptions.min_piece]
+        masks = [int(m) for m in args.silhouettes.split(",") if m] or [MeshOptions.silhouettes]
+        for t, hid, cv, mp, sil in ((t, h, c, p, m) for t in thresholds for h in hiddens for c in carves
+                                    for p in pieces for m in masks):
             opts = replace(MeshOptions(), resolution=args.resolution, threshold=t, hidden=hid, carve=cv,
                            carve_agree=args.carve_agree, carve_views=args.carve_views, smooth=args.smooth,
-                           faces=args.faces)
+                           faces=args.faces, min_piece=mp, silhouettes=sil)
+            load_before = os.getloadavg()[0]
             mesh = extract_mesh(args.run, opts)
             first = first or mesh
             row = {"threshold": mesh.info["threshold"], "hidden": hid, "carve": mesh.info["carve"],
-                   "faces": len(mesh.faces),
-                   "extract_s": mesh.info["timing_s"]["total"], **score(mesh, gt_v, gt_f, args.samples)}
+                   "min_piece": mp, "silhouettes": (mesh.info["silhouettes"] or {}).get("views", 0), "pieces": [mesh.info["pieces_kept"], mesh.info["pieces"]],
+                   "faces": len(mesh.faces), "extract_s": mesh.info["timing_s"]["total"],
+                   "timing_s": mesh.info["timing_s"], "cpu_s": mesh.info["cpu_s"],
+                   "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+                   **score(mesh, gt_v, gt_f, args.samples)}
             rows.append(row)
         photo, cam = photo_and_camera(data, args.image_width)
     except RadianceError as exc:
         print(f"bench/mesh.py: error: {exc}", file=sys.stderr)
         return 2
     assert first is not None
-    head = ("threshold", "hidden", "carve", "faces", "Chamfer mean mm", "Chamfer p95 mm", "acc / comp mm", "normal cons.",
+    head = ("threshold", "hidden", "carve", "masks", "pieces kept", "faces", "Chamfer mean mm", "Chamfer p95 mm", "acc / comp mm", "normal cons.",
             "F@0.5mm", "F@1mm", "volume err %", "bbox err %", "watertight", "extract s")
     print(f"mesh of {args.run} at {args.resolution} (box {first.info['box_source']}, voxel "
           f"{1000 * first.info['voxel']:.3f} mm, grid {'x'.join(map(str, first.info['grid_shape']))})")
@@ -216,14 +230,22 @@ def main(argv: list[str] | None = None) -> int:
     print("| " + " | ".join("---" for _ in head) + " |")
     for r in rows:
         carve = "off" if r["carve"] is None else f"{r['carve']:g}"
-        print(f"| {r['threshold']:g} | {r['hidden']:g} | {carve} | {r['faces']} | {r['chamfer_mean_mm']:.3f} | {r['chamfer_p95_mm']:.3f} | "
+        print(f"| {r['threshold']:g} | {r['hidden']:g} | {carve} | {r['silhouettes'] or 'off'} | {r['pieces'][0]} of {r['pieces'][1]} "
+              f"(min {r['min_piece']:g}) | {r['faces']} | {r['chamfer_mean_mm']:.3f} | {r['chamfer_p95_mm']:.3f} | "
               f"{r['accuracy_mean_mm']:.3f} / {r['completeness_mean_mm']:.3f} | {r['normal_consistency']:.4f} | "
               f"{r['fscore_0.5mm']:.3f} | {r['fscore_1mm']:.3f} | {r['volume_error_pct']:+.2f} | "
               f"{r['bbox_error_pct']:.2f} | {'yes' if r['watertight'] else 'no'} | {r['extract_s']:.1f} |")
     r0 = rows[0]
     print(f"extents {r0['extents_mm']} mm (truth {r0['extents_gt_mm']}); volume {r0['volume_cm3']:.2f} cm3 "
-          f"(truth {r0['volume_gt_cm3']:.2f}); timing {first.info['timing_s']}; "
-          f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+          f"(truth {r0['volume_gt_cm3']:.2f}); peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+    print(f"time per phase, {args.threads} threads (wall s / CPU s, all threads; load average at start and end "
+          "of each extraction: other work on the machine slows the wall clock):")
+    phases = list(rows[0]["timing_s"])
+    print("| row | " + " | ".join(phases) + " | load |")
+    print("| " + " | ".join("---" for _ in range(len(phases) + 2)) + " |")
+    for i, r in enumerate(rows):
+        cells = [f"{r['timing_s'].get(p, 0):.1f} / {r['cpu_s'].get(p, 0):.1f}" for p in phases]
+        print(f"| {i + 1} | " + " | ".join(cells) + f" | {r['load_average'][0]:.1f} - {r['load_average'][1]:.1f} |")
     out_dir = args.report_dir or args.run / "bench"
     picture = np.concatenate([photo, render_mesh(first, *cam)], axis=1)
     atomic_write_bytes(out_dir / "mesh.png", cv2.imencode(".png", cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))[1].tobytes())

@@ -60,6 +60,9 @@ DEFAULT_CARVE = 0.15
 DEFAULT_CARVE_VIEWS = 32
 DEFAULT_CARVE_AGREE = 2
 
+# Training views whose object masks carve (radiance.mesh_masks), where the scan has masks.
+DEFAULT_SILHOUETTES = 0
+
 # Pieces kept besides the largest: those with at least this fraction of its surface area.
 DEFAULT_MIN_PIECE = 0.02
 
@@ -77,6 +80,8 @@ class MeshOptions:
     carve: optical depth from a training camera short of which a point is outside (None: no
     carving); carve_views: how many training views carve; carve_agree: how many of them must see
     a point as outside.
+    silhouettes: how many training views' object masks (when the scan records them) carve away
+    what projects outside the object (0 = none); silhouette_agree: in how many of them.
     min_piece: keep every connected piece with at least this fraction of the largest piece's
     surface area (1 = the largest only).
     smooth: Taubin smoothing iterations (0 = none). faces: decimate to about this many triangles.
@@ -91,6 +96,8 @@ class MeshOptions:
     carve: float | None = DEFAULT_CARVE
     carve_views: int = DEFAULT_CARVE_VIEWS
     carve_agree: int = DEFAULT_CARVE_AGREE
+    silhouettes: int = DEFAULT_SILHOUETTES
+    silhouette_agree: int = DEFAULT_CARVE_AGREE
     min_piece: float = DEFAULT_MIN_PIECE
     smooth: int = 0
     faces: int | None = None
@@ -478,7 +485,13 @@ def extract_mesh(run_dir: Path | str, options: MeshOptions | None = None, checkp
 
     train = np.asarray(dataset.train_indices)
     cameras = Cameras(dataset.c2w[train], dataset.intrinsics[train], dataset.width, dataset.height)
-    mesh = mesh_from_field(points, dataset.scene, options, recorded, skip, name=str(run_dir), cameras=cameras)
+    silhouettes = None
+    if options.silhouettes:
+        from radiance.mesh_masks import load_silhouettes
+
+        silhouettes = load_silhouettes(cfg.data, options.silhouettes)
+    mesh = mesh_from_field(points, dataset.scene, options, recorded, skip, name=str(run_dir), cameras=cameras,
+                           silhouettes=silhouettes)
     mesh.info = {"run": str(run_dir), "model": cfg.model, "step": int(ckpt.get("step", 0)), **mesh.info}
     mesh.info["timing_s"] = {"load": round(load_s, 3), **mesh.info["timing_s"]}
     mesh.info["timing_s"]["total"] = round(time.perf_counter() - t0, 3)
@@ -504,6 +517,11 @@ def _check(options: MeshOptions) -> None:
     if not (math.isfinite(options.min_piece) and 0 < options.min_piece <= 1):
         raise RadianceError(f"--min-piece must be a fraction of the largest piece's area in (0, 1], "
                             f"got {options.min_piece}")
+    if options.silhouettes < 0:
+        raise RadianceError(f"--silhouettes must be 0 (off) or a number of views, got {options.silhouettes}")
+    if options.silhouettes and not 1 <= options.silhouette_agree <= options.silhouettes:
+        raise RadianceError(f"--silhouette-agree must be in 1..{options.silhouettes} (--silhouettes), "
+                            f"got {options.silhouette_agree}")
     if options.carve_views < 1:
         raise RadianceError(f"--carve-views must be at least 1, got {options.carve_views}")
     if not 1 <= options.carve_agree <= options.carve_views:
@@ -514,11 +532,12 @@ def _check(options: MeshOptions) -> None:
 def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
                     recorded: tuple[np.ndarray, np.ndarray] | None = None,
                     skip: Callable[[Tensor], Tensor] | None = None, name: str = "field",
-                    cameras: Any = None) -> Mesh:
+                    cameras: Any = None, silhouettes: Any = None) -> Mesh:
     """The mesh of any point field (density(points), query(points, directions)) inside `scene`'s
     box: the work of extract_mesh once a run is loaded. `name` heads the errors. `cameras`
     (radiance.mesh_carve.Cameras, the training views) carve the surface where rendering puts it
-    when options.carve is set; without them nothing is carved."""
+    when options.carve is set; without them nothing is carved. `silhouettes`
+    (radiance.mesh_masks.Silhouettes) carve what projects outside the object's masks."""
     _check(options)
     clock = Phases()
     threshold = DEFAULT_THRESHOLD if options.threshold is None else float(options.threshold)
@@ -567,6 +586,19 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         carving["project_s"] = round(time.perf_counter() - t_c, 3)
         clock.stop("carving")
         del near, depths
+    masked = None
+    if silhouettes is not None:
+        from scipy import ndimage
+
+        from radiance import mesh_masks
+
+        with clock("silhouettes"):
+            near = ndimage.binary_dilation(levels > -3.0, iterations=2)
+            agree = min(options.silhouette_agree, len(silhouettes.outside))
+            masked = {"views": len(silhouettes.outside), "agree": agree,
+                      "points": mesh_masks.silhouette_carve(levels, silhouettes, grid.origin, grid.voxel, near,
+                                                            agree=agree)}
+            del near
     clock.start("levels")
     base = settle_base(levels, grid, recorded) if options.box is None and recorded is not None else 0
     levels = close_box(levels)
@@ -602,6 +634,7 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         "hidden": options.hidden,
         "carve": options.carve if carving is not None else None,
         "carving": carving,
+        "silhouettes": masked,
         "resolution": options.resolution,
         "grid_shape": list(grid.shape),
         "voxel": grid.cell,

@@ -304,10 +304,12 @@ def test_bench_scores_a_mesh_of_a_tiny_synth_scan_against_the_gear(tmp_path, cap
                        "--thresholds", "1e-3", "--image-width", "64"]) == 0
     out = capsys.readouterr().out
     assert "| Chamfer mean mm |" in out and "F@1mm" in out and "watertight" in out
+    assert "time per phase" in out and "| grid | levels | marching_cubes | cleanup | colours | total |" in out
     result = json.loads((run / "bench" / "mesh.json").read_text())
     row = result["rows"][0]
     assert {"chamfer_mean_mm", "chamfer_p95_mm", "normal_consistency", "fscore_0.5mm", "fscore_1mm",
             "volume_error_pct", "bbox_error_pct", "watertight"} <= set(row)
+    assert row["cpu_s"]["total"] > 0 and len(row["load_average"]) == 2 and row["pieces"][0] >= 1
     assert (run / "bench" / "mesh.png").stat().st_size > 0
     # A sweep over carving, its report elsewhere: the run's own bench folder is left as it was.
     before = (run / "bench" / "mesh.json").read_bytes()

@@ -45,6 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--box", type=_box, metavar="X0,Y0,Z0,X1,Y1,Z1",
                    help="extract within this box (world units); default the object box the scan records, "
                         "cut at the turntable's top plane")
+    p.add_argument("--silhouettes", type=int, default=MeshOptions.silhouettes,
+                   help=f"training views whose object masks (when the scan records them) carve away what "
+                        f"projects outside the object (default {MeshOptions.silhouettes}; 0 = off)")
+    p.add_argument("--silhouette-agree", type=int, default=MeshOptions.silhouette_agree,
+                   help=f"masks that must see a point as outside (default {MeshOptions.silhouette_agree})")
     p.add_argument("--min-piece", type=float, default=MeshOptions.min_piece,
                    help=f"keep every piece with at least this fraction of the largest piece's surface area "
                         f"(default {MeshOptions.min_piece:g}; 1 = the largest only)")
@@ -62,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     options = MeshOptions(resolution=args.resolution, threshold=args.threshold, hidden=args.hidden, box=args.box,
                           carve=args.carve or None, carve_views=args.carve_views, carve_agree=args.carve_agree,
+                          silhouettes=args.silhouettes, silhouette_agree=args.silhouette_agree,
                           min_piece=args.min_piece, smooth=args.smooth, faces=args.faces)
     mesh = extract_mesh(args.run, options, checkpoint=args.checkpoint)
     unit = write_mesh(mesh, args.out)
