@@ -177,7 +177,7 @@ def test_preview_image_changes_when_dragged_and_the_renderer_can_be_switched(pag
         ws.onopen = () => {
             for (const bad of ['{"w": 5000}', '{"renderer": "nerf"}', '{"el": 120}', '{"az": 1, "zoom": 2}', 'nope'])
                 ws.send(bad);
-            ws.send(JSON.stringify({az: 10, w: 32, h: 24}));
+            ws.send(JSON.stringify({az: 10, w: 32, h: 24, seq: 41}));
         };
         ws.onmessage = (m) => {
             got.push(typeof m.data === 'string' ? JSON.parse(m.data) : {bytes: m.data.size});
@@ -189,6 +189,8 @@ def test_preview_image_changes_when_dragged_and_the_renderer_can_be_switched(pag
     assert "w must be 16-640 pixels" in errors[0] and "renderer must be one of" in errors[1]
     assert "el must be degrees in [-89, 89]" in errors[2] and "'zoom'" in errors[3]
     assert replies[5]["type"] == "frame" and (replies[5]["w"], replies[5]["h"]) == (32, 24)
+    assert replies[5]["seq"] == 41  # which view a frame answers (the page keeps two in flight)
+    assert {"rays", "cull", "graph", "compose", "encode"} <= set(replies[5]["stages"])
     assert replies[6]["bytes"] > 0
 
 

@@ -15,8 +15,8 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from pathlib import Path
 from concurrent.futures import Future
+from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
