@@ -261,7 +261,7 @@ class Worker:
             self._cond.notify()
         for _, future in waiting:
             future.cancel()
-        self._thread.join(timeout=30)
+        self._thread.join(timeout=5)  # a daemon: a long frame (the volume renderer) is left to end alone
 
     def _run(self) -> None:
         while True:
