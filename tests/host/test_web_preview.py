@@ -155,6 +155,24 @@ def test_a_stale_view_is_dropped_for_the_newer_one():
         worker.submit("page", lambda: 1)
 
 
+def test_the_next_view_is_taken_before_the_client_hears_of_this_one():
+    """With two views in flight the page asks for a third when a frame lands; had the second
+    not started by then, the third would replace it and the pipeline would stall for a frame."""
+    worker = Worker()
+    try:
+        gate, started = threading.Event(), threading.Event()
+        first = worker.submit("page", lambda: (started.set(), gate.wait(10)))
+        assert started.wait(10)
+        second = worker.submit("page", lambda: "second")
+        seen: list[bool] = []
+        first.add_done_callback(lambda f: seen.append(second.running() or second.done()))
+        gate.set()
+        assert second.result(10) == "second"
+        assert seen == [True] and not second.cancelled()
+    finally:
+        worker.close()
+
+
 def test_a_gone_client_s_waiting_view_is_forgotten_and_close_cancels_the_rest():
     worker = Worker()
     gate = threading.Event()

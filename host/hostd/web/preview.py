@@ -264,19 +264,38 @@ class Worker:
         self._thread.join(timeout=5)  # a daemon: a long frame (the volume renderer) is left to end alone
 
     def _run(self) -> None:
+        claimed = None
         while True:
-            with self._cond:
-                while not self._waiting and not self._closed:
-                    self._cond.wait()
-                if self._closed:
-                    return
-                _, (fn, future) = self._waiting.popitem(last=False)
-            if not future.set_running_or_notify_cancel():
+            job, claimed = claimed or self._take(wait=True), None
+            if job is None:
+                return
+            fn, future = job
+            if self._closed:
+                future.set_exception(PreviewError("the preview worker has stopped"))
                 continue
             try:
-                future.set_result(fn())
+                result, error = fn(), None
             except BaseException as exc:  # the client gets it; the worker goes on
-                future.set_exception(exc)
+                result, error = None, exc
+            # Take the next waiting view before this one's client hears of it: its answer
+            # brings a newer view, which would otherwise replace the one that is next.
+            claimed = self._take(wait=False)
+            if error is None:
+                future.set_result(result)
+            else:
+                future.set_exception(error)
+
+    def _take(self, wait: bool) -> tuple[Callable[[], Any], Future] | None:
+        """The next waiting frame, marked running (None: none waits and `wait` is False, or closed)."""
+        with self._cond:
+            while True:
+                while wait and not self._waiting and not self._closed:
+                    self._cond.wait()
+                if self._closed or not self._waiting:
+                    return None
+                _, job = self._waiting.popitem(last=False)
+                if job[1].set_running_or_notify_cancel():
+                    return job
 
 
 def encode_jpeg(img: np.ndarray, quality: int = 85) -> bytes:
