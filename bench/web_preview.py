@@ -2,13 +2,15 @@
 graph on onnxruntime, the JPEG), per renderer and size, on a run's exported previews.
 
     python bench/web_preview.py --run RUN [--threads 2] [--frames 20] [--sizes 160x120,320x240]
-    python bench/web_preview.py --run RUN --serve [--in-flight 1,2] [--screenshots docs]
+    python bench/web_preview.py --run RUN --serve [--in-flight 1,2] [--busy] [--screenshots docs]
     python bench/web_preview.py --url http://127.0.0.1:8080/ --job JOB
 
 The first form runs hostd.web.preview in this process (the work alone). --serve does that too,
 then starts a hostd on a scratch data dir whose job store records RUN as a finished training
 job (with its mesh when RUN/mesh/part.<stl|ply|glb> exists) and drives its /ws/preview like the
 page does: --in-flight views asked for ahead (the page keeps 2), each answered frame counted.
+--busy adds a row with the page's status WebSocket open and the rig's table moving meanwhile
+(what else hostd's event loop has to do during a drag).
 --screenshots also writes its training, preview and mesh views with chromium, on a desktop and
 a 390 x 844 phone; --url drives a running hostd instead.
 
@@ -17,7 +19,7 @@ threads, read from /proc, through the socket), and one of each step's median wal
 the steps hostd's frame metadata reports, plus the request's way in (client send to hostd's
 reader) and the frame's way out (JPEG ready to the client holding it), both on the one
 monotonic clock of this machine. Exits 1 when the Raymarcher at 160x120 is under --target fps
-(through the socket when --serve, else in process).
+(the last row measured: through the socket when --serve, else in process).
 """
 
 from __future__ import annotations
@@ -92,9 +94,67 @@ def process_cpu(pid: int | None) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def post(url: str, path: str, body: dict) -> dict:
+    import urllib.error
+    import urllib.request
+
+    req = urllib.request.Request(url.rstrip("/") + path, json.dumps(body).encode(),
+                                 {"Content-Type": "application/json"}, method="POST")
+    try:
+        with urllib.request.urlopen(req, timeout=30) as resp:
+            return json.loads(resp.read())
+    except urllib.error.HTTPError as exc:
+        return json.loads(exc.read() or b"{}")
+
+
+async def busy(url: str, stop: asyncio.Event, counts: dict) -> None:
+    """What else a page open during a drag gives hostd's event loop: its status WebSocket read to
+    the end, and the rig's table swinging 0 <-> 180 degrees (each move's states published)."""
+    import websockets
+
+    async def status() -> None:
+        async with websockets.connect(url.replace("http", "ws", 1).rstrip("/") + "/ws", max_size=None) as ws:
+            while True:
+                await ws.recv()
+                counts["status"] = counts.get("status", 0) + 1
+
+    async def rig() -> None:
+        await asyncio.to_thread(post, url, "/api/rig/home", {})
+        target = 180.0
+        while True:
+            reply = await asyncio.to_thread(post, url, "/api/rig/move", {"table": target})
+            if reply.get("ok"):
+                counts["moves"] = counts.get("moves", 0) + 1
+                target = 180.0 - target
+            else:  # still moving (or homing): ask again shortly
+                counts["refused"] = counts.get("refused", 0) + 1
+            await asyncio.sleep(0.5)
+
+    tasks = [asyncio.create_task(status()), asyncio.create_task(rig())]
+    await stop.wait()
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+
+
 async def remote(url: str, job: str, renderer: str, size: tuple[int, int], frames: int, in_flight: int,
-                 pid: int | None = None) -> dict:
-    """Drive /ws/preview with up to `in_flight` views asked for ahead until `frames` frames came."""
+                 pid: int | None = None, loaded: bool = False) -> dict:
+    """Drive /ws/preview with up to `in_flight` views asked for ahead until `frames` frames came;
+    with `loaded`, `busy` runs meanwhile (the row says how many status messages came)."""
+    stop, counts = asyncio.Event(), {}
+    side = asyncio.create_task(busy(url, stop, counts)) if loaded else None
+    try:
+        row = await _drive(url, job, renderer, size, frames, in_flight, pid)
+    finally:
+        stop.set()
+        if side is not None:
+            await side
+    row["busy"] = counts if loaded else None
+    return row
+
+
+async def _drive(url: str, job: str, renderer: str, size: tuple[int, int], frames: int, in_flight: int,
+                 pid: int | None) -> dict:
     import websockets
 
     ws_url = url.replace("http", "ws", 1).rstrip("/") + f"/ws/preview?job={job}"
@@ -249,6 +309,8 @@ def main() -> int:
     p.add_argument("--sizes", default="160x120,320x240")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (local only)")
     p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--busy", action="store_true", help="through the socket: one more row with the page's "
+                   "status socket open and the rig's table moving meanwhile")
     p.add_argument("--in-flight", default="1,2", help="through the socket: views asked for ahead, each "
                    "a row (the page keeps 2)")
     p.add_argument("--target", type=float, default=10.0, help="fps the Raymarcher must reach at 160x120")
@@ -300,11 +362,18 @@ def measure(args: argparse.Namespace, pid: int | None = None) -> int:
                 for k in flights:
                     plan.append((f"hostd socket, {k} in flight", functools.partial(
                         lambda k: asyncio.run(remote(args.url, args.job, renderer, size, args.frames, k, pid)), k)))
+                if args.busy:
+                    k = flights[-1]
+                    plan.append((f"hostd socket, {k} in flight, status socket + rig moving", functools.partial(
+                        lambda k: asyncio.run(remote(args.url, args.job, renderer, size, args.frames, k, pid, True)), k)))
             for where, fn in plan:
                 row = fn()
                 rows.append((renderer, size, where, row))
                 print(f"| {renderer} | {size[0]}x{size[1]} | {where} | {row['frame_ms']:.1f} | {row['p90_ms']:.1f} | "
                       f"{row['fps']:.1f} | {fmt(row['cpu_ms'])} | {row['dropped']} |", flush=True)
+                if row.get("busy") is not None:
+                    print(f"  meanwhile: {row['busy'].get('status', 0)} status messages, {row['busy'].get('moves', 0)} "
+                          f"rig moves ({row['busy'].get('refused', 0)} refused)", flush=True)
     print()
     print("median ms a frame per step, wall / CPU (CPU: the step's thread; graph: the whole process, "
           "onnxruntime's pool included)")
