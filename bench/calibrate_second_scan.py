@@ -2,7 +2,8 @@
 hostd is pointed at the calibration fitted to scan A, against B's true poses and B's nominal poses.
 
 Usage: .venv/bin/python bench/calibrate_second_scan.py [--views 96] [--holdout 8] [--size 640x480]
-       [--minutes 3] [--downscale 4] [--threads 2] [--model fast] [--out DIR] [--scan-a DIR] [--json FILE]
+       [--minutes 3 | --steps N] [--downscale 4] [--threads 2] [--model fast] [--out DIR] [--scan-a DIR]
+       [--json FILE]
 The simulated truth is the hobby error set against the nominal geometry, held fixed throughout:
 1. scan A: `arcscan synth --true-geometry hobby` with the nominal geometry, `arcscan poses refine`,
    `arcscan rig calibrate --rig sim` (DIR/a_rig.toml);
@@ -14,7 +15,8 @@ The simulated truth is the hobby error set against the nominal geometry, held fi
 4. three fields on B (`radiance train`, same seed and budget; each run already there is reused):
    its true poses and lens, its calibrated poses (transforms.json), its nominal poses (the
    nominal kinematics of the reported angles and the nominal lens); each scored on B's held-out
-   views with its own poses (`radiance eval`). Target: calibrated within 0.3 dB of true.
+   views with its own poses (`radiance eval`). Target: calibrated within 0.3 dB of true. A fourth,
+   the calibrated poses with the true lens, tells the rig's calibration from the lens's.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "host"))
 from test_calibrate_camera import render_photo  # noqa: E402  the board tests' renderer
 
-from poses_training import _poses, _train_eval  # noqa: E402
+from poses_training import _poses, _train_eval  # noqa: E402  (--steps, else --minutes)
 
 VENV_BIN = Path(sys.executable).parent
 
@@ -135,6 +137,8 @@ def main() -> int:
     p.add_argument("--holdout", type=int, default=8)
     p.add_argument("--size", default="640x480")
     p.add_argument("--minutes", type=float, default=3.0)
+    p.add_argument("--steps", type=int, default=0,
+                   help="train each field this many steps instead of --minutes (the same work whatever the load)")
     p.add_argument("--downscale", type=int, default=4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--model", default="fast")
@@ -177,29 +181,35 @@ def main() -> int:
                      for f in believed.frames}
     _variant(scan_b, "transforms_truth.json", true_poses, truth.intrinsics)
     _variant(scan_b, "transforms_nominal.json", nominal_poses, nominal.camera.scaled(w, h))
+    # What the lens calibration costs: the calibrated poses with the true lens.
+    _variant(scan_b, "transforms_calibrated_true_lens.json",
+             {f.file_path: f.transform_matrix for f in believed.frames}, truth.intrinsics)
     rows = []
     for name, file in (("true", "transforms_truth.json"), ("calibrated", "transforms.json"),
-                       ("nominal", "transforms_nominal.json")):
+                       ("nominal", "transforms_nominal.json"),
+                       ("cal.+true lens", "transforms_calibrated_true_lens.json")):
         t = time.monotonic()
-        ev = _train_eval(scan_b / file, work / "runs" / name, args)
+        runs = work / (f"runs_{args.steps}steps" if args.steps else "runs")
+        ev = _train_eval(scan_b / file, runs / name.replace(" ", "_").replace("+", "_"), args)
         err = pose_error(_poses(scan_b / file), true_poses)
         rows.append({"poses": name, "file": file, "psnr": ev["psnr"], "ssim": ev["ssim"], "n_views": ev.get("n_views"),
                      "raw_centre_mm": err["raw"]["centre_mm"]["median"],
                      "raw_rotation_deg": err["raw"]["rotation_deg"]["median"],
                      "aligned_centre_mm": err["aligned"]["centre_mm"]["median"],
                      "aligned_rotation_deg": err["aligned"]["rotation_deg"]["median"],
-                     "seconds": time.monotonic() - t, "load": os.getloadavg()[0]})
+                     "step": ev.get("step"), "seconds": time.monotonic() - t, "load": os.getloadavg()[0]})
         print(f"{name}: {ev['psnr']:.2f} dB", file=sys.stderr, flush=True)
     cam = believed.intrinsics
     print(f"scan B: {len(believed.frames)} views by hostd pointed at {calibration} (lens fl_x {cam.fl_x:.1f}, "
-          f"true {truth.intrinsics.fl_x:.1f}); trained {args.minutes:g} min at 1/{args.downscale} ({args.model}, "
+          f"true {truth.intrinsics.fl_x:.1f}); trained "
+          f"{f'{args.steps} steps' if args.steps else f'{args.minutes:g} min'} at 1/{args.downscale} ({args.model}, "
           f"{args.threads} threads); load {load0:.1f} at the start")
-    print(f"{'poses':<12}{'raw mm':>8}{'raw deg':>9}{'al. mm':>8}{'al. deg':>9}{'PSNR dB':>9}{'SSIM':>8}{'vs true':>9}"
-          f"{'load':>6}")
+    print(f"{'poses':<16}{'raw mm':>8}{'raw deg':>9}{'al. mm':>8}{'al. deg':>9}{'PSNR dB':>9}{'SSIM':>8}{'vs true':>9}"
+          f"{'steps':>7}{'load':>6}")
     for r in rows:
-        print(f"{r['poses']:<12}{r['raw_centre_mm']:>8.2f}{r['raw_rotation_deg']:>9.3f}{r['aligned_centre_mm']:>8.2f}"
+        print(f"{r['poses']:<16}{r['raw_centre_mm']:>8.2f}{r['raw_rotation_deg']:>9.3f}{r['aligned_centre_mm']:>8.2f}"
               f"{r['aligned_rotation_deg']:>9.3f}{r['psnr']:>9.2f}{r['ssim']:>8.3f}{r['psnr'] - rows[0]['psnr']:>+9.2f}"
-              f"{r['load']:>6.1f}")
+              f"{r['step'] or 0:>7}{r['load']:>6.1f}")
     print(f"work folder {work}")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "timings": timings, "load_start": load0, "args": {

@@ -65,8 +65,10 @@ def _poses(path: Path) -> dict[str, np.ndarray]:
 def _train_eval(data: Path, run: Path, args: argparse.Namespace) -> dict:
     scored = run / "bench_eval.json"
     if not scored.is_file():
+        # A fixed step count (`args.steps`, where a bench has it) is the same work whatever the load.
+        budget = ["--steps", str(args.steps)] if getattr(args, "steps", 0) else ["--minutes", f"{args.minutes:g}"]
         subprocess.run([PY, "-m", "radiance", "train", "--data", str(data), "--out", str(run), "--model", args.model,
-                        "--minutes", f"{args.minutes:g}", "--downscale", str(args.downscale), "--threads",
+                        *budget, "--downscale", str(args.downscale), "--threads",
                         str(args.threads), "--seed", "0", "--progress", "none"], check=True, capture_output=True)
         out = subprocess.run([PY, "-m", "radiance", "eval", str(run), "--json", "--no-renders", "--threads",
                               str(args.threads)], check=True, capture_output=True, text=True)
