@@ -240,11 +240,13 @@ def main(argv: list[str] | None = None) -> int:
           f"(truth {r0['volume_gt_cm3']:.2f}); peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     print(f"time per phase, {args.threads} threads (wall s / CPU s, all threads; load average at start and end "
           "of each extraction: other work on the machine slows the wall clock):")
-    phases = list(rows[0]["timing_s"])
-    print("| row | " + " | ".join(phases) + " | load |")
+    longest = max((list(r["timing_s"]) for r in rows), key=len)
+    phases = list(dict.fromkeys(longest + [p for r in rows for p in r["timing_s"]]))
+    phases = [p for p in phases if p != "total"] + ["total"]
+    print("| row | " + " | ".join("read run" if p == "load" else p for p in phases) + " | load average |")
     print("| " + " | ".join("---" for _ in range(len(phases) + 2)) + " |")
     for i, r in enumerate(rows):
-        cells = [f"{r['timing_s'].get(p, 0):.1f} / {r['cpu_s'].get(p, 0):.1f}" for p in phases]
+        cells = [f"{r['timing_s'][p]:.1f} / {r['cpu_s'][p]:.1f}" if p in r["timing_s"] else "-" for p in phases]
         print(f"| {i + 1} | " + " | ".join(cells) + f" | {r['load_average'][0]:.1f} - {r['load_average'][1]:.1f} |")
     out_dir = args.report_dir or args.run / "bench"
     picture = np.concatenate([photo, render_mesh(first, *cam)], axis=1)
