@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from radiance.atomic import atomic_torch_save
 from radiance.errors import RadianceError
-from radiance.renderers.volume import depth_at_opacity_packed, weights_dense, weights_packed
+from radiance.renderers.volume import depths_at_opacities_packed, weights_dense, weights_packed
 from radiance.renderers.raymarcher import (
     FeatureVolume,
     PointField,
@@ -349,10 +349,9 @@ def teacher_from_weights(w: PackedWeights, far: float) -> Teacher:
     opacity = torch.zeros(w.n_rays, dtype=w.weights.dtype).index_add(0, w.ray_indices, w.weights)
     far_t = torch.full((w.n_rays,), float(far), dtype=w.weights.dtype)
     args = (w.weights, w.t_starts, w.t_ends, w.ray_indices, w.n_rays)
-    depth = depth_at_opacity_packed(*args, level=0.5 * opacity, default=far_t)
-    front = depth_at_opacity_packed(*args, level=torch.full_like(opacity, FRONT_OPACITY), default=far_t)
-    near = depth_at_opacity_packed(*args, level=WINDOW_QUANTILE * opacity, default=far_t)
-    back = depth_at_opacity_packed(*args, level=(1.0 - WINDOW_QUANTILE) * opacity, default=far_t)
+    levels = (0.5 * opacity, torch.full_like(opacity, FRONT_OPACITY), WINDOW_QUANTILE * opacity,
+              (1.0 - WINDOW_QUANTILE) * opacity)
+    depth, front, near, back = depths_at_opacities_packed(*args, levels=levels, default=far_t)
     lit = opacity > 0
     depth, near, back = (torch.where(lit, x, far_t) for x in (depth, near, back))
     return Teacher(depth, front, opacity, near, back)

@@ -93,3 +93,35 @@ def test_distortion_matches_the_pairwise_sum_and_rewards_a_concentrated_ray():
     one[4] = 1.0
     peaked = distortion_packed(one, starts, starts + 0.1, torch.zeros(10, dtype=torch.int64), 1)
     assert float(peaked[0]) < 0.2 * float(spread[0])
+
+
+def test_depth_at_opacity_reads_the_crossing_sample_and_several_levels_agree_with_one_at_a_time():
+    from radiance.renderers.volume import depth_at_opacity_packed, depths_at_opacities_packed
+
+    # Ray 0: two samples of weight 0.25 and 0.5 over [1, 2) and [2, 4); ray 1 holds no light.
+    weights = torch.tensor([0.25, 0.5, 0.0])
+    t_starts, t_ends = torch.tensor([1.0, 2.0, 1.0]), torch.tensor([2.0, 4.0, 3.0])
+    rays = torch.tensor([0, 0, 1])
+    default = torch.full((2,), 9.0)
+    half = depth_at_opacity_packed(weights, t_starts, t_ends, rays, 2, torch.tensor([0.375, 0.375]), default)
+    # 0.375 is reached a quarter of the way into the second sample; ray 1 never gets there.
+    assert torch.allclose(half, torch.tensor([2.5, 9.0]))
+    assert torch.allclose(depth_at_opacity_packed(weights, t_starts, t_ends, rays, 2, torch.tensor([0.1, 0.1]),
+                                                  default), torch.tensor([1.4, 9.0]))
+
+    g = torch.Generator().manual_seed(4)
+    n, s = 50, 12
+    w = torch.rand(n * s, generator=g) * 0.15
+    starts = torch.sort(torch.rand(n, s, generator=g), dim=-1).values
+    ends = starts + 0.01
+    rays = torch.arange(n).repeat_interleave(s)
+    opacity = torch.zeros(n).index_add(0, rays, w)
+    levels = (0.5 * opacity, torch.full((n,), 0.05), 0.02 * opacity, 0.98 * opacity, torch.full((n,), 5.0))
+    far = torch.full((n,), 2.0)
+    together = depths_at_opacities_packed(w, starts.reshape(-1), ends.reshape(-1), rays, n, levels, far)
+    for level, got in zip(levels, together):
+        assert torch.equal(got, depth_at_opacity_packed(w, starts.reshape(-1), ends.reshape(-1), rays, n, level, far))
+    assert bool((together[2] <= together[0]).all() and (together[0] <= together[3]).all())
+    assert torch.equal(together[4], far)  # a level no ray reaches
+    assert depths_at_opacities_packed(w[:0], starts.reshape(-1)[:0], ends.reshape(-1)[:0], rays[:0], n, levels,
+                                      far)[1].equal(far)

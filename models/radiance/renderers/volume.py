@@ -76,16 +76,30 @@ def depth_at_opacity_packed(
     ray first meets matter. Unlike the expected depth, either lies on a surface the ray renders,
     never in the empty space between two (a thin part in front of a wall, a cup's rim and floor).
     """
+    return depths_at_opacities_packed(weights, t_starts, t_ends, ray_indices, n_rays, (level,), default)[0]
+
+
+def depths_at_opacities_packed(
+    weights: Tensor, t_starts: Tensor, t_ends: Tensor, ray_indices: Tensor, n_rays: int,
+    levels: tuple[Tensor, ...], default: Tensor,
+) -> list[Tensor]:
+    """depth_at_opacity_packed at several levels (each (N_rays,)) with one accumulation of the
+    weights, which is most of the cost on a million rays."""
     if weights.numel() == 0:
-        return default.clone()
+        return [default.clone() for _ in levels]
     before = _exclusive_sum_per_ray(weights, ray_indices, n_rays).to(weights.dtype)
-    target = level[ray_indices]
-    crossing = (before < target) & (before + weights >= target)
-    frac = ((target - before) / weights.clamp(min=1e-12)).clamp(0.0, 1.0)
-    t = t_starts + frac * (t_ends - t_starts)
-    out = default.clone()
-    # At most one sample per ray crosses its level (the accumulation only grows).
-    out[ray_indices[crossing]] = t[crossing]
+    after = before + weights
+    safe = weights.clamp(min=1e-12)
+    span = t_ends - t_starts
+    out = []
+    for level in levels:
+        target = level[ray_indices]
+        crossing = (before < target) & (after >= target)
+        frac = ((target - before) / safe).clamp(0.0, 1.0)
+        depth = default.clone()
+        # At most one sample per ray crosses its level (the accumulation only grows).
+        depth[ray_indices[crossing]] = (t_starts + frac * span)[crossing]
+        out.append(depth)
     return out
 
 
