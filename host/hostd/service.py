@@ -155,7 +155,7 @@ class Service:
                              tls_ca=cfg.broker.tls_ca)
         self.rig.start(timeout=0)
         self.geometry = self._geometry()
-        self.camera = make_camera(cfg.camera, self.geometry, cfg.sim).open()
+        self.camera = make_camera(cfg.camera, self.geometry, cfg.sim).start()
         self.sequencer = Sequencer(self.store, self.rig, self.camera,
                                    lambda job, cam: ScanSink(job.scan_dir, cam, self.geometry),
                                    cfg.rig, progress=self._publish_progress)

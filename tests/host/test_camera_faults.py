@@ -187,3 +187,37 @@ def test_a_usb_camera_that_drops_off_the_bus_mid_scan_is_opened_again_and_the_sc
     assert seq.run(job.id).state == "done"
     _check_complete(store, job)
     assert opened == devices and len(rig.moves) == 6
+
+
+def test_a_usb_camera_not_plugged_in_at_start_lets_hostd_start_and_the_first_scan_opens_it(tmp_path, caplog):
+    from hostd.cameras.usb import UsbCamera
+    from test_cameras import FakeV4L2
+
+    # Absent when hostd starts and at the scan's first try; plugged in from the second.
+    devices = [FakeV4L2(opened=False), FakeV4L2(opened=False), FakeV4L2((320, 240))]
+    opened = []
+
+    def opener(device):
+        opened.append(devices[min(len(opened), 2)])
+        return opened[-1]
+
+    with caplog.at_level("WARNING", logger="hostd.cameras.usb"):
+        cam = UsbCamera("/dev/video0", 320, 240, warmup_frames=1, drain_frames=0, opener=opener).start()
+    assert "USB camera /dev/video0 cannot be opened" in caplog.text and "the next capture opens it" in caplog.text
+    with pytest.raises(CameraReadError, match="cannot be opened"):
+        cam.live(0.0, 0.0)  # the live view says why, and does not stop anything
+    rig = FakeRig()
+    store, job, seq, _ = _setup(tmp_path, rig, cam, views=4, holdout=0)
+    seq.camera_retry = FAST
+    assert seq.run(job.id).state == "done"
+    _check_complete(store, job)
+    assert opened == devices
+
+
+def test_a_usb_camera_that_cannot_give_the_configured_size_still_refuses_at_start():
+    from hostd.cameras.usb import UsbCamera
+    from test_cameras import FakeV4L2
+
+    cam = UsbCamera("/dev/video0", 800, 600, opener=lambda device: FakeV4L2((640, 480)))
+    with pytest.raises(CameraError, match="cannot deliver 800x600 .*offers 640x480"):
+        cam.start()

@@ -111,6 +111,11 @@ class Camera:
     def open(self) -> "Camera":
         return self
 
+    def start(self) -> "Camera":
+        """open(), as a service starting up does it (a USB camera that is not plugged in yet does
+        not keep hostd from coming up: see UsbCamera.start)."""
+        return self.open()
+
     # ------------------------------------------------------------ sharing
 
     @property
