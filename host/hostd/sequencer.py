@@ -300,9 +300,11 @@ class Sequencer:
         except HostdError as exc:
             log.error("job %s failed: %s", job.id, exc)
             return self._end(job, "failed", str(exc))
-        job = self.store.stage_end(job.id, "capture", "done",
-                                   result={"frames": self.store.get(job.id).written,
-                                           "scan_dir": str(job.scan_dir)})
+        result: dict[str, Any] = {"frames": self.store.get(job.id).written, "scan_dir": str(job.scan_dir)}
+        source = getattr(getattr(sink, "geometry", None), "calibration", None)
+        if source:  # the calibration file the poses came from, as the dataset names it
+            result["calibration"] = {k: source[k] for k in ("path", "sha256", "rig")}
+        job = self.store.stage_end(job.id, "capture", "done", result=result)
         self._report(job, "capture", state="done", done=job.written, total=job.total,
                      scan_dir=str(job.scan_dir))
         log.info("job %s: capture done, %d frames in %s", job.id, job.written, job.scan_dir,

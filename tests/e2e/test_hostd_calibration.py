@@ -1,7 +1,7 @@
 """hostd pointed at a calibration file: `[geometry] calibration = "cal.toml"` (beside its config) is
 the geometry of its scans, the dataset names the file and its sha256, and the calibration's
 backlash poses each frame from the direction it was approached, so on a simulated rig with that
-backlash the recorded poses are the true ones. The real `hostd run` with its mosquitto and
+backlash the recorded poses are the true ones; the job record's capture result names the file too. The real `hostd run` with its mosquitto and
 rig-sim; a calibration of another rig stops hostd at its start, naming the file and the field."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import json
 import subprocess
 from pathlib import Path
 
+from hostd.api import validate_message
 from hostd.calibration import write_config
 from hostd.cli import main as arcscan
 from hostd.dataset import load_dataset
@@ -49,6 +50,9 @@ def test_hostd_scans_with_the_calibration_it_points_at_and_names_it_in_the_datas
     assert dataset.meta["calibration"]["path"] == str(cal.resolve())
     assert dataset.meta["calibration"]["sha256"] == hashlib.sha256(cal.read_bytes()).hexdigest()
     assert dataset.meta["rig"] == "sim" and dataset.meta["geometry"]["arc_backlash_deg"] == 0.6
+    validate_message(f"job/{job}", record)  # the record, calibration and all, is what its schema says
+    capture = next(s for s in record["stages"] if s["name"] == "capture")  # the job record names it too
+    assert capture["result"]["calibration"] == {k: dataset.meta["calibration"][k] for k in ("path", "sha256", "rig")}
     assert {tuple(f.arcscan["approach"]) for f in dataset.frames} >= {(1.0, -1.0), (-1.0, -1.0)}
     capsys.readouterr()
     assert arcscan(["poses", "error", str(scan), "--json"]) == 0
