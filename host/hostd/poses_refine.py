@@ -169,6 +169,7 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     (work / "model").mkdir(exist_ok=True)
     rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", options=tri)
     first = {"points": rec.num_points3D(), "reprojection_px": float(rec.compute_mean_reprojection_error())}
+    sigma: dict[str, float] = {}
     for round_ in range(2 if intrinsics == "focal" else 3):
         options = pycolmap.BundleAdjustmentOptions()
         options.refine_focal_length = round_ > 0  # poses first: a focal length fitted to wrong poses is wrong
@@ -196,15 +197,41 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
             priors.append(prior)
         if len(priors) < 3:
             break
-        summary = pycolmap.create_pose_prior_bundle_adjuster(
-            options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, rec).solve()
+        adjuster = pycolmap.create_pose_prior_ceres_bundle_adjuster(
+            options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, rec)
+        summary = adjuster.solve()
         if not summary.is_solution_usable():
             raise RefineError(f"bundle adjustment failed ({summary.termination_type}); kinematic poses kept")
+        if round_ == 2:
+            sigma = _intrinsics_sigma(rec, adjuster)
         if round_ == 0:
             tri.triangulation.merge_max_reproj_error = tri.triangulation.complete_max_reproj_error = 4.0
             tri.triangulation.create_max_angle_error = 2.0
             rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", clear_points=True, options=tri)
-    return rec, {"matching": matching, "masks": masks is not None, "first_triangulation": first}
+    info = {"matching": matching, "masks": masks is not None, "first_triangulation": first}
+    if sigma:
+        info["intrinsics_sigma"] = sigma
+    return rec, info
+
+
+def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
+    """1-sigma of the focal length and principal point (px) from the last adjustment's covariance,
+    scaled by the residuals' own spread (COLMAP's covariance takes a 1 px error a point); empty
+    when COLMAP cannot estimate it."""
+    import pycolmap
+
+    try:
+        cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
+        camera = next(iter(rec.cameras.values()))
+        block = None if cov is None else cov.get_other_params_cov(camera.params)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        log.info("poses refine: no covariance of the intrinsics (%s)", exc)
+        return {}
+    if block is None or np.shape(block) != (3, 3):  # RADIAL with k1, k2 held: f, cx, cy
+        return {}
+    rms = float(rec.compute_mean_reprojection_error())
+    sd = np.sqrt(np.clip(np.diag(np.asarray(block)), 0.0, None)) * max(rms, 1e-6)
+    return {"fl_x": float(sd[0]), "fl_y": float(sd[0]), "cx": float(sd[1]), "cy": float(sd[2])}
 
 
 def _colmap_alone(dataset: Any, work: Path, threads: int) -> tuple[Any, dict[str, Any]]:
@@ -306,8 +333,11 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
     done = set(registered)
     report["per_frame"] = {k: {"registered": k in done, "rotation_change_deg": change[k][0],
                                "centre_change_mm": change[k][1]} for k in rig}
+    sigma = report.pop("intrinsics_sigma", {})
     if fitted:
         report["intrinsics"] = {"before": {k: getattr(dataset.intrinsics, k) for k in fitted}, "after": fitted}
+        if sigma:  # the adjustment's own 1-sigma: noise only, not the bias of the held distortion
+            report["intrinsics"]["sigma"] = {k: v for k, v in sigma.items() if k in fitted}
     if (dataset.folder / TRUE_TRANSFORMS).is_file():
         truth = {f.file_path: f.transform_matrix for f in load_truth(dataset.folder, check_images=False).frames}
         # Over every view (the unregistered keep their kinematic pose) and over the registered alone.
