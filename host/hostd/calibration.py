@@ -9,7 +9,10 @@ being fitted, replayed over the frames in capture order so backlash sees each ax
 The refined poses live in a frame of their own (aligned onto the rig's by a similarity), so a
 similarity is fitted with the parameters; what such a similarity can absorb cannot be seen in
 images and is kept as configured: the table zero (a turn of the whole scene), the arc pivot's
-height (a lift of it) and the arc radius (its scale; images set no length).
+height (a lift of it) and the arc radius (its scale; images set no length). A turn of the camera
+on its mount is fitted too: the rig cannot make it, and a refine that solved with a principal
+point a few pixels off turns every camera by as much, so it moves that principal point to the one
+the rig's poses need (`calibrate_lens`, the lens written with the rig).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ NOT_OBSERVABLE = {
     "arc_radius_mm": "the scene's scale: images set no length (a board of known size would)",
 }
 _GAUGE = 7  # rotation vector (3), translation in mm (3), log scale (1)
+_MOUNT = 3  # the camera's turn on its mount, a rotation vector in the camera's frame (the poses' axes)
 _BACKLASH = {"arc_backlash_deg": 0, "servo_backlash_deg": 1}
 
 
@@ -88,6 +92,22 @@ class RigCalibration:
                        servo_gain=v["servo_gain"], servo_curve_deg=v["servo_curve_deg"],
                        arc_backlash_deg=max(v["arc_backlash_deg"], 0.0),
                        servo_backlash_deg=max(v["servo_backlash_deg"], 0.0), calibration=None)
+
+
+def _rot(rotvec: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(rotvec).as_matrix()
+
+
+def unturned_principal_point(rotvec: Any, camera: Any) -> tuple[float, float]:
+    """The principal point with which a camera posed without the mount turn `rotvec` (a rotation
+    in the poses' camera axes: x right, y up, z back) images as `camera` posed with it: the
+    turned camera's optical axis lands at its principal point, so the unturned camera's principal
+    point is that less where it sees the axis (exact for the axis, first order across a narrow lens)."""
+    axis = _rot(np.asarray(rotvec, dtype=np.float64)) @ np.array([0.0, 0.0, -1.0])
+    x, y, z = axis[0], -axis[1], -axis[2]  # OpenCV axes: x right, y down, z forward
+    return float(camera.cx - camera.fl_x * x / z), float(camera.cy - camera.fl_y * y / z)
 
 
 def _model(believed: RigGeometry, p: np.ndarray, angles: list[tuple[float, float]]) -> np.ndarray:
@@ -172,15 +192,17 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
     def fun(x: np.ndarray) -> np.ndarray:
         p = full.copy()
         p[free] = x[:n_free]
-        s, rot, shift = _gauge(x[n_free:])
+        s, rot, shift = _gauge(x[n_free:n_free + _GAUGE])
         model = _model(believed, p, angles)[used]
         centres = s * model[:, :3, 3] @ rot.T + shift
         d_pos = 1000.0 * (centres - target[:, :3, 3])
-        rel = np.einsum("nji,jk,nkl->nil", target[:, :3, :3], rot, model[:, :3, :3])
+        mount = _rot(x[n_free + _GAUGE:])
+        rel = np.einsum("nji,jk,nkl,lm->nim", target[:, :3, :3], rot, model[:, :3, :3], mount)
         d_rot = _rotations(rel) * weight
         return np.concatenate([d_pos.ravel(), d_rot.ravel()])
 
-    x0 = np.zeros(n_free + _GAUGE)
+    lower, upper = np.append(lower, [-np.inf] * _MOUNT), np.append(upper, [np.inf] * _MOUNT)
+    x0 = np.zeros(n_free + _GAUGE + _MOUNT)
     x0[[k for k, n in enumerate(free_names) if n in _BACKLASH]] = 0.1  # off the bound, so it can move
     weight = 100.0 if rot_weight_mm is None else float(rot_weight_mm)
     fit = least_squares(fun, x0, bounds=(lower, upper), x_scale="jac", method="trf")
@@ -202,7 +224,8 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
     _, sv, vt = np.linalg.svd(jn, full_matrices=False)
     if sv[-1] < 1e-6 * sv[0]:
         worst = int(np.argmax(np.abs(vt[-1])))
-        name = free_names[worst] if worst < n_free else "the frame's alignment"
+        name = free_names[worst] if worst < n_free else "the frame's alignment" if worst < n_free + _GAUGE \
+            else "the camera's mount"
         raise CalibrationError(f"rig calibrate: degenerate coverage: the views cannot tell {name} apart from the "
                                f"other parameters (condition {sv[0] / sv[-1]:.3g}); scan more arc and table angles")
     cov = np.linalg.inv(jn.T @ jn) / np.outer(scale_cols, scale_cols) * chi2
@@ -218,7 +241,11 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
         "residual": {"centre_mm_median": float(np.median(np.linalg.norm(m_res, axis=1))),
                      "rotation_deg_median": float(np.degrees(np.median(np.linalg.norm(r_res, axis=1))))},
         "rotation_weight_mm_per_rad": weight,
-        "frame_scale": float(math.exp(fit.x[-1])),
+        "frame_scale": float(math.exp(fit.x[n_free + _GAUGE - 1])),
+        # The refined rotations' turn in the camera's own frame that the rig cannot make: a tilted
+        # mount, or the principal point the refine solved with being off (`unturned_principal_point`).
+        "camera_mount_rotvec": [float(v) for v in fit.x[n_free + _GAUGE:]],
+        "camera_mount_sigma": [float(math.sqrt(max(cov[k, k], 0.0))) for k in range(n_free + _GAUGE, len(fit.x))],
     }
     log.info("rig calibrate: %d views, residual %.3f mm / %.3f deg", len(used),
              report["residual"]["centre_mm_median"], report["residual"]["rotation_deg_median"])
@@ -310,7 +337,8 @@ def calibration_table(cal: RigCalibration, scan: str, poses: str) -> dict[str, A
 
 
 def calibrate_scan(folder: Path | str, poses: str | None = None, rig: str | None = None) -> tuple[RigCalibration, Path]:
-    """Fit the rig to a scan's refined poses (`poses`, default transforms_refined.json; only
+    """Fit the rig to a scan's refined poses (`poses`, default transforms_refined_principal.json
+    where there is one, else transforms_refined.json; only
     the views it marks registered count). `rig`: the rig id, where the scan records none (a
     synthesised one); refused when it records another. Returns the fit and the poses file it used."""
     from hostd.dataset import DatasetError, load_dataset
@@ -318,7 +346,9 @@ def calibrate_scan(folder: Path | str, poses: str | None = None, rig: str | None
     from hostd.poses_refine import REFINED
 
     folder = Path(folder)
-    path = folder / (poses or REFINED)
+    if poses is None:  # a refine that fitted the principal point is the better one
+        poses = REFINED_PRINCIPAL if (folder / REFINED_PRINCIPAL).is_file() else REFINED
+    path = folder / poses
     if path.parent != folder:
         raise CalibrationError(f"{path}: give a poses file name inside the dataset folder {folder}")
     if folder.is_dir() and not path.is_file():
@@ -351,3 +381,191 @@ def calibrate_scan(folder: Path | str, poses: str | None = None, rig: str | None
     cal = fit_rig(dataset.frames, targets, believed)
     cal.rig, cal.base = rig or recorded, base if isinstance(base, dict) else None
     return cal, path
+
+
+# The camera's lens in a rig calibration: where the written [geometry.camera] comes from.
+INTRINSICS_FROM = ("refine", "camera-file", "none")
+# `arcscan poses refine --intrinsics principal --out` this: a refine that fitted the principal point.
+REFINED_PRINCIPAL = "transforms_refined_principal.json"
+PLAUSIBLE_PRINCIPAL = 0.10  # a fitted principal point further off the image centre (share of its size) is refused
+PLAUSIBLE_FOCAL = 0.10  # a fitted focal length further off the configured (share) is refused
+_LENS_KEYS = ("fl_x", "fl_y", "cx", "cy", "k1", "k2", "p1", "p2")
+_DISTORTION = ("k1", "k2", "p1", "p2")
+
+
+@dataclass
+class LensCalibration:
+    """The lens a rig calibration writes: `camera` (at the configured camera's size), where it came
+    from (`source` one of INTRINSICS_FROM, `files`), the values taken from a refine and every
+    value's 1-sigma where its source gave one, and a note saying what was kept and why."""
+
+    camera: Any
+    source: str
+    files: list[str]
+    from_refine: dict[str, float]
+    sigma: dict[str, float]
+    note: str
+
+    def table(self) -> dict[str, Any]:
+        """The `[calibration.camera]` table."""
+        out: dict[str, Any] = {"source": self.source, "files": list(self.files), "note": self.note}
+        out.update({k: float(getattr(self.camera, k)) for k in _LENS_KEYS})
+        out["from_refine"] = sorted(self.from_refine)
+        out["sigma"] = dict(self.sigma)
+        return out
+
+
+def refined_intrinsics(folder: Path | str, poses: Path | str) -> tuple[Path, dict[str, Any]] | None:
+    """The intrinsics a refine fitted, as (file, its JSON document): the poses file's when they
+    hold a principal point, else the folder's REFINED_PRINCIPAL, else the poses file's focal
+    length; None when no refine there fitted any."""
+    import json
+
+    found = []
+    for path in dict.fromkeys((Path(poses), Path(folder) / REFINED_PRINCIPAL)):
+        if not path.is_file():
+            continue
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise CalibrationError(f"{path}: cannot read the refine's intrinsics ({exc})") from None
+        block = doc.get("arcscan", {}).get("refine", {}).get("intrinsics") if isinstance(doc, dict) else None
+        after = block.get("after") if isinstance(block, dict) else None
+        if isinstance(after, dict) and after:
+            found.append((path, doc))
+    with_principal = [f for f in found if {"cx", "cy"} <= set(f[1]["arcscan"]["refine"]["intrinsics"]["after"])]
+    return (with_principal or found or [None])[0]
+
+
+def check_refined_intrinsics(path: Path, doc: dict[str, Any], configured: Any) -> dict[str, float]:
+    """The refine's fitted intrinsics (`arcscan.refine.intrinsics.after`), at its images' size, or
+    CalibrationError naming the file and field when one is not a plausible lens for the configured
+    camera: a principal point more than PLAUSIBLE_PRINCIPAL of the image off its centre, a focal
+    length more than PLAUSIBLE_FOCAL off the configured one."""
+    field_ = "arcscan.refine.intrinsics.after"
+    after = doc["arcscan"]["refine"]["intrinsics"]["after"]
+    try:
+        w, h = int(doc["w"]), int(doc["h"])
+    except (KeyError, TypeError, ValueError):
+        raise CalibrationError(f"{path}: no image size (w, h) for the refine's intrinsics") from None
+    values: dict[str, float] = {}
+    for key, v in after.items():
+        if key not in ("fl_x", "fl_y", "cx", "cy"):
+            raise CalibrationError(f"{path}: {field_}.{key}: not an intrinsic a refine fits (fl_x fl_y cx cy)")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise CalibrationError(f"{path}: {field_}.{key} must be a finite number, got {v!r}")
+        values[key] = float(v)
+    for key, extent in (("cx", w), ("cy", h)):
+        if key in values and abs(values[key] - 0.5 * extent) > PLAUSIBLE_PRINCIPAL * extent:
+            raise CalibrationError(
+                f"{path}: {field_}.{key} = {values[key]:.2f} px is {abs(values[key] - 0.5 * extent):.1f} px off the "
+                f"image centre {0.5 * extent:g}, more than {PLAUSIBLE_PRINCIPAL:.0%} of the image ({extent} px): not "
+                f"this camera's principal point; refusing (--intrinsics-from camera-file or none to keep another)")
+    expected = configured.scaled(w, h)
+    for key in ("fl_x", "fl_y"):
+        if key in values and abs(values[key] / getattr(expected, key) - 1.0) > PLAUSIBLE_FOCAL:
+            raise CalibrationError(
+                f"{path}: {field_}.{key} = {values[key]:.2f} px is {values[key] / getattr(expected, key) - 1.0:+.1%} "
+                f"off the configured {getattr(expected, key):.2f} px, more than {PLAUSIBLE_FOCAL:.0%}: not this "
+                f"camera's focal length; refusing (--intrinsics-from camera-file or none to keep another)")
+    return values
+
+
+def _camera_file_sigma(path: Path) -> dict[str, float]:
+    import tomllib
+
+    try:
+        table = tomllib.loads(path.read_text()).get("calibration", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}
+    sigma = table.get("sigma", {}) if isinstance(table, dict) else {}
+    return {k: float(v) for k, v in sigma.items() if k in _LENS_KEYS and isinstance(v, (int, float))} \
+        if isinstance(sigma, dict) else {}
+
+
+def calibrate_lens(folder: Path | str, poses: Path | str, believed: RigGeometry, source: str | None = None,
+                   camera_file: Path | str | None = None, fit: dict[str, Any] | None = None) -> LensCalibration:
+    """The lens for a rig calibration of the scan in `folder` (refined poses `poses`).
+
+    `camera_file`: a geometry config with a camera calibration (`arcscan camera calibrate`), the
+    lens the refine's values go onto (else the scan's configured camera). `source`: "refine" the
+    refine's principal point (and focal length, where it fitted it with the same distortion),
+    "camera-file" the camera file's lens as it is, "none" the scan's configured camera; None (the
+    default) the refine's when it fitted a principal point, else the camera file's, else none.
+
+    `fit`: the rig fit's report; its camera mount turn (`fit_rig`) moves the refine's principal
+    point to the one the rig's unturned poses need (`unturned_principal_point`): a refine trades
+    its principal point against a turn of every camera, which the rig cannot make."""
+    from hostd.geometry import GeometryError, load_geometry
+
+    if source is not None and source not in INTRINSICS_FROM:
+        raise CalibrationError(f"rig calibrate: --intrinsics-from must be one of {', '.join(INTRINSICS_FROM)}, "
+                               f"got {source!r}")
+    configured = believed.camera
+    base, base_sigma, files = configured, {}, []
+    if camera_file is not None:
+        camera_file = Path(camera_file)
+        try:
+            own = load_geometry(camera_file).camera
+        except GeometryError as exc:
+            raise CalibrationError(f"{camera_file}: {exc}") from None
+        base = own.scaled(configured.width, configured.height)
+        per = {"fl_x": base.width / own.width, "cx": base.width / own.width, "fl_y": base.height / own.height,
+               "cy": base.height / own.height}
+        base_sigma = {k: v * per.get(k, 1.0) for k, v in _camera_file_sigma(camera_file).items()}
+        files.append(str(camera_file))
+    refined = refined_intrinsics(folder, poses)
+    if source is None:
+        has_pp = refined is not None and {"cx", "cy"} <= set(refined[1]["arcscan"]["refine"]["intrinsics"]["after"])
+        source = "refine" if has_pp else "camera-file" if camera_file is not None else "none"
+    if source == "none":
+        return LensCalibration(configured, "none", [], {}, {}, "the scan's configured camera, unchanged")
+    if source == "camera-file":
+        if camera_file is None:
+            raise CalibrationError("rig calibrate: --intrinsics-from camera-file needs --camera FILE "
+                                   "(an arcscan camera calibrate output)")
+        return LensCalibration(base, "camera-file", files, {}, base_sigma, f"the lens of {camera_file} as it is")
+    if refined is None:
+        raise CalibrationError(f"{poses}: the refine fitted no intrinsics (arcscan.refine.intrinsics), nor is there a "
+                               f"{Path(folder) / REFINED_PRINCIPAL}; run arcscan poses refine --intrinsics principal "
+                               f"--out {REFINED_PRINCIPAL}")
+    path, doc = refined
+    values = check_refined_intrinsics(path, doc, configured)
+    sx, sy = configured.width / int(doc["w"]), configured.height / int(doc["h"])
+    raw_sigma = doc["arcscan"]["refine"]["intrinsics"].get("sigma", {})
+    scale = {"fl_x": sx, "cx": sx, "fl_y": sy, "cy": sy}
+    taken = {k: v * scale[k] for k, v in values.items()}
+    # The refine fitted its focal length with the distortion its images' transforms.json gave; on
+    # another lens's distortion that focal length is not this lens's, so the base's stays.
+    same_distortion = all(abs(float(doc.get(k, 0.0)) - getattr(base, k)) <= 1e-9 for k in _DISTORTION)
+    kept = []
+    if not same_distortion:
+        kept = [k for k in ("fl_x", "fl_y") if k in taken]
+        for k in kept:
+            taken.pop(k)
+    sigma = {k: v for k, v in base_sigma.items() if k not in taken}
+    sigma.update({k: float(raw_sigma[k]) * scale[k] for k in taken if isinstance(raw_sigma.get(k), (int, float))})
+    note = f"{', '.join(sorted(taken))} from the refine {path}"
+    if fit and "camera_mount_rotvec" in fit and path == Path(poses):
+        # The pose file's principal point is what its rotations were solved with.
+        solved = replace(configured, **{k: v * scale[k] for k, v in values.items()})
+        cx, cy = unturned_principal_point(fit["camera_mount_rotvec"], solved)
+        for key, v, extent in (("cx", cx, configured.width), ("cy", cy, configured.height)):
+            if abs(v - 0.5 * extent) > PLAUSIBLE_PRINCIPAL * extent:
+                raise CalibrationError(
+                    f"{path}: {key} with the rig fit's camera mount turn is {v:.2f} px, {abs(v - 0.5 * extent):.1f} px "
+                    f"off the image centre, more than {PLAUSIBLE_PRINCIPAL:.0%} of the image: refusing")
+        mount_sigma = fit.get("camera_mount_sigma", [0.0, 0.0, 0.0])
+        note += (f", moved by the rig fit's camera mount turn ({', '.join(f'{math.degrees(v):+.4f}' for v in fit['camera_mount_rotvec'])} "
+                 f"deg) from {taken.get('cx', configured.cx):.2f}, {taken.get('cy', configured.cy):.2f}")
+        taken.update(cx=cx, cy=cy)
+        # The turn's uncertainty is the moved point's: the refine's own point and turn trade.
+        sigma.update(cx=solved.fl_x * float(mount_sigma[1]), cy=solved.fl_y * float(mount_sigma[0]))
+    elif fit and "camera_mount_rotvec" in fit:
+        note += f" (not moved by the rig fit's camera mount turn: the fit used other poses, {Path(poses).name})"
+    camera = replace(base, **taken)
+    if kept:
+        note += (f"; the focal length kept from {camera_file}: the refine fitted it with other distortion "
+                 f"({', '.join(f'{k} {float(doc.get(k, 0.0)):g}' for k in _DISTORTION)})")
+    files.insert(0, str(path))
+    return LensCalibration(camera, "refine", files, taken, sigma, note)

@@ -40,21 +40,29 @@ def _tolerance(name: str, value: float) -> float:
 
 
 def _fake_refinement(scan: Path, registered: set[str] | None = None, method: str = "rig+colmap",
-                     seed: int = 0) -> Path:
-    """transforms_refined.json as poses refine writes it, with the truth's poses moved by a
-    similarity (2 deg, 5 mm, scale 0.995) and noised per view."""
+                     seed: int = 0, name: str = "transforms_refined.json", mount: np.ndarray | None = None,
+                     intrinsics: dict | None = None, noise_deg: float = 0.35) -> Path:
+    """transforms_refined.json (or `name`) as poses refine writes it, with the truth's poses moved
+    by a similarity (2 deg, 5 mm, scale 0.995) and noised per view (`noise_deg`, 0.5 mm); `mount`:
+    each camera also turned by this rotation in its own axes; `intrinsics`: what the refine fitted
+    (its `arcscan.refine.intrinsics` block, the after values also the file's)."""
     rng = np.random.default_rng(seed)
     truth = {f.file_path: f.transform_matrix for f in load_truth(scan, check_images=False).frames}
     gauge = Rotation.from_rotvec(np.radians([0.6, -0.9, 1.8])).as_matrix()
+    turn = np.eye(3) if mount is None else mount
     doc = json.loads((scan / "transforms.json").read_text())
     for frame in doc["frames"]:
         m = truth[frame["file_path"]].copy()
-        m[:3, :3] = Rotation.from_rotvec(rng.normal(0, np.radians(0.35) / np.sqrt(3), 3)).as_matrix() @ gauge @ m[:3, :3]
+        noise = Rotation.from_rotvec(rng.normal(0, np.radians(noise_deg) / np.sqrt(3), 3)).as_matrix()
+        m[:3, :3] = noise @ gauge @ m[:3, :3] @ turn
         m[:3, 3] = 0.995 * gauge @ m[:3, 3] + np.array([0.004, -0.003, 0.002]) + rng.normal(0, 0.0005 / np.sqrt(3), 3)
         frame["transform_matrix"] = m.tolist()
         frame["arcscan"]["refine"] = {"registered": registered is None or frame["file_path"] in registered}
     doc["arcscan"]["refine"] = {"method": method}
-    out = scan / "transforms_refined.json"
+    if intrinsics:
+        doc.update(intrinsics["after"])
+        doc["arcscan"]["refine"]["intrinsics"] = intrinsics
+    out = scan / name
     out.write_text(json.dumps(doc))
     return out
 

@@ -29,12 +29,21 @@ def register_rig(rig_sub: argparse._SubParsersAction) -> None:
                     "registered views or coverage that leaves a parameter undetermined.")
     p.add_argument("folder", help="scan (dataset) folder with transforms.json and refined poses")
     p.add_argument("--poses", default=None, metavar="NAME",
-                   help="refined poses file in the folder (default transforms_refined.json)")
+                   help="refined poses file in the folder (default transforms_refined_principal.json where there is one, else transforms_refined.json)")
     p.add_argument("--out", default=None, metavar="FILE",
                    help="geometry config to write, a new .toml file (default FOLDER/geometry_calibrated.toml)")
     p.add_argument("--rig", default=None, metavar="ID",
                    help="the rig id the scan was taken on, where the scan records none (a synthesised scan); "
                         "hostd refuses a calibration of another rig")
+    p.add_argument("--camera", default=None, metavar="FILE",
+                   help="a camera calibration (arcscan camera calibrate output) whose lens the written [geometry.camera] "
+                        "starts from (default: the scan's configured camera)")
+    p.add_argument("--intrinsics-from", choices=("refine", "camera-file", "none"), default=None,
+                   help="the lens to write: refine (the principal point, and the focal length where it was fitted with "
+                        "the same distortion, of a refine that fitted them: the poses file's or "
+                        "FOLDER/transforms_refined_principal.json), camera-file (--camera's lens as it is), none (the "
+                        "scan's configured camera); default: refine when a refine there fitted the principal point, "
+                        "else camera-file with --camera, else none. Implausible refined intrinsics are refused")
     p.add_argument("--json", action="store_true", help="print the fit as one JSON object")
     p.set_defaults(func=run_rig_calibrate)
 
@@ -71,17 +80,20 @@ def _header(what: str, source: str) -> str:
 
 
 def run_rig_calibrate(args: argparse.Namespace) -> int:
-    from hostd.calibration import CALIBRATED, PARAMETERS, calibrate_scan, calibration_table, output_path, write_config
+    from hostd.calibration import (CALIBRATED, PARAMETERS, calibrate_lens, calibrate_scan, calibration_table,
+                                   output_path, write_config)
 
     folder = Path(args.folder)
     out = output_path(args.out or folder / CALIBRATED)  # refuse at once, not after the fit
     cal, poses = calibrate_scan(folder, args.poses, args.rig)
-    geometry = cal.geometry
+    lens = calibrate_lens(folder, poses, cal.believed, args.intrinsics_from, args.camera, cal.report)
+    geometry = replace(cal.geometry, camera=lens.camera)
     table = calibration_table(cal, str(folder), poses.name)  # refuses a scan without a rig id
+    table["camera"] = lens.table()
     path = write_config(out, geometry, table, _header("rig calibrate", str(folder)))
     if args.json:
         print(json.dumps({"written": str(path), "values": cal.values, "sigma": cal.sigma, "held": cal.held,
-                          "report": cal.report, "geometry": geometry.to_dict()}))
+                          "report": cal.report, "geometry": geometry.to_dict(), "camera": lens.table()}))
         return 0
     r = cal.report
     print(f"{path}: rig geometry fitted to {r['used']} of {r['views']} views ({poses.name}); residual "
@@ -93,6 +105,10 @@ def run_rig_calibrate(args: argparse.Namespace) -> int:
         print(f"{name:<22}{cal.values[name]:>+12.4f}{cal.sigma[name]:>10.4f}  {unit}")
     for name, why in cal.held.items():
         print(f"{name:<22}{'held':>12}{'':>10}  {why}")
+    print(f"camera ({lens.source}): {lens.note}")
+    for name in ("fl_x", "fl_y", "cx", "cy"):
+        sigma = f"{lens.sigma[name]:>10.4f}" if name in lens.sigma else f"{'-':>10}"
+        print(f"{name:<22}{getattr(lens.camera, name):>12.3f}{sigma}  px")
     print(f"rig {cal.rig}: point hostd at it with [geometry] calibration = \"{path}\"; the backlash is applied "
           f"with each move's direction")
     return 0
