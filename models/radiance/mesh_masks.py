@@ -100,17 +100,81 @@ def outside_distance(points: Tensor, outside: np.ndarray, c2w: np.ndarray, intri
     return torch.where(seen & (px > 0), dist, torch.full_like(dist, -math.inf))
 
 
+def _project(points: Tensor, c2w: np.ndarray, intrinsics: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
+    """Pixel coordinates (u, v, pixel centres at integers) and depth of each point in a view."""
+    rot = torch.from_numpy(c2w[:3, :3].astype(np.float32))
+    eye = torch.from_numpy(c2w[:3, 3].astype(np.float32))
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    cam = (points - eye) @ rot
+    z = -cam[:, 2]
+    return cam[:, 0] / z * fx + cx - 0.5, -cam[:, 1] / z * fy + cy - 0.5, z
+
+
+def _sample(outside: np.ndarray, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+    """The signed distance (pixels) at (u, v), bilinear, and whether (u, v) is on the image."""
+    h, w = outside.shape
+    seen = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    g = torch.stack([u / max(w - 1, 1) * 2 - 1, v / max(h - 1, 1) * 2 - 1], -1).reshape(1, 1, -1, 2)
+    px = F.grid_sample(torch.from_numpy(outside)[None, None], g, mode="bilinear", align_corners=True).reshape(-1)
+    return px, seen
+
+
+@torch.no_grad()
+def outside_distance(points: Tensor, outside: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray) -> Tensor:
+    """float32 (P,): how far (world units, at the point's depth) each point projects outside the
+    view's silhouette; -inf where it projects inside it or off the image (no evidence)."""
+    u, v, z = _project(points, c2w, intrinsics)
+    px, seen = _sample(outside, u, v)
+    dist = px * z / float(intrinsics[0])
+    return torch.where(seen & (z > 0) & (px > 0), dist, torch.full_like(dist, -math.inf))
+
+
+# Blocks of BLOCK^3 grid points are first tested at their centre: a block that projects well
+# inside the silhouette (by more than its own radius in pixels, times LIPSCHITZ for the bilinear
+# distance and the perspective across the block, plus a pixel) in all but agree - 1 views cannot be carved, and its points are skipped.
+BLOCK = 4
+LIPSCHITZ = 2.0
+
+
+@torch.no_grad()
+def _skippable(points: Tensor, silhouettes: Silhouettes, radius: float, agree: int) -> Tensor:
+    """bool (P,): block centres `points` whose every point within `radius` (world) projects inside
+    the silhouettes of all but at most agree - 1 views."""
+    doubt = torch.zeros(len(points), dtype=torch.int32)
+    for view in range(len(silhouettes.outside)):
+        u, v, z = _project(points, silhouettes.c2w[view], silhouettes.intrinsics[view])
+        px, seen = _sample(silhouettes.outside[view], u, v)
+        h, w = silhouettes.outside[view].shape
+        reach = LIPSCHITZ * radius * float(silhouettes.intrinsics[view][0]) / (z - radius).clamp(min=1e-9) + 1.0
+        # Wholly off the image is no evidence either way; a block across the camera's plane or the
+        # image's edge stays in doubt.
+        off = (u < -reach) | (u > w - 1 + reach) | (v < -reach) | (v > h - 1 + reach)
+        sure = (z > radius) & ((seen & (px < -reach)) | off)
+        doubt += (~sure).to(torch.int32)
+    return doubt < agree
+
+
 @torch.no_grad()
 def silhouette_carve(levels: np.ndarray, silhouettes: Silhouettes, origin: np.ndarray, voxel: np.ndarray,
                      candidates: np.ndarray, agree: int = 2, slack: float = 1.0, clip: float = 4.0,
-                     chunk: int = 1 << 16) -> int:
+                     chunk: int = 1 << 16, skip_blocks: bool = True) -> int:
     """In place: lower `levels` (positive inside, in voxels) at the candidate points to minus how
     far outside the silhouettes they project, as the `agree`-th furthest view says, less `slack`
     pixels; clipped to -clip. Points inside the silhouettes of all but agree - 1 views keep their
-    level. Returns how many points were lowered."""
+    level. `skip_blocks`: first rule out whole blocks of points well inside (the same result,
+    fewer projections). Returns how many points were lowered."""
     nx, ny, nz = levels.shape
     cell = float(voxel.max())
-    idx = torch.from_numpy(np.flatnonzero(candidates.reshape(-1)))
+    flat_idx = np.flatnonzero(candidates.reshape(-1))
+    if skip_blocks and len(flat_idx):
+        ijk = np.stack([flat_idx // (ny * nz), (flat_idx // nz) % ny, flat_idx % nz], 1)
+        block = ijk // BLOCK
+        keys, inverse = np.unique(block, axis=0, return_inverse=True)
+        centres = origin + voxel * (keys * BLOCK + 0.5 * (BLOCK - 1))
+        radius = 0.5 * (BLOCK - 1) * float(np.linalg.norm(voxel))
+        skip = _skippable(torch.from_numpy(centres.astype(np.float32)), silhouettes, radius, agree).numpy()
+        flat_idx = flat_idx[~skip[inverse.reshape(-1)]]
+    idx = torch.from_numpy(flat_idx)
     ijk = torch.stack([idx // (ny * nz), (idx // nz) % ny, idx % nz], 1).float()
     pts_all = torch.from_numpy(origin.astype(np.float32)) + torch.from_numpy(voxel.astype(np.float32)) * ijk
     # The `agree` largest distances so far, descending.

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from radiance.errors import RadianceError
 from radiance.mesh import MeshOptions, mesh_from_field
-from radiance.mesh_masks import load_silhouettes, signed_outside
+from radiance.mesh_masks import load_silhouettes, signed_outside, silhouette_carve
 from radiance.scene import SceneBox
 
 SCENE = SceneBox(aabb_min=(-1.0, -1.0, -1.0), aabb_max=(1.0, 1.0, 1.0), near=1.0, far=5.0)
@@ -90,6 +90,28 @@ def test_the_masks_carve_away_dense_fog_and_keep_the_object(tmp_path):
     # The ball's own surface is where it was: the masks' one pixel of slack keeps them off it.
     assert abs(np.median(r) - 0.5) < 0.3 * voxel and r.max() < 0.5 + voxel
     assert carved.info["watertight"]
+
+
+def test_skipping_blocks_well_inside_changes_nothing_and_tests_fewer_points(tmp_path, monkeypatch):
+    from radiance import mesh_masks
+
+    sil = load_silhouettes(_scan(tmp_path), 8)
+    n = 48
+    axis = np.linspace(-1.0, 1.0, n)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    levels = (0.6 - np.sqrt(x**2 + y**2 + z**2)).astype(np.float32) * 20  # a ball a little larger
+    voxel = np.full(3, axis[1] - axis[0])
+    origin = np.full(3, -1.0)
+    candidates = levels > -3
+    tested = []
+    real = mesh_masks.outside_distance
+    monkeypatch.setattr(mesh_masks, "outside_distance", lambda p, *a: tested.append(len(p)) or real(p, *a))
+    fast, slow = levels.copy(), levels.copy()
+    got_fast = silhouette_carve(fast, sil, origin, voxel, candidates)
+    n_fast, tested[:] = sum(tested), []
+    got_slow = silhouette_carve(slow, sil, origin, voxel, candidates, skip_blocks=False)
+    assert got_fast == got_slow > 0 and np.array_equal(fast, slow)
+    assert n_fast < sum(tested)
 
 
 def test_signed_distance_to_the_silhouette_puts_the_edge_between_pixels():
