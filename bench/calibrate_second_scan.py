@@ -3,12 +3,15 @@ hostd is pointed at the calibration fitted to scan A, against B's true poses and
 
 Usage: .venv/bin/python bench/calibrate_second_scan.py [--views 96] [--holdout 8] [--size 640x480]
        [--minutes 3 | --steps N] [--downscale 4] [--threads 2] [--model fast] [--out DIR] [--scan-a DIR]
-       [--json FILE]
+       [--intrinsics-from refine|camera-file] [--only ROWS] [--json FILE]
 The simulated truth is the hobby error set against the nominal geometry, held fixed throughout:
-1. scan A: `arcscan synth --true-geometry hobby` with the nominal geometry, `arcscan poses refine`,
-   `arcscan rig calibrate --rig sim` (DIR/a_rig.toml);
+1. scan A: `arcscan synth --true-geometry hobby` with the nominal geometry, `arcscan poses refine`
+   (`--intrinsics principal --out transforms_refined_principal.json`);
 2. the lens: 18 photos of the ChArUco board rendered through the true lens (the board tests'
-   renderer), `arcscan camera calibrate --geometry DIR/a_rig.toml` (DIR/calibration.toml: both fits);
+   renderer), `arcscan camera calibrate --rig sim` (DIR/camera.toml); then `arcscan rig calibrate
+   --rig sim --camera DIR/camera.toml` (DIR/calibration.toml): the rig fitted to A's refined poses,
+   the board's focal length and distortion, the refine's principal point moved by the camera turn
+   the rig fit finds (`--intrinsics-from refine`, the default; `camera-file`: the board's alone);
 3. scan B: the real `hostd run` (rig-sim, sim camera, `[sim] true_geometry = "hobby"`) with
    `[geometry] calibration = DIR/calibration.toml`, its own plan (hostd's planner, not synth's
    rings), so B's transforms.json holds the calibrated poses (backlash from each move's direction);
@@ -17,6 +20,7 @@ The simulated truth is the hobby error set against the nominal geometry, held fi
    nominal kinematics of the reported angles and the nominal lens); each scored on B's held-out
    views with its own poses (`radiance eval`). Target: calibrated within 0.3 dB of true. A fourth,
    the calibrated poses with the true lens, tells the rig's calibration from the lens's.
+   `--only true,calibrated` trains and prints those rows alone ("vs true" is against the first).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import cv2
 import numpy as np
 
 from hostd.cli import main as arcscan
+from hostd.calibration import REFINED_PRINCIPAL
 from hostd.commands.poses import pose_error
 
 REPO = Path(__file__).resolve().parents[1]
@@ -145,6 +150,11 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--scan-a", type=Path, default=None,
                    help="a hobby synth scan already refined (transforms_refined.json) to calibrate from, read only")
+    p.add_argument("--intrinsics-from", default="refine", choices=("refine", "camera-file"),
+                   help="the calibration's lens: the refine's principal point on the board's lens (default), or the "
+                        "board's lens alone")
+    p.add_argument("--only", default=None, metavar="ROWS",
+                   help="train and print only these rows, comma-separated (true, calibrated, nominal, cal.+true lens)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
     from hostd.dataset import load_dataset, load_truth
@@ -161,12 +171,16 @@ def main() -> int:
                         "--out", str(scan_a), "--true-geometry", "hobby"]) == 0
     if not (scan_a / "transforms_refined.json").is_file():
         assert arcscan(["poses", "refine", str(scan_a), "--threads", str(args.threads)]) == 0
-    rig_file, calibration = work / "a_rig.toml", work / "calibration.toml"
-    if not rig_file.is_file():
-        assert arcscan(["rig", "calibrate", str(scan_a), "--rig", "sim", "--out", str(rig_file)]) == 0
-    if not calibration.is_file():
+    if not (scan_a / REFINED_PRINCIPAL).is_file():
+        assert arcscan(["poses", "refine", str(scan_a), "--threads", str(args.threads), "--intrinsics", "principal",
+                        "--out", REFINED_PRINCIPAL]) == 0
+    camera_file, calibration = work / "camera.toml", work / "calibration.toml"
+    if not camera_file.is_file():
         photos = [str(p) for p in _board_photos(work / "board")]
-        assert arcscan(["camera", "calibrate", *photos, "--geometry", str(rig_file), "--out", str(calibration)]) == 0
+        assert arcscan(["camera", "calibrate", *photos, "--rig", "sim", "--out", str(camera_file)]) == 0
+    if not calibration.is_file():
+        assert arcscan(["rig", "calibrate", str(scan_a), "--rig", "sim", "--camera", str(camera_file),
+                        "--intrinsics-from", args.intrinsics_from, "--out", str(calibration)]) == 0
     timings["scan_a_and_calibration_s"] = time.monotonic() - t
     t = time.monotonic()
     scan_b = _hostd_scan(work, calibration, args)
@@ -188,6 +202,8 @@ def main() -> int:
     for name, file in (("true", "transforms_truth.json"), ("calibrated", "transforms.json"),
                        ("nominal", "transforms_nominal.json"),
                        ("cal.+true lens", "transforms_calibrated_true_lens.json")):
+        if args.only and name not in args.only.split(","):
+            continue
         t = time.monotonic()
         runs = work / (f"runs_{args.steps}steps" if args.steps else "runs")
         ev = _train_eval(scan_b / file, runs / name.replace(" ", "_").replace("+", "_"), args)
