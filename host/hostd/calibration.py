@@ -416,12 +416,11 @@ class LensCalibration:
 
 
 def refined_intrinsics(folder: Path | str, poses: Path | str) -> tuple[Path, dict[str, Any]] | None:
-    """The intrinsics a refine fitted, as (file, its JSON document): the poses file's when they
-    hold a principal point, else the folder's REFINED_PRINCIPAL, else the poses file's focal
-    length; None when no refine there fitted any."""
+    """The intrinsics a refine fitted, as (file, its JSON document): the poses file's (the refine
+    whose rotations the rig fit used, so that its camera turn moves them), else the folder's
+    REFINED_PRINCIPAL's; None when neither fitted any."""
     import json
 
-    found = []
     for path in dict.fromkeys((Path(poses), Path(folder) / REFINED_PRINCIPAL)):
         if not path.is_file():
             continue
@@ -432,9 +431,8 @@ def refined_intrinsics(folder: Path | str, poses: Path | str) -> tuple[Path, dic
         block = doc.get("arcscan", {}).get("refine", {}).get("intrinsics") if isinstance(doc, dict) else None
         after = block.get("after") if isinstance(block, dict) else None
         if isinstance(after, dict) and after:
-            found.append((path, doc))
-    with_principal = [f for f in found if {"cx", "cy"} <= set(f[1]["arcscan"]["refine"]["intrinsics"]["after"])]
-    return (with_principal or found or [None])[0]
+            return path, doc
+    return None
 
 
 def check_refined_intrinsics(path: Path, doc: dict[str, Any], configured: Any) -> dict[str, float]:
@@ -545,7 +543,7 @@ def calibrate_lens(folder: Path | str, poses: Path | str, believed: RigGeometry,
             taken.pop(k)
     sigma = {k: v for k, v in base_sigma.items() if k not in taken}
     sigma.update({k: float(raw_sigma[k]) * scale[k] for k in taken if isinstance(raw_sigma.get(k), (int, float))})
-    note = f"{', '.join(sorted(taken))} from the refine {path}"
+    note = f"{', '.join(sorted(taken)) or 'the principal point it solved with'} from the refine {path}"
     if fit and "camera_mount_rotvec" in fit and path == Path(poses):
         # The pose file's principal point is what its rotations were solved with.
         solved = replace(configured, **{k: v * scale[k] for k, v in values.items()})
