@@ -45,7 +45,7 @@ def test_demo_trains_exports_and_renders_the_previews(tmp_path):
     root = tmp_path / "demo"
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(root), "--views", "24",
                           "--holdout", "2", "--size", "160x120", "--downscale", "2", "--preview-size", "80x60",
-                          "--train-minutes", "0.3", "--fit-iterations", "50",
+                          "--train-minutes", "0.2", "--orbit", "8", "--fit-iterations", "50",
                           "--fit-pool", "8192", "--colour-iterations", "20"],
                          capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
@@ -71,7 +71,7 @@ def test_demo_trains_exports_and_renders_the_previews(tmp_path):
         onnx = Path(lines[f"onnx-{r}"])
         assert onnx == run / "onnx" / f"{r}.onnx" and onnx.stat().st_size > 10_000
         with Image.open(lines[f"orbit-{r}"]) as gif:
-            assert gif.format == "GIF" and gif.n_frames == 24
+            assert gif.format == "GIF" and gif.n_frames == 8
             # the slow volume baseline orbits at half size (see hostd.demo)
             assert gif.size == ((40, 30) if r == "volume" else (80, 60))
 
