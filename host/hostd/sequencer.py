@@ -286,8 +286,6 @@ class Sequencer:
                  extra={"job": job.id, "state": "running", "done": job.written, "total": job.total})
         try:
             sink = self.sink_factory(job, self.camera)
-            if isinstance(sink, ScanSink) and sink.rig_id is None:
-                sink.rig_id = self.rig.rig_id  # the dataset records its rig, which a calibration checks
             with self.camera.scan(job.id):  # no live-view frame while the scan captures
                 self._run(job, sink, control)
         except ScanAborted as exc:

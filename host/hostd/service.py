@@ -157,7 +157,7 @@ class Service:
         self.geometry = self._geometry()
         self.camera = make_camera(cfg.camera, self.geometry, cfg.sim).start()
         self.sequencer = Sequencer(self.store, self.rig, self.camera,
-                                   lambda job, cam: ScanSink(job.scan_dir, cam, self.geometry),
+                                   lambda job, cam: ScanSink(job.scan_dir, cam, self.geometry, cfg.rig.id),
                                    cfg.rig, progress=self._publish_progress)
         self.stages = StageRunner(cfg.pipeline, self.store, self.data_dir / "logs",
                                   progress=self._publish_progress)

@@ -41,7 +41,7 @@ def _scan(folder: Path, rig: RigClient, geometry: RigGeometry, errors: Path) -> 
                          SimConfig(true_geometry=str(errors))).open()
     store = JobStore(folder / "jobs.sqlite")
     job = store.create("scan", {"views": 8}, folder / "scan", plan_scan({"views": 8, "holdout": 1}).poses)
-    seq = Sequencer(store, rig, camera, lambda j, cam: ScanSink(j.scan_dir, cam, geometry),
+    seq = Sequencer(store, rig, camera, lambda j, cam: ScanSink(j.scan_dir, cam, geometry, RIG),
                     RigConfig(time_scale=50, offline_wait=5))
     job = seq.run(job.id)
     assert job.state == "done", job

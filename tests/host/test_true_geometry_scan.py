@@ -51,7 +51,7 @@ def _scan(tmp_path, rig, camera, views=6, holdout=1):
     store = JobStore(tmp_path / "jobs.sqlite")
     job = store.create("scan", {"views": views}, tmp_path / "scan",
                        plan_scan({"views": views, "holdout": holdout}).poses)
-    seq = Sequencer(store, rig, camera, lambda j, cam: ScanSink(j.scan_dir, cam), RigConfig(time_scale=50, offline_wait=5))
+    seq = Sequencer(store, rig, camera, lambda j, cam: ScanSink(j.scan_dir, cam, rig_id=RIG), RigConfig(time_scale=50, offline_wait=5))
     return store, job, seq
 
 
