@@ -454,11 +454,8 @@ def check_refined_intrinsics(path: Path, doc: dict[str, Any], configured: Any) -
             raise CalibrationError(f"{path}: {field_}.{key} must be a finite number, got {v!r}")
         values[key] = float(v)
     for key, extent in (("cx", w), ("cy", h)):
-        if key in values and abs(values[key] - 0.5 * extent) > PLAUSIBLE_PRINCIPAL * extent:
-            raise CalibrationError(
-                f"{path}: {field_}.{key} = {values[key]:.2f} px is {abs(values[key] - 0.5 * extent):.1f} px off the "
-                f"image centre {0.5 * extent:g}, more than {PLAUSIBLE_PRINCIPAL:.0%} of the image ({extent} px): not "
-                f"this camera's principal point; refusing (--intrinsics-from camera-file or none to keep another)")
+        if key in values:
+            _check_principal(path, f"{field_}.{key}", values[key], extent)
     expected = configured.scaled(w, h)
     for key in ("fl_x", "fl_y"):
         if key in values and abs(values[key] / getattr(expected, key) - 1.0) > PLAUSIBLE_FOCAL:
@@ -467,6 +464,17 @@ def check_refined_intrinsics(path: Path, doc: dict[str, Any], configured: Any) -
                 f"off the configured {getattr(expected, key):.2f} px, more than {PLAUSIBLE_FOCAL:.0%}: not this "
                 f"camera's focal length; refusing (--intrinsics-from camera-file or none to keep another)")
     return values
+
+
+def _check_principal(path: Path, what: str, value: float, extent: int) -> None:
+    """CalibrationError unless `value` (px) lies within PLAUSIBLE_PRINCIPAL of an image side of
+    `extent` px from its centre: a principal point further off is not this camera's."""
+    off = abs(value - 0.5 * extent)
+    if off > PLAUSIBLE_PRINCIPAL * extent:
+        raise CalibrationError(
+            f"{path}: {what} = {value:.2f} px is {off:.1f} px off the image centre {0.5 * extent:g}, more than "
+            f"{PLAUSIBLE_PRINCIPAL:.0%} of the image ({extent} px): not this camera's principal point; refusing "
+            f"(--intrinsics-from camera-file or none to keep another)")
 
 
 def _camera_file_sigma(path: Path) -> dict[str, float]:
@@ -549,10 +557,7 @@ def calibrate_lens(folder: Path | str, poses: Path | str, believed: RigGeometry,
         solved = replace(configured, **{k: v * scale[k] for k, v in values.items()})
         cx, cy = unturned_principal_point(fit["camera_mount_rotvec"], solved)
         for key, v, extent in (("cx", cx, configured.width), ("cy", cy, configured.height)):
-            if abs(v - 0.5 * extent) > PLAUSIBLE_PRINCIPAL * extent:
-                raise CalibrationError(
-                    f"{path}: {key} with the rig fit's camera mount turn is {v:.2f} px, {abs(v - 0.5 * extent):.1f} px "
-                    f"off the image centre, more than {PLAUSIBLE_PRINCIPAL:.0%} of the image: refusing")
+            _check_principal(path, f"{key} with the rig fit's camera mount turn", v, extent)
         mount_sigma = fit.get("camera_mount_sigma", [0.0, 0.0, 0.0])
         note += (f", moved by the rig fit's camera mount turn ({', '.join(f'{math.degrees(v):+.4f}' for v in fit['camera_mount_rotvec'])} "
                  f"deg) from {taken.get('cx', configured.cx):.2f}, {taken.get('cy', configured.cy):.2f}")
