@@ -420,19 +420,30 @@ def backlash_shift(geometry: RigGeometry, approach: tuple[float, float] | None) 
     return -0.5 * geometry.arc_backlash_deg * approach[0], -0.5 * geometry.servo_backlash_deg * approach[1]
 
 
+class Approach:
+    """The direction (+1 / -1 per axis) the rig's (arc, table) stops are approached from, called
+    with each stop in the order the rig visits them: an axis that does not move keeps the
+    direction it last moved in, and the first stop counts as approached upward. One rule for the
+    simulated rig (`TrueRig`) and the poses a dataset records (`approach_directions`)."""
+
+    def __init__(self) -> None:
+        self._last: list[float | None] = [None, None]
+        self._direction = [1.0, 1.0]
+
+    def __call__(self, arc_deg: float, table_deg: float) -> tuple[float, float]:
+        for axis, value in ((0, float(arc_deg)), (1, float(table_deg))):
+            last = self._last[axis]
+            if last is not None and abs(value - last) > 1e-9:
+                self._direction[axis] = 1.0 if value > last else -1.0
+            self._last[axis] = value
+        return self._direction[0], self._direction[1]
+
+
 def approach_directions(angles: list[tuple[float, float]]) -> list[tuple[float, float]]:
     """The direction (+1 / -1 per axis) each of the rig's (arc, table) stops was approached from,
-    visited in this order: an axis that does not move keeps the direction it last moved in, and
-    the first stop counts as approached upward (the simulated rig's rule, `TrueRig`)."""
-    out, last, direction = [], [None, None], [1.0, 1.0]
-    for stop in angles:
-        for axis in (0, 1):
-            value = float(stop[axis])
-            if last[axis] is not None and abs(value - last[axis]) > 1e-9:
-                direction[axis] = 1.0 if value > last[axis] else -1.0
-            last[axis] = value
-        out.append((direction[0], direction[1]))
-    return out
+    visited in this order (`Approach`)."""
+    approach = Approach()
+    return [approach(arc, table) for arc, table in angles]
 
 
 def camera_to_world(arc_deg: float, table_deg: float, geometry: RigGeometry | None = None,
@@ -663,25 +674,18 @@ class TrueRig:
         # believed to be, never what it is.
         base = (believed.calibration or {}).get("base")
         self.geometry = errors.apply(believed if not base else RigGeometry.from_dict(base))
-        self._last: list[float | None] = [None, None]
-        self._direction = [1.0, 1.0]
-
-    def _backlash(self, axis: int, value: float, lash: float) -> float:
-        last = self._last[axis]
-        if last is not None and abs(value - last) > 1e-9:
-            self._direction[axis] = 1.0 if value > last else -1.0
-        self._last[axis] = value
-        return -0.5 * lash * self._direction[axis]
+        self._approach = Approach()
 
     def angles(self, arc_deg: float, table_deg: float) -> tuple[float, float]:
         """The angles the true geometry's kinematics take (its zeros not yet added) for the
         reported (arc, table): the servo's response and each axis's backlash applied."""
         e, lim = self.errors, self.believed.limits
-        arc = arc_deg + self._backlash(0, arc_deg, e.arc_backlash_deg)
+        up_arc, up_table = self._approach(arc_deg, table_deg)
+        arc = arc_deg - 0.5 * e.arc_backlash_deg * up_arc
         span = lim.table_max - lim.table_min
         table = table_deg * (1.0 + e.servo_gain) \
             + e.servo_curve_deg * math.sin(math.pi * (table_deg - lim.table_min) / span) \
-            + self._backlash(1, table_deg, e.servo_backlash_deg)
+            - 0.5 * e.servo_backlash_deg * up_table
         return arc, table
 
     def pose(self, arc_deg: float, table_deg: float) -> tuple[np.ndarray, dict[str, float]]:
