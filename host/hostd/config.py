@@ -103,8 +103,42 @@ class RigConfig:
 
 
 @dataclass
+class CameraRetry:
+    """How a grab that gave no frame (a USB hiccup, a cable pulled) is retried where the rig
+    stands, ``[camera.retry]``: `tries` grabs in all, the first wait `first_wait` s, each next one
+    `factor` times longer, at most `max_wait`. The defaults give a USB camera ~3 s to come back
+    (each try after a failed read opens the device again), well under what a person checking the
+    cable would take; then the capture stage fails naming the camera."""
+
+    tries: int = 5
+    first_wait: float = 0.1
+    factor: float = 3.0
+    max_wait: float = 2.0
+
+    def __post_init__(self) -> None:
+        problem = self.problem()
+        if problem:
+            raise ValueError(f"camera retry needs {problem}")
+
+    def problem(self) -> str | None:
+        """What is wrong with these values, naming the key ("tries 0 must be 1-100"), or None."""
+        if isinstance(self.tries, bool) or not isinstance(self.tries, int) or not 1 <= self.tries <= 100:
+            return f"tries {self.tries!r} must be an integer 1-100"
+        for key, low in (("first_wait", 0.0), ("factor", 1.0), ("max_wait", 0.0)):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= 3600:
+                return f"{key} {value!r} must be a number {low:g}-3600"
+        return None
+
+    def waits(self) -> list[float]:
+        """The seconds slept before each try after the first."""
+        return [min(self.max_wait, self.first_wait * self.factor ** k) for k in range(self.tries - 1)]
+
+
+@dataclass
 class CameraConfig:
-    """``kind = "sim"`` renders the simulated world; ``"usb"`` reads a V4L2 camera."""
+    """``kind = "sim"`` renders the simulated world; ``"usb"`` reads a V4L2 camera; ``retry``:
+    how a grab that gave no frame is retried (CameraRetry)."""
 
     kind: str = "sim"
     width: int = 640
@@ -116,6 +150,7 @@ class CameraConfig:
     seed: int = 0
     object: str = "gear"  # the simulated object (hostd.simworld.catalogue names them)
     noise: bool = True
+    retry: CameraRetry = field(default_factory=CameraRetry)
 
 
 @dataclass
@@ -312,6 +347,9 @@ def check(config: Config) -> Config:
                           f"choose one of: {', '.join(OBJECT_NAMES)}")
     if config.camera.seed < 0:
         raise ConfigError(f"camera.seed {config.camera.seed} must be >= 0")
+    retry_problem = config.camera.retry.problem()
+    if retry_problem:
+        raise ConfigError(f"camera.retry.{retry_problem}")
     if config.rig.time_scale <= 0:
         raise ConfigError(f"rig.time_scale {config.rig.time_scale} must be > 0")
     if config.camera.width < 16 or config.camera.height < 16:

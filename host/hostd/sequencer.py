@@ -3,7 +3,7 @@
 It drives one job from the job store to an end (done, paused, cancelled, stopped, failed) and
 survives every interruption by resuming from the store: a frame counts only once its file is on
 disk and its sha256 is recorded, and is never captured twice. A camera that gives no frame is
-retried where the rig stands (CameraRetry); one that stays silent fails the capture stage, and
+retried where the rig stands (CameraRetry, [camera.retry]); one that stays silent fails the capture stage, and
 `resume` goes on from that frame. It never plans and never speaks
 MQTT itself (the rig client does), and it never deletes a frame already written.
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from hostd.cameras.base import Camera, CameraError, CameraReadError
-from hostd.config import RigConfig
+from hostd.config import CameraRetry, RigConfig  # CameraRetry: [camera.retry], from here as before
 from hostd.dataset import ScanSink, sha256_file  # ScanSink: the scans' dataset sink, from here as before
 from hostd.errors import HostdError
 from hostd.geometry import Limits
@@ -46,27 +46,6 @@ _MAX_ATTEMPTS_PER_POSE = 8
 # How far (degrees) the rig's reported position or target may be from the pose at capture.
 _AT_POSE_DEG = 0.05
 _STATE_WAIT_S = 2.0  # real seconds for the state after `arrived` to say idle at the pose
-
-
-@dataclass(frozen=True)
-class CameraRetry:
-    """How a grab that gave no frame (CameraReadError) is retried at the same pose: `tries`
-    grabs in all, the first wait `first` s, each next one `factor` times longer, at most `cap`.
-    The defaults give a USB camera ~3 s to come back from a hiccup (each try after a failed
-    read opens the device again), well under what a person checking the cable would take."""
-
-    tries: int = 5
-    first: float = 0.1
-    factor: float = 3.0
-    cap: float = 2.0
-
-    def __post_init__(self) -> None:
-        if self.tries < 1 or self.first < 0 or self.factor < 1 or self.cap < 0:
-            raise ValueError(f"camera retry needs tries >= 1, first >= 0, factor >= 1, cap >= 0: {self}")
-
-    def waits(self) -> list[float]:
-        """The seconds slept before each try after the first."""
-        return [min(self.cap, self.first * self.factor ** k) for k in range(self.tries - 1)]
 
 
 class ScanAborted(HostdError):

@@ -158,7 +158,8 @@ class Service:
         self.camera = make_camera(cfg.camera, self.geometry, cfg.sim).start()
         self.sequencer = Sequencer(self.store, self.rig, self.camera,
                                    lambda job, cam: ScanSink(job.scan_dir, cam, self.geometry, cfg.rig.id),
-                                   cfg.rig, progress=self._publish_progress)
+                                   cfg.rig, progress=self._publish_progress,
+                                   camera_retry=cfg.camera.retry)
         self.stages = StageRunner(cfg.pipeline, self.store, self.data_dir / "logs",
                                   progress=self._publish_progress)
         self.jobs = JobApi(self.store, cfg, self._models, self._current_limits, self._rig_summary,

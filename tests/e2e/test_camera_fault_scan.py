@@ -20,12 +20,14 @@ from hostd_proc import HostdProc, wait_job
 VIEWS = 10
 
 
-def _hostd(tmp_path, broker, rig_id, http=False):
-    """hostd on the test's broker and rig-sim, its sim camera's cable the file camera.fault."""
+def _hostd(tmp_path, broker, rig_id, http=False, extra="", scale="8"):
+    """hostd on the test's broker and rig-sim, its sim camera's cable the file camera.fault;
+    `extra`: more of its config file."""
     fault, config = tmp_path / "camera.fault", tmp_path / "hostd.toml"
-    config.write_text(f"[pipeline]\ntrain = false\n[sim]\ncamera_fault_file = {json.dumps(str(fault))}\n")
+    config.write_text(f"[pipeline]\ntrain = false\n[sim]\ncamera_fault_file = {json.dumps(str(fault))}\n"
+                      + extra)
     args = ["--config", str(config), "--broker", broker.address, "--rig", "mqtt", "--rig-id", rig_id,
-            "--time-scale", "8", "--size", "160x120"] + (["--http", "127.0.0.1:0"] if http else [])
+            "--time-scale", scale, "--size", "160x120"] + (["--http", "127.0.0.1:0"] if http else [])
     return fault, HostdProc(tmp_path / "data", args).start()
 
 
@@ -85,7 +87,9 @@ def test_a_camera_glitch_mid_scan_is_retried_and_the_job_ends_done_with_every_fr
 def test_an_unplugged_camera_fails_the_job_naming_it_keeps_its_frames_and_resume_finishes(
         mosquitto_broker, rig_sim_factory, tmp_path):
     rig_sim_factory(rig_id="rig-unplug", time_scale=8)
-    fault, hostd = _hostd(tmp_path, mosquitto_broker, "rig-unplug", http=True)
+    # The retry settings of the config reach the sequencer: 3 grabs, not the default 5.
+    fault, hostd = _hostd(tmp_path, mosquitto_broker, "rig-unplug", http=True,
+                          extra="[camera.retry]\ntries = 3\nfirst_wait = 0.05\n")
     data = hostd.data_dir
     try:
         api = hostd.api()
@@ -95,7 +99,7 @@ def test_an_unplugged_camera_fails_the_job_naming_it_keeps_its_frames_and_resume
         rec = wait_job(api, job_id, timeout=60)
         assert rec["state"] == "failed", rec
         assert rec["error"].startswith(f"capture: camera sim not answering (sim camera gave no frame "
-                                       f"(unplugged: {fault}); 5 tries in "), rec
+                                       f"(unplugged: {fault}); 3 tries in 0."), rec
         assert rec["error"].endswith(f"check the cable, then resume the job; frame {rec['done']} is taken next"), rec
         assert 3 <= rec["done"] < VIEWS
         rows = _written(data, job_id)

@@ -21,7 +21,7 @@ from hostd.sequencer import CameraRetry, JobControl
 
 from test_sequencer import FakeRig, _check_complete, _setup  # noqa: E402  (the sequencer's rig double)
 
-FAST = CameraRetry(tries=3, first=0.01, factor=2.0, cap=0.05)
+FAST = CameraRetry(tries=3, first_wait=0.01, factor=2.0, max_wait=0.05)
 
 
 def _cam(tmp_path, noise=False):
@@ -91,8 +91,8 @@ def test_the_fault_file_is_a_sim_setting_and_reaches_the_sim_camera(tmp_path):
 def test_retry_waits_grow_to_the_cap_and_bad_values_are_refused():
     assert CameraRetry().waits() == pytest.approx([0.1, 0.3, 0.9, 2.0])
     assert CameraRetry(tries=1).waits() == []
-    assert CameraRetry(tries=4, first=0.5, factor=1.0).waits() == [0.5, 0.5, 0.5]
-    for bad in ({"tries": 0}, {"first": -1}, {"factor": 0.5}, {"cap": -0.1}):
+    assert CameraRetry(tries=4, first_wait=0.5, factor=1.0).waits() == [0.5, 0.5, 0.5]
+    for bad in ({"tries": 0}, {"first_wait": -1}, {"factor": 0.5}, {"max_wait": -0.1}):
         with pytest.raises(ValueError, match="camera retry needs"):
             CameraRetry(**bad)
 
@@ -153,7 +153,7 @@ def test_a_pause_during_the_retries_ends_them_at_once(tmp_path):
     cam = _cam(tmp_path)
     rig = FakeRig()
     store, job, seq, _ = _setup(tmp_path, rig, cam)
-    seq.camera_retry = CameraRetry(tries=5, first=30.0, cap=60.0)  # unpaused: minutes
+    seq.camera_retry = CameraRetry(tries=5, first_wait=30.0, max_wait=60.0)  # unpaused: minutes
     control = JobControl()
     fault = tmp_path / "camera.fault"
 

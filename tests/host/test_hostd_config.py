@@ -34,6 +34,14 @@ def test_toml_file_and_overrides_apply_in_order(tmp_path):
     ('[rig]\nid = "Rig One"\n', "rig.id 'Rig One' must be 1-32 chars"),
     ('[broker]\nurl = "host:99999"\n', "port '99999' is not 1-65535"),
     ('[rig\n', "hostd.toml"),
+    ('[camera.retry]\ntries = 0\n', "camera.retry.tries 0 must be an integer 1-100"),
+    ('[camera.retry]\ntries = 2.5\n', "camera.retry.tries: must be an integer"),
+    ('[camera.retry]\nfirst_wait = -1\n', "camera.retry.first_wait -1.0 must be a number 0-3600"),
+    ('[camera.retry]\nfactor = 0.5\n', "camera.retry.factor 0.5 must be a number 1-3600"),
+    ('[camera.retry]\nmax_wait = inf\n', "camera.retry.max_wait inf must be a number 0-3600"),
+    ('[camera.retry]\nmax_wait = nan\n', "camera.retry.max_wait nan must be a number 0-3600"),
+    ('[camera.retry]\npatience = 3\n', "camera.retry.patience: unknown setting (known: tries, first_wait, factor, max_wait)"),
+    ('[camera]\nretry = 3\n', "camera.retry: must be a table [retry]"),
 ])
 def test_bad_config_names_the_key_and_the_problem(tmp_path, text, words):
     path = tmp_path / "hostd.toml"
@@ -41,6 +49,16 @@ def test_bad_config_names_the_key_and_the_problem(tmp_path, text, words):
     with pytest.raises(ConfigError) as err:
         load(path, tmp_path)
     assert words in str(err.value)
+
+
+def test_camera_retry_settings_are_read_from_camera_retry(tmp_path):
+    path = tmp_path / "hostd.toml"
+    path.write_text("")
+    assert load(path, tmp_path).camera.retry.waits() == pytest.approx([0.1, 0.3, 0.9, 2.0])
+    path.write_text('[camera.retry]\ntries = 4\nfirst_wait = 0.5\nfactor = 2\nmax_wait = 1.5\n')
+    retry = load(path, tmp_path).camera.retry
+    assert (retry.tries, retry.first_wait, retry.factor, retry.max_wait) == (4, 0.5, 2.0, 1.5)
+    assert retry.waits() == [0.5, 1.0, 1.5]
 
 
 def test_missing_config_file_and_password_file_are_clear_errors(tmp_path):
