@@ -134,3 +134,34 @@ def test_an_unplugged_camera_fails_the_job_naming_it_keeps_its_frames_and_resume
         assert "Traceback" not in hostd.log_text() and "crashed" not in hostd.log_text()
     finally:
         hostd.stop()
+
+
+def test_hostd_started_with_the_camera_unplugged_comes_up_and_the_first_capture_fails_naming_it(
+        mosquitto_broker, rig_sim_factory, tmp_path):
+    rig_sim_factory(rig_id="rig-absent-cam", time_scale=50)
+    fault = tmp_path / "camera.fault"
+    atomic_write_text(fault, "unplugged")
+    fault, hostd = _hostd(tmp_path, mosquitto_broker, "rig-absent-cam", scale="50",
+                          extra="[camera.retry]\ntries = 2\nfirst_wait = 0.05\n")
+    data = hostd.data_dir
+    try:
+        api = hostd.api()  # the job API is up without the camera
+        assert api.request("status")["rig"]["id"] == "rig-absent-cam"
+        log = hostd.log_text()
+        assert (f"sim camera cannot be opened (unplugged: {fault}); hostd starts without it, and the "
+                "next capture opens it") in log, log[-3000:]
+        job_id = api.request("start", views=VIEWS, name="absent")["job"]
+        rec = wait_job(api, job_id, timeout=60)
+        assert rec["state"] == "failed" and rec["done"] == 0, rec
+        assert rec["error"].startswith(f"capture: camera sim not answering (sim camera cannot be "
+                                       f"opened (unplugged: {fault}); 2 tries in "), rec
+        assert not _written(data, job_id)
+        fault.unlink()  # plugged in: the next capture opens it
+        assert api.request("resume", job=job_id)["state"] == "queued"
+        rec = wait_job(api, job_id, timeout=60)
+        api.close()
+        assert rec["state"] == "done" and rec["done"] == VIEWS, rec
+        _check_done(data / "scans" / "absent", _written(data, job_id))
+        assert "Traceback" not in hostd.log_text()
+    finally:
+        hostd.stop()

@@ -68,6 +68,49 @@ def test_a_failed_read_leaves_the_next_frame_as_it_would_have_been(tmp_path):
     assert np.array_equal(clean.capture(10, 20).rgb, glitched.capture(10, 20).rgb)
 
 
+def test_a_sim_camera_unplugged_at_start_does_not_open_and_hostd_starts_without_it(tmp_path, caplog):
+    fault = tmp_path / "camera.fault"
+    atomic_write_text(fault, "unplugged")
+    with pytest.raises(CameraReadError, match=f"sim camera cannot be opened \\(unplugged: {fault}\\)"):
+        SimCamera(48, 36, fault_file=fault).open()
+    cam = SimCamera(48, 36, noise=False, fault_file=fault)
+    with caplog.at_level("WARNING", logger="hostd.cameras"):
+        assert cam.start() is cam
+    assert f"sim camera cannot be opened (unplugged: {fault}); hostd starts without it, and the next " \
+           "capture opens it" in caplog.text
+    with pytest.raises(CameraReadError, match="cannot be opened"):
+        cam.live(0.0, 0.0)  # the live view says why
+    fault.unlink()
+    assert cam.capture(0, 0).rgb.shape == (36, 48, 3)  # plugged in: the next capture opens it
+    assert np.array_equal(cam.capture(10, 20).rgb, SimCamera(48, 36, noise=False).open().capture(10, 20).rgb)
+
+
+def test_a_glitch_at_start_is_a_read_that_fails_not_a_camera_that_does_not_open(tmp_path):
+    atomic_write_text(tmp_path / "camera.fault", "glitch 1")
+    cam = _cam(tmp_path)  # opens; the glitch is not spent by opening
+    with pytest.raises(CameraReadError, match="glitch, 1 of 1"):
+        cam.capture(0, 0)
+    cam.capture(0, 0)
+
+
+def test_a_sim_camera_unplugged_at_start_fails_the_scan_naming_it_and_resume_finishes(tmp_path):
+    fault = tmp_path / "camera.fault"
+    atomic_write_text(fault, "unplugged")
+    cam = SimCamera(48, 36, noise=False, fault_file=fault).start()
+    rig = FakeRig()
+    store, job, seq, _ = _setup(tmp_path, rig, cam, views=4, holdout=0)
+    seq.camera_retry = FAST
+    rec = seq.run(job.id)
+    assert rec.state == "failed" and rec.written == 0, rec
+    assert rec.error.startswith(f"capture: camera sim not answering (sim camera cannot be opened "
+                                f"(unplugged: {fault}); 3 tries in "), rec.error
+    assert not list(job.scan_dir.rglob("*.png"))  # nothing from a camera that never opened
+    fault.unlink()
+    store.resume(job.id)
+    assert seq.run(job.id).state == "done"
+    _check_complete(store, job)
+
+
 @pytest.mark.parametrize("text", ["glitch", "glitch 0", "glitch two", "hello"])
 def test_a_fault_file_saying_something_else_is_an_error_naming_it(tmp_path, text):
     cam = _cam(tmp_path)
@@ -201,7 +244,7 @@ def test_a_usb_camera_not_plugged_in_at_start_lets_hostd_start_and_the_first_sca
         opened.append(devices[min(len(opened), 2)])
         return opened[-1]
 
-    with caplog.at_level("WARNING", logger="hostd.cameras.usb"):
+    with caplog.at_level("WARNING", logger="hostd.cameras"):
         cam = UsbCamera("/dev/video0", 320, 240, warmup_frames=1, drain_frames=0, opener=opener).start()
     assert "USB camera /dev/video0 cannot be opened" in caplog.text and "the next capture opens it" in caplog.text
     with pytest.raises(CameraReadError, match="cannot be opened"):

@@ -7,6 +7,7 @@ It defines the interface and the errors; it never knows about rigs or files.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from contextlib import contextmanager
@@ -16,6 +17,8 @@ from typing import Any, Iterator
 import numpy as np
 
 from hostd.errors import HostdError
+
+log = logging.getLogger(__name__)
 
 
 class CameraError(HostdError):
@@ -112,9 +115,21 @@ class Camera:
         return self
 
     def start(self) -> "Camera":
-        """open(), as a service starting up does it (a USB camera that is not plugged in yet does
-        not keep hostd from coming up: see UsbCamera.start)."""
-        return self.open()
+        """open(), as a service starting up does it, except that a camera that is not there (a
+        lab host booting before its camera is plugged in, a hub that enumerates late, the sim
+        camera's cable pulled) is no reason for hostd to stay down with the rig and the job API:
+        it is logged, and the first capture (a scan's or the live view's) opens it, or fails
+        naming it as a cable pulled mid-scan does. A camera that is there but set up wrong (a
+        size it cannot give) still refuses."""
+        try:
+            return self.open()
+        except CameraReadError as exc:
+            log.warning("%s; hostd starts without it, and the next capture opens it", exc)
+            self._absent_at_start()
+            return self
+
+    def _absent_at_start(self) -> None:
+        """What a camera notes when start() found it absent (the next capture opens it)."""
 
     # ------------------------------------------------------------ sharing
 

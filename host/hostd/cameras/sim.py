@@ -8,7 +8,8 @@ capture's info carries the truth (`truth`) for the dataset's transforms_true.jso
 setting is an exposure in stops: the world's light is scaled by 2 ** stops, the room's colour in
 the dataset's `background` with it. With `fault_file` it has a cable to pull, for tests and
 the soak: while that file exists its reads fail as a USB camera's do (CameraReadError), every
-one (`unplugged`, or an empty file) or the next N after each write of the file (`glitch N`).
+one (`unplugged`, or an empty file) or the next N after each write of the file (`glitch N`),
+and while it says `unplugged` the camera does not open either (hostd starts without it).
 It never moves the rig and never writes files.
 """
 
@@ -36,16 +37,28 @@ class FaultFile:
         self._version: tuple | None = None
         self._left = 0
 
-    def fail(self) -> str | None:
+    def _read(self) -> tuple[os.stat_result | None, str | None, str]:
+        """(stat, why it is unplugged or None, text); no stat when there is no file."""
         try:
             st = os.stat(self.path)
             text = self.path.read_text(errors="replace")[:64].strip()
         except FileNotFoundError:
-            return None
+            return None, None, ""
         except OSError as exc:  # the file is there but unreadable: as good as a pulled cable
-            return f"unplugged: {self.path} ({exc.strerror})"
+            return None, f"unplugged: {self.path} ({exc.strerror})", ""
         if text in ("", "unplugged"):
-            return f"unplugged: {self.path}"
+            return st, f"unplugged: {self.path}", text
+        return st, None, text
+
+    def unplugged(self) -> str | None:
+        """Why the camera is not there at all (the cable is out), or None; a glitch is a read
+        that fails, not a device gone, so it is neither spent nor reported here."""
+        return self._read()[1]
+
+    def fail(self) -> str | None:
+        st, why, text = self._read()
+        if why or st is None:
+            return why
         word, _, count = text.partition(" ")
         if word != "glitch" or not count.strip().isdigit() or int(count) < 1:
             raise CameraError(f"sim.camera_fault_file {self.path} says {text!r}; write 'unplugged' "
@@ -81,8 +94,15 @@ class SimCamera(Camera):
         self.fault = FaultFile(fault_file) if fault_file else None
 
     def open(self) -> "SimCamera":
+        """Ready the simulated world; with the cable pulled (the fault file says `unplugged`)
+        it does not open, as a USB camera would not (CameraReadError: hostd starts without it,
+        and the next capture opens it)."""
         if self._world is None:
             from hostd.simworld.scene import SimWorld
+
+            why = self.fault.unplugged() if self.fault else None
+            if why:
+                raise CameraReadError(f"sim camera cannot be opened ({why})")
 
             self._world = SimWorld(self.object)
         return self

@@ -121,18 +121,8 @@ class UsbCamera(Camera):
                  ", ".join(self._controls) or "none")
         return self
 
-    def start(self) -> "UsbCamera":
-        """open(), except that a device that is not there (a lab host booting before its camera is
-        plugged in, a hub that enumerates late) is no reason for hostd to stay down with the rig
-        and the job API: it is logged, and the first capture (a scan's or the live view's) opens
-        it, or fails naming it as a cable pulled mid-scan does. A camera that is there but cannot
-        deliver the configured size is a setup error and still refuses."""
-        try:
-            return self.open()
-        except CameraReadError as exc:
-            log.warning("%s; hostd starts without it, and the next capture opens it", exc)
-            self._lost = True
-            return self
+    def _absent_at_start(self) -> None:
+        self._lost = True  # not plugged in at start (Camera.start): the first capture opens it
 
     def controls(self) -> dict[str, Control]:
         return dict(self._controls)
