@@ -50,3 +50,38 @@ def test_scan_commands_without_a_running_hostd_say_so(tmp_path):
     assert out.returncode == 1
     assert out.stderr.startswith("arcscan: error: cannot reach the broker at 127.0.0.1:9")
     assert "is `hostd run` running?" in out.stderr and len(out.stderr.splitlines()) == 1
+
+
+def test_scan_start_asks_for_a_poses_stage_and_refuses_a_bad_method(tmp_path):
+    from hostd_proc import TEST_PIPELINE, HostdProc, wait_job
+
+    data = tmp_path / "data"
+    hostd = HostdProc(data, ["--time-scale", "50", "--size", "160x120"], pipeline=TEST_PIPELINE).start()
+    try:
+        bad = subprocess.run([ARCSCAN, "scan", "start", "--views", "6", "--poses", "sfm", "--data-dir", str(data)],
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and "--poses: invalid choice: 'sfm' (choose from 'rig', 'colmap', 'rig+colmap')" in bad.stderr
+        rig = subprocess.run([ARCSCAN, "scan", "start", "--views", "6", "--poses", "rig", "--poses-intrinsics",
+                              "principal", "--data-dir", str(data)], capture_output=True, text=True, timeout=60)
+        assert rig.returncode == 1 and "--poses-intrinsics needs a poses stage" in rig.stderr
+        out = subprocess.run([ARCSCAN, "scan", "start", "--views", "6", "--steps", "2", "--poses", "rig+colmap",
+                              "--poses-intrinsics", "principal", "--data-dir", str(data)],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr + hostd.log_tail()
+        assert "; capture -> poses -> train" in out.stdout
+        job = out.stdout.split()[1].rstrip(":")
+        cancel = subprocess.run([ARCSCAN, "scan", "cancel", job, "--data-dir", str(data)],
+                                capture_output=True, text=True, timeout=60)
+        assert cancel.returncode == 0, cancel.stderr
+        api = hostd.api()
+        try:
+            record = wait_job(api, job, timeout=60)
+            # The only bad starts were refused before they were sent: one job, as asked.
+            assert [j["job"] for j in api.request("list")["jobs"]] == [job]
+        finally:
+            api.close()
+        assert record["request"]["train"]["poses"] == "rig+colmap"
+        assert record["request"]["train"]["poses_intrinsics"] == "principal"
+        assert [s["name"] for s in record["stages"]][:3] == ["capture", "poses", "train"]
+    finally:
+        hostd.stop()

@@ -11,8 +11,9 @@ import argparse
 import json
 from typing import Any
 
-from hostd.api import ApiClient, END_STATES, fmt_eta, wait_for_job
+from hostd.api import POSES_METHODS, ApiClient, END_STATES, fmt_eta, wait_for_job
 from hostd.commands.rig import add_connection_args, endpoint
+from hostd.config import POSES_INTRINSICS
 from hostd.errors import HostdError
 
 __all__ = ["ApiClient", "END_STATES", "register", "wait_for_job"]
@@ -67,6 +68,13 @@ def training_fields(args: argparse.Namespace) -> dict[str, Any]:
         if "mesh" in out:
             raise HostdError("give --mesh or --no-mesh, not both")
         out["mesh"] = False
+    # The request's train.poses and train.poses_intrinsics ([pipeline] poses, poses_intrinsics).
+    if getattr(args, "poses", None) is not None:
+        out["poses"] = args.poses
+    if getattr(args, "poses_intrinsics", None) is not None:
+        if args.poses == "rig":
+            raise HostdError("--poses-intrinsics needs a poses stage (--poses colmap or rig+colmap), not --poses rig")
+        out["poses_intrinsics"] = args.poses_intrinsics
     return out
 
 
@@ -103,6 +111,8 @@ def _start(args: argparse.Namespace) -> int:
     if args.name:
         fields["name"] = args.name
     if args.no_train:
+        if args.poses is not None or args.poses_intrinsics is not None:
+            raise HostdError("--poses and --poses-intrinsics choose how a training gets its poses; not with --no-train")
         fields["train"] = False
     elif training_fields(args):
         fields["train"] = training_fields(args)
@@ -147,6 +157,12 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh-resolution", type=int, metavar="N",
                    help="mesh grid points along the object's longest side (implies --mesh)")
     p.add_argument("--no-mesh", action="store_true", help="no mesh, though [pipeline] mesh is on")
+    p.add_argument("--poses", choices=POSES_METHODS, metavar="METHOD",
+                   help=f"poses to train on: {', '.join(POSES_METHODS)} (rig: the kinematic ones; the others add a "
+                        "poses stage that refines them first, arcscan poses refine; default: [pipeline] poses)")
+    p.add_argument("--poses-intrinsics", choices=POSES_INTRINSICS, metavar="FIT",
+                   help=f"what the poses stage fits of the camera: {', '.join(POSES_INTRINSICS)} "
+                        "(default: [pipeline] poses_intrinsics)")
 
 
 def current_stage(job: dict[str, Any]) -> str:
