@@ -109,23 +109,73 @@ class HashGridEncoding(nn.Module):
         wxyz = wxy.reshape(-1, n_levels, 4, 1) * w[:, :, 2, None, :]  # (N, L, 4, 2)
         return idx, wxyz.reshape(-1, n_levels, 8)
 
+    def corner_rows(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """The same rows and weights as `corner_indices_and_weights`, corner-major: (8, N * L) each,
+        row k * N * L + n * L + l = corner k of point n at level l. Every elementwise op then runs
+        over a contiguous N * L block instead of broadcasting along the short last axes, which is
+        4x cheaper on CPU; indices and weights are bitwise those of the point-major layout."""
+        n, n_levels = x.shape[0], len(self.levels)
+        x = x.clamp(0.0, 1.0 - 1e-6)
+        pos = x.t().unsqueeze(-1) * self.resolutions  # (3, N, L)
+        cell = pos.to(torch.int32)
+        frac = pos - cell
+        s = self.strides
+        base = cell[0] * s[:, 0] + cell[1] * s[:, 1] + cell[2] * s[:, 2]  # (N, L), wraps as the sum does
+        offsets = self.corner_offsets.t().reshape(8, 1, n_levels)
+        idx = ((base + offsets) & self.mask) + self.level_offsets.view(n_levels)  # (8, N, L)
+        w = torch.stack([1.0 - frac, frac], 1)  # (3 axes, 2 sides, N, L)
+        wxy = w[0].unsqueeze(1) * w[1].unsqueeze(0)  # (2, 2, N, L): (x * y) first, as the other layout
+        wxyz = wxy.reshape(4, 1, n, n_levels) * w[2].unsqueeze(0)  # (4, 2, N, L)
+        return idx.reshape(8, n * n_levels), wxyz.reshape(8, n * n_levels)
+
     def forward(self, x: Tensor) -> Tensor:
         """x: (N, 3) in [0, 1]^3 -> (N, levels * features_per_level)."""
         if x.ndim != 2 or x.shape[-1] != 3:
             raise ValueError(f"expected points of shape (N, 3), got {tuple(x.shape)}")
+        if _exporting():
+            # Plain ops an ONNX exporter can trace (the graphs' layout, point-major).
+            with torch.no_grad():
+                idx, w = self.corner_indices_and_weights(x.detach())
+            return _interpolate(self.table, idx, w)
         with torch.no_grad():
-            idx, w = self.corner_indices_and_weights(x.detach())
+            idx, w = self.corner_rows(x.detach())
         if torch.is_grad_enabled() and self.table.requires_grad:
-            return _InterpolateGather.apply(self.table, idx, w)
-        # Same arithmetic as the autograd function, in plain ops an ONNX exporter can trace.
-        return _interpolate(self.table, idx, w)
+            return _InterpolateGather.apply(self.table, idx, w, len(self.levels))
+        return _interpolate_corners(self.table, idx, w, len(self.levels))
+
+
+def _exporting() -> bool:
+    """True while torch.onnx (either exporter), torch.jit or torch.compile traces the module."""
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling()
 
 
 def _interpolate(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
+    """Point-major rows and weights (N, L, 8) -> (N, L * F), in ops every exporter knows."""
     n, n_levels, _ = idx.shape
     f = table.shape[1]
     feats = table.index_select(0, idx.reshape(-1)).view(n, n_levels, 8, f)
     return (feats * w.unsqueeze(-1)).sum(2).reshape(n, n_levels * f)
+
+
+def _pairs(table: Tensor) -> Tensor | None:
+    """Two features a row as one complex64 element (a view, no copy), or None for other tables:
+    a gather or index_add of single 8-byte elements is 2-4x cheaper on CPU than one of 2-float
+    rows, and complex addition adds the two floats exactly as float addition does."""
+    if table.dtype != torch.float32 or table.shape[1] != 2 or not table.is_contiguous():
+        return None
+    return torch.view_as_complex(table)
+
+
+def _interpolate_corners(table: Tensor, idx: Tensor, w: Tensor, n_levels: int) -> Tensor:
+    """Corner-major rows and weights (8, N * L) -> (N, L * F): the sum of the eight corners."""
+    f = table.shape[1]
+    m = idx.shape[1]
+    pairs = _pairs(table)
+    if pairs is not None:
+        feats = torch.view_as_real(pairs.index_select(0, idx.reshape(-1))).view(8, m, f)
+    else:
+        feats = table.index_select(0, idx.reshape(-1)).view(8, m, f)
+    return (feats * w.unsqueeze(-1)).sum(0).view(m // n_levels, n_levels * f)
 
 
 class _InterpolateGather(torch.autograd.Function):
@@ -136,18 +186,23 @@ class _InterpolateGather(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
-        out = _interpolate(table, idx, w)
+    def forward(ctx: Any, table: Tensor, idx: Tensor, w: Tensor, n_levels: int) -> Tensor:
+        out = _interpolate_corners(table, idx, w, n_levels)
         ctx.save_for_backward(idx, w)
         ctx.table_shape = table.shape
         return out
 
     @staticmethod
-    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor, None, None]:
+    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor, None, None, None]:
         idx, w = ctx.saved_tensors
-        n, n_levels, _ = idx.shape
         f = ctx.table_shape[1]
-        contrib = w.unsqueeze(-1) * grad_out.view(n, n_levels, 1, f)
+        m = idx.shape[1]
+        g = grad_out.contiguous().view(m, f)
         grad = torch.zeros(ctx.table_shape, dtype=grad_out.dtype, device=grad_out.device)
-        grad.index_add_(0, idx.reshape(-1).to(torch.int64), contrib.reshape(-1, f))
-        return grad, None, None
+        pairs = _pairs(grad)
+        if pairs is not None:
+            # (8, M) real times (M,) complex: each float of the pair times its corner's weight.
+            pairs.index_add_(0, idx.reshape(-1), (w * torch.view_as_complex(g)).reshape(-1))
+        else:
+            grad.index_add_(0, idx.reshape(-1), (w.unsqueeze(-1) * g).reshape(-1, f))
+        return grad, None, None, None
