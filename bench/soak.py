@@ -11,10 +11,14 @@ folder is a size-limited tmpfs the soak mounts (as root; without, that kind is l
 said so), filled for 0.5-3 s by a file the soak then deletes; and camera faults through the
 sim camera's fault file ([sim] camera_fault_file): a glitch (the next 1-3 reads fail, which
 hostd rides out) and the cable pulled for 0.5-5 s (past hostd's ~3 s of retries the capture
-fails naming the camera; `--faults camera` names both). After the run: each job in a
-named final state; every frame the store says is written is on disk once with its sha256, no
-image the store does not know; done scans load as verified datasets; no temp file; no process
-left. The soak only restarts what it broke and resumes what an operator would (after an e-stop:
+fails naming the camera; `--faults camera` names both); and kill -9 of hostd while a job's
+train or export stage runs in its radiance child (`--faults training`): every `--train-every`th
+job trains a tiny model for a few steps and exports it, and each such fault waits for the next
+child of that stage to be running. After the run: each job in a named final state; every frame
+the store says is written is on disk once with its sha256, no image the store does not know;
+done scans load as verified datasets; a training job's stages are done, its run folder and its
+ONNX files are there and onnxruntime runs them, no radiance child outlived the hostd it was
+killed with; no temp file; no process left. The soak only restarts what it broke and resumes what an operator would (after an e-stop:
 reset, then resume; after a full disk or a pulled cable, once the space or the camera is back,
 resume the jobs it failed); it never touches the data dir but to fill and empty the disk.
 """
@@ -49,11 +53,20 @@ from hostd.rig.sim import RigSim
 
 VENV_BIN = Path(sys.executable).parent
 FINAL = ("done", "failed", "cancelled")
-FAULTS = ("hostd_kill9", "hostd_sigterm", "hostd_freeze", "broker_restart", "broker_freeze",
-          "rig_kill9", "rig_reboot", "rig_freeze", "estop", "disk_full",
-          "camera_glitch", "camera_unplug")
+CAPTURE_FAULTS = ("hostd_kill9", "hostd_sigterm", "hostd_freeze", "broker_restart", "broker_freeze",
+                  "rig_kill9", "rig_reboot", "rig_freeze", "estop", "disk_full",
+                  "camera_glitch", "camera_unplug")
+# kill -9 of hostd while a job's stage runs in a radiance child: (kind, stage).
+STAGE_KILLS = {"train_kill9": "train", "export_kill9": "export"}
+FAULTS = CAPTURE_FAULTS + tuple(STAGE_KILLS)
 # A name for several kinds at once, in --faults.
-GROUPS = {"camera": ("camera_glitch", "camera_unplug")}
+GROUPS = {"camera": ("camera_glitch", "camera_unplug"), "capture": CAPTURE_FAULTS,
+          "training": tuple(STAGE_KILLS)}
+# A training job's stages when it ends well (evaluate off: the soak checks the files, not PSNR);
+# any other stage is skipped.
+TRAINED_STAGES = {"capture": "done", "train": "done", "evaluate": "skipped", "export": "done"}
+# A tiny export: a short Raymarcher fit, small pools and grid (the graphs are the same kind).
+EXPORT_ARGS = "--fit-iterations 5 --colour-iterations 0 --fit-pool 2048 --teacher-rays 2048 --grid 16 --volume-samples 16"
 LABELS = {
     "hostd_kill9": "hostd kill -9", "hostd_sigterm": "hostd SIGTERM",
     "hostd_freeze": "hostd frozen 0.2-2 s", "broker_restart": "broker restart",
@@ -63,6 +76,8 @@ LABELS = {
     "disk_full": "disk full 0.5-3 s, then resume",
     "camera_glitch": "camera glitch (the next 1-3 reads fail)",
     "camera_unplug": "camera unplugged 0.5-5 s, then resume",
+    "train_kill9": "hostd kill -9 during training",
+    "export_kill9": "hostd kill -9 during the export",
 }
 DISK_FULL = "disk full"  # how hostd's job record names it (hostd.errors.disk_full)
 CAMERA_GONE = "capture: camera "  # and a camera that stopped answering (hostd.sequencer)
@@ -122,8 +137,9 @@ class Hostd:
     """`hostd run` on the soak's broker and rig; started and waited on until its API answers."""
 
     def __init__(self, data: Path, broker: str, rig_id: str, time_scale: float,
-                 camera_fault: Path) -> None:
+                 camera_fault: Path, export_args: list[str] | None = None) -> None:
         self.data, self.broker, self.camera_fault = data, broker, camera_fault
+        self.export_args = export_args or []
         self.args = [str(VENV_BIN / "hostd"), "run", "--data-dir", str(data), "--broker", broker,
                      "--rig", "mqtt", "--rig-id", rig_id, "--time-scale", f"{time_scale:g}",
                      "--size", "160x120", "--http", "off"]
@@ -133,8 +149,12 @@ class Hostd:
     def start(self, timeout: float = 90.0, wait: bool = True) -> None:
         """Start it; with `wait`, until it has written its runtime file (its API is up)."""
         self.data.mkdir(parents=True, exist_ok=True)
-        (self.data / "hostd.toml").write_text(f"[pipeline]\ntrain = false\n[sim]\n"
-                                              f"camera_fault_file = {json.dumps(str(self.camera_fault))}\n")
+        # Scans train only when asked (the soak's training jobs); those children are small: one
+        # thread, a checkpoint every second (what a kill -9 loses), 80x60 images, a tiny export.
+        (self.data / "hostd.toml").write_text(
+            "[pipeline]\ntrain = false\nevaluate = false\nthreads = 1\ncheckpoint_every = 1.0\n"
+            f"downscale = 2\nexport_args = {json.dumps(self.export_args)}\n"
+            f"[sim]\ncamera_fault_file = {json.dumps(str(self.camera_fault))}\n")
         with (self.data / "hostd-soak.log").open("ab") as log:
             self.proc = subprocess.Popen(self.args, stdout=log, stderr=subprocess.STDOUT,
                                          start_new_session=True)
@@ -238,6 +258,12 @@ class Soak:
         self.skipped: dict[str, str] = {}
         self.camera_fault = work / "camera.fault"  # outside the data dir: the cable, not the disk
         self.replug_at: float | None = None  # when a pulled cable goes back in
+        self.training = any(k in STAGE_KILLS for k in args.faults)
+        self.armed: dict[str, float] = {}  # stage kills waiting for their stage: kind -> since
+        self.fire_at: dict[str, float] = {}  # an armed kill whose stage runs: kind -> when it hits
+        self.stage_pending: list[tuple[str, str, str, float]] = []  # (kind, job, stage, at)
+        self.killed_children: list[tuple[int, str, float]] = []  # (pid, stage, killed at)
+        self.outlived: list[str] = []  # radiance children still alive 10 s after their hostd
 
     # ------------------------------------------------------------------ processes
     def start(self) -> None:
@@ -252,7 +278,7 @@ class Soak:
                           log_path=self.work / "rig-sim.log")
         self.sim.start()
         self.hostd = Hostd(self.work / "data", self.broker.address, self.rig_id,
-                           self.args.time_scale, self.camera_fault)
+                           self.args.time_scale, self.camera_fault, self.args.export_args.split())
         self.hostd.start()
         self.watch = RigWatch(self.broker, self.rig_id)
 
@@ -276,6 +302,10 @@ class Soak:
     # ------------------------------------------------------------------ faults
     def inject(self, kind: str) -> None:
         rng = self.rng
+        if kind in STAGE_KILLS:
+            # Armed: it fires when a job's stage next runs in a child (kill_in_stage).
+            self.armed.setdefault(kind, time.monotonic())
+            return
         if kind == "hostd_kill9":
             self.hostd.signal(signal.SIGKILL)
             self.hostd.proc.wait()
@@ -324,6 +354,53 @@ class Soak:
         self.faults[kind] += 1
         self.pending.append((kind, time.monotonic()))
 
+    def kill_in_stage(self, jobs: list[dict]) -> None:
+        """Fire an armed stage kill once a job's `train` or `export` stage is running in a
+        radiance child of hostd: kill -9 of hostd, and a start not waited on, as above."""
+        if not self.armed or self.hostd.proc is None or self.hostd.proc.poll() is not None:
+            return
+        for kind in list(self.armed):
+            stage = STAGE_KILLS[kind]
+            running = [j["job"] for j in jobs if j["state"] == "running" and any(
+                s["name"] == stage and s["state"] == "running" for s in j.get("stages", []))]
+            children = radiance_children(self.hostd.proc.pid, stage)
+            if not (running and children):
+                self.fire_at.pop(kind, None)  # the stage ended first: wait for the next one
+                continue
+            # At a random moment of the child's life: its start, its steps, its checkpoints.
+            at = self.fire_at.setdefault(kind, time.monotonic() + self.rng.uniform(0, self.args.kill_within))
+            if time.monotonic() < at:
+                continue
+            del self.fire_at[kind]
+            self.hostd.signal(signal.SIGKILL)
+            self.hostd.proc.wait()
+            now = time.monotonic()
+            self.killed_children += [(pid, stage, now) for pid in children]
+            self.hostd.start(wait=False)
+            del self.armed[kind]
+            self.faults[kind] += 1
+            self.stage_pending += [(kind, job, stage, now) for job in running]
+            return  # one kill at a time: the other waits for the new hostd's children
+
+    def watch_children(self, jobs: list[dict], final: bool = False) -> None:
+        """Note a killed stage's recovery (its stage done again) and any radiance child that
+        outlived the hostd it was killed with by 10 s (`final`: any still alive now)."""
+        now = time.monotonic()
+        stages = {j["job"]: {s["name"]: s["state"] for s in j.get("stages", [])} for j in jobs}
+        for item in list(self.stage_pending):
+            kind, job, stage, at = item
+            if stages.get(job, {}).get(stage) == "done":
+                self.recovery[kind].append(now - at)
+                self.stage_pending.remove(item)
+        for item in list(self.killed_children):
+            pid, stage, at = item
+            if not _alive(pid):
+                self.killed_children.remove(item)
+            elif final or now - at > 10:
+                self.outlived.append(f"radiance {stage} child {pid} alive {now - at:.0f} s after "
+                                     "its hostd was killed")
+                self.killed_children.remove(item)
+
     @staticmethod
     def _freeze(pid: int, seconds: float) -> None:
         os.kill(pid, signal.SIGSTOP)
@@ -352,6 +429,8 @@ class Soak:
         if listed is None:
             return []
         jobs = listed.get("jobs", [])
+        self.kill_in_stage(jobs)
+        self.watch_children(jobs)
         frames = sum(j.get("done", 0) for j in jobs)
         if frames > self.frames_seen:
             now = time.monotonic()
@@ -370,10 +449,18 @@ class Soak:
             if self.request("resume", job=j["job"]) is not None:
                 why = _failed_by(j)
                 self.resumes[f"failed ({why})" if why else j["state"]] += 1
-        active = [j for j in jobs if j["state"] not in FINAL]
+        # The queue depth counts scans: a job past its capture trains beside the next scans.
+        active = [j for j in jobs if j["state"] not in FINAL and _stage_state(j, "capture") != "done"]
         if submit and len(active) < self.args.depth:
             n = len(self.submitted)
-            ack = self.request("start", views=self.args.views, name=f"soak-{n:04d}", train=False)
+            # One training job at a time, every --train-every th job, or at once while a stage
+            # kill waits for a stage to run.
+            training = self.training and not any(_trains(j["request"]) and j["state"] not in FINAL
+                                                  for j in jobs) and (
+                n % self.args.train_every == 0 or bool(self.armed))
+            train = ({"steps": self.args.train_steps, "evaluate": False, "export": self.args.export}
+                     if training else False)
+            ack = self.request("start", views=self.args.views, name=f"soak-{n:04d}", train=train)
             if ack and ack.get("job"):
                 self.submitted.append(ack["job"])
         return jobs
@@ -385,9 +472,11 @@ class Soak:
         # Every kind once first (in a seeded order), so a short run still meets each of them.
         first = self.rng.sample(kinds, len(kinds))
         next_fault = t0 + self.rng.expovariate(1 / self.args.mean_gap)
-        while time.monotonic() < end or first:  # a loaded machine still meets every kind once
+        # A loaded machine still meets every kind once (a stage kill once its stage has run).
+        while time.monotonic() < end or first or self.armed:
             self.tend(submit=True)
-            if time.monotonic() >= next_fault:
+            # Past the end, only the kinds not met yet (an armed stage kill fires on its own).
+            if time.monotonic() >= next_fault and (first or time.monotonic() < end):
                 self.inject(first.pop(0) if first else self.rng.choice(kinds))
                 next_fault = time.monotonic() + self.rng.expovariate(1 / self.args.mean_gap)
             time.sleep(0.2)
@@ -401,6 +490,7 @@ class Soak:
                 break
             time.sleep(0.2)
         wall = time.monotonic() - t0
+        self.watch_children(jobs, final=True)
         if self.api:
             self.api.close()
         self.watch.close()
@@ -417,7 +507,7 @@ class Soak:
         store = JobStore(data / "jobs.sqlite")
         jobs = store.list(limit=100_000)
         states = Counter(j.state for j in jobs)
-        frames = lost = duplicated = inconsistent = bad_datasets = 0
+        frames = lost = duplicated = inconsistent = bad_datasets = trained = trained_ok = 0
         problems: list[str] = []
         for job in jobs:
             rows = [r for r in store.frames(job.id) if r.written]
@@ -442,6 +532,12 @@ class Soak:
             if stray:
                 problems.append(f"{job.id}: images the store does not know: {sorted(stray)[:3]}")
             frames += len(rows)
+            if _trains(job.request):  # known by its request: a start whose ack was lost counts too
+                trained += 1
+                wrong = _check_trained(job, self.args.train_steps, job.request["train"].get("export", True))
+                trained_ok += wrong is None
+                if wrong:
+                    problems.append(f"{job.id} (training): {wrong}")
             if job.state == "done":
                 try:
                     ds = load_dataset(job.scan_dir)
@@ -465,13 +561,82 @@ class Soak:
             "unrecovered_at_end": len(self.pending),
             "jobs": dict(states), "jobs_total": len(jobs), "unfinished": unfinished,
             "resumes": dict(self.resumes),
+            "training": {"jobs": trained, "verified": trained_ok,
+                         "children_outlived": len(self.outlived),
+                         "kills_unfired": sorted(self.armed)},
             "camera": _camera_log(data / "hostd-soak.log"), "frames": frames, "lost": lost,
             "duplicated": duplicated, "inconsistent": inconsistent, "bad_datasets": bad_datasets,
             "temp_files": len(temp), "orphans": len(orphans), "hostd_starts": self.hostd.starts,
-            "notes": self.notes, "problems": problems[:20], "skipped": self.skipped,
+            "notes": self.notes, "problems": (self.outlived + problems)[:20], "skipped": self.skipped,
             "ok": not (lost or duplicated or inconsistent or bad_datasets or temp or orphans
-                       or unfinished or self.notes),
+                       or unfinished or self.notes or self.outlived or self.armed
+                       or trained_ok != trained),
         }
+
+
+def _trains(request: dict) -> bool:
+    """Whether a job's start request asked for a training (the soak's training jobs)."""
+    return isinstance(request, dict) and isinstance(request.get("train"), dict)
+
+
+def _stage_state(job: dict, name: str) -> str | None:
+    return next((s["state"] for s in job.get("stages", []) if s["name"] == name), None)
+
+
+def _check_trained(job, steps: int, export: bool = True) -> str | None:
+    """What is wrong with a training job at the end, or None: its stages, its run folder, its
+    step count, its ONNX files (each run by onnxruntime on a few rays, finite; with `export`)."""
+    import numpy as np
+    import onnxruntime as ort
+
+    states = {s.name: s.state for s in job.stages}
+    want = {**TRAINED_STAGES, "export": "done" if export else "skipped"}
+    if job.state != "done" or {n: states.get(n, "skipped") for n in want} != want:
+        return f"ended {job.state} with stages {states} ({job.error})"
+    if job.run_dir is None or not (job.run_dir / "checkpoint.json").is_file():
+        return f"no run folder with a checkpoint at {job.run_dir}"
+    step = job.stage("train").result.get("step")
+    if step != steps:
+        return f"trained {step} steps, not {steps}"
+    if not export:
+        return None
+    onnx = job.stage("export").result.get("onnx") or {}
+    if not onnx:
+        return "the export names no ONNX file"
+    rays = {"origins": np.tile(np.float32([[0, 0, 0.6]]), (4, 1)),
+            "directions": np.tile(np.float32([[0, 0, -1]]), (4, 1))}
+    for name, path in onnx.items():
+        if Path(path).parent != job.run_dir / "onnx" or not Path(path).is_file():
+            return f"ONNX {name} {path} is not in {job.run_dir / 'onnx'}"
+        try:
+            session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+            rgb = session.run(["rgb"], rays)[0]
+        except Exception as exc:  # a file cut short by the kill would not load
+            return f"ONNX {name} {path} does not run: {str(exc)[:200]}"
+        if rgb.shape != (4, 3) or not np.isfinite(rgb).all():
+            return f"ONNX {name} gives {rgb.shape} or non-finite colours"
+    return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def radiance_children(pid: int, stage: str) -> list[int]:
+    """hostd's `python -m radiance <stage> ...` children."""
+    out = []
+    for task in Path("/proc").glob("[0-9]*"):
+        try:
+            ppid = int((task / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (task / "cmdline").read_bytes().split(b"\0") if ppid == pid else []
+        except (OSError, ValueError, IndexError):
+            continue
+        if b"radiance" in cmd and stage.encode() in cmd:
+            out.append(int(task.name))
+    return out
 
 
 def _camera_log(log: Path) -> dict[str, int]:
@@ -518,7 +683,7 @@ def print_table(r: dict) -> None:
     print(f"soak: seed {r['seed']}, {r['wall_s']:.0f} s at time scale {r['time_scale']:g} = "
           f"{r['rig_hours']} rig-hours, {r['faults_total']} faults, hostd started "
           f"{r['hostd_starts']} times")
-    print(f"| fault | injected | recovered (next frame) median / max s |")
+    print(f"| fault | injected | recovered (next frame; a stage kill: the stage done) median / max s |")
     print("| --- | --- | --- |")
     for kind in FAULTS:
         if kind not in r["faults"]:
@@ -529,6 +694,12 @@ def print_table(r: dict) -> None:
     jobs = ", ".join(f"{n} {s}" for s, n in sorted(r["jobs"].items()))
     print(f"jobs: {r['jobs_total']} ({jobs}); resumed {sum(r['resumes'].values())} times; "
           f"frames {r['frames']}")
+    tr = r["training"]
+    if tr["jobs"]:
+        print(f"training: {tr['jobs']} jobs trained and exported, {tr['verified']} verified (stages "
+              f"done, run folder, ONNX files run), radiance children outliving their hostd "
+              f"{tr['children_outlived']}" + (f", kills never fired: {tr['kills_unfired']}"
+                                              if tr["kills_unfired"] else ""))
     if any(k.startswith("camera") for k in r["faults"]):
         cam = r["camera"]
         print(f"camera: hostd retried {cam['retried']} grabs, the camera answered again at "
@@ -556,6 +727,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drain", type=float, default=120.0, help="seconds for jobs to end after")
     p.add_argument("--scans-size", default="256m",
                    help="size of the scans folder's tmpfs, the disk that disk_full fills (a 600 s run writes ~100 MB)")
+    p.add_argument("--train-every", type=int, default=4,
+                   help="every Nth job trains and exports (with the training faults)")
+    p.add_argument("--train-steps", type=int, default=20, help="steps of a training job")
+    p.add_argument("--export-args", default=EXPORT_ARGS, help="radiance export options of a training job")
+    p.add_argument("--no-export", dest="export", action="store_false",
+                   help="training jobs do not export (export_kill9 then never fires)")
+    p.add_argument("--kill-within", type=float, default=5.0,
+                   help="a stage kill hits 0 to this many seconds into its child's life")
     p.add_argument("--work", help="folder for the run (default: a temp folder, removed)")
     p.add_argument("--keep", action="store_true", help="keep the temp folder")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
@@ -565,7 +744,11 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(args.faults) - set(FAULTS))
     if unknown:
         p.error(f"unknown fault {unknown[0]!r}; known: {', '.join(FAULTS + tuple(GROUPS))}")
+    if not args.export and "export_kill9" in args.faults:
+        p.error("export_kill9 needs training jobs that export: leave out --no-export, or the fault")
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="arcscan-soak-"))
+    # A SIGTERM (a timeout around the run) still stops what the soak started.
+    signal.signal(signal.SIGTERM, lambda sig, frame: sys.exit(128 + sig))
     soak = Soak(args, work)
     try:
         soak.start()
