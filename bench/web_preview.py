@@ -1,11 +1,14 @@
 """Frame rate of the web page's preview: what hostd does for each dragged view (rays, the ONNX
 graph on onnxruntime, the JPEG), per renderer and size, on a run's exported previews.
 
-    python bench/web_preview.py --run RUN [--threads 2] [--frames 20] [--sizes 160x120,320x240]
+    python bench/web_preview.py --run RUN [--threads 1,2] [--coarse 1,4] [--frames 20] [--sizes 160x120,320x240]
     python bench/web_preview.py --run RUN --serve [--in-flight 1,2] [--busy] [--screenshots docs]
     python bench/web_preview.py --url http://127.0.0.1:8080/ --job JOB
 
-The first form runs hostd.web.preview in this process (the work alone). --serve does that too,
+The first form runs hostd.web.preview in this process (the work alone): a row for each
+onnxruntime thread count and coarse-pass stride (1: every pixel in one pass), their frames
+interleaved view by view so that a load that changes meanwhile weighs on all alike, and each
+session's open time. --serve does that too,
 then starts a hostd on a scratch data dir whose job store records RUN as a finished training
 job (with its mesh when RUN/mesh/part.<stl|ply|glb> exists) and drives its /ws/preview like the
 page does: --in-flight views asked for ahead (the page keeps 2), each answered frame counted.
@@ -14,8 +17,8 @@ page does: --in-flight views asked for ahead (the page keeps 2), each answered f
 --screenshots also writes its training, preview and mesh views with chromium, on a desktop and
 a 390 x 844 phone; --url drives a running hostd instead.
 
-Prints a table of fps and CPU ms a frame (this process's for the work alone; hostd's, all its
-threads, read from /proc, through the socket), and one of each step's median wall and CPU ms:
+Prints a table of fps, CPU ms a frame (this process's for the work alone; hostd's, all its
+threads, read from /proc, through the socket) and rays the graph ran on, and one of each step's median wall and CPU ms:
 the steps hostd's frame metadata reports, plus the request's way in (client send to hostd's
 reader) and the frame's way out (JPEG ready to the client holding it), both on the one
 monotonic clock of this machine. Exits 1 when the Raymarcher at 160x120 is under --target fps
@@ -66,23 +69,40 @@ def summary(totals: list[float], wall: float, cpu_s: float | None, steps: dict[s
                       for k, vs in steps.items()}}
 
 
-def local(run: Path, renderer: str, size: tuple[int, int], threads: int, frames: int) -> dict:
-    r = Renderer(run / "onnx" / f"{renderer}.onnx", threads)
-    el = float(r.camera["elevation_deg"])
+def local(run: Path, renderer: str, size: tuple[int, int], settings: list[tuple[int, int]],
+          frames: int) -> list[dict]:
+    """In this process, one row per (threads, coarse stride) in `settings`, their frames
+    interleaved (each view rendered by every setting in turn), so that a machine whose load
+    changes meanwhile weighs on all alike. A row's fps is its frames over their own time."""
+    path = run / "onnx" / f"{renderer}.onnx"
+    rs = []
+    for threads, coarse in settings:
+        cpu0, t = time.process_time(), time.perf_counter()
+        r = Renderer(path, threads, coarse=coarse)
+        rs.append((r, 1000 * (time.perf_counter() - t), 1000 * (time.process_time() - cpu0)))
+    el = float(rs[0][0].camera["elevation_deg"])
     w, h = size
-    r.frame(0.0, el, w, h)  # the session's first run allocates
-    totals, steps = [], {}
-    cpu0, start = time.process_time(), time.perf_counter()
+    for r, _, _ in rs:
+        r.frame(0.0, el, w, h)  # the session's first run allocates
+    totals, cpus, steps, rays = [[] for _ in rs], [0.0] * len(rs), [{} for _ in rs], [[] for _ in rs]
     for az, e in views(frames, el):
-        t = time.perf_counter()
-        st = Stages()
-        img, _ = r.frame(az, e, w, h, st)
-        with st("encode"):
-            encode_jpeg(img)
-        totals.append(time.perf_counter() - t)
-        for k, v in st.as_dict().items():
-            steps.setdefault(k, []).append(v)
-    return summary(totals, time.perf_counter() - start, time.process_time() - cpu0, steps, frames)
+        for i, (r, _, _) in enumerate(rs):
+            cpu0, t = time.process_time(), time.perf_counter()
+            st = Stages()
+            img, _ = r.frame(az, e, w, h, st)
+            with st("encode"):
+                encode_jpeg(img)
+            totals[i].append(time.perf_counter() - t)
+            cpus[i] += time.process_time() - cpu0
+            rays[i].append(st.rays)
+            for k, v in st.as_dict().items():
+                steps[i].setdefault(k, []).append(v)
+    rows = []
+    for i, (r, open_ms, open_cpu) in enumerate(rs):
+        row = summary(totals[i], sum(totals[i]), cpus[i], steps[i], frames)
+        row.update(rays=median(rays[i]), open=(open_ms, open_cpu))
+        rows.append(row)
+    return rows
 
 
 def process_cpu(pid: int | None) -> float | None:
@@ -177,7 +197,7 @@ async def _drive(url: str, job: str, renderer: str, size: tuple[int, int], frame
         await frame()
         drag = views(frames, 30.0)
         last_seq = frames + 1
-        totals, steps = [], {}
+        totals, steps, rays = [], {}, []
         cpu0, start = process_cpu(pid), time.perf_counter()
         asked, answered, last = 1, 1, None
         while answered < last_seq:
@@ -189,6 +209,7 @@ async def _drive(url: str, job: str, renderer: str, size: tuple[int, int], frame
             # A frame's time: since it was asked for, or since the one before came (pipelined).
             totals.append(got - max(sent[answered], last if last is not None else 0.0))
             last = got
+            rays.append(meta.get("rays"))
             record = dict(meta["stages"])
             record["request in"] = [1000 * (meta["t_received"] - sent[answered]), None]
             record["queued"] = [meta["queued_ms"], None]
@@ -197,12 +218,14 @@ async def _drive(url: str, job: str, renderer: str, size: tuple[int, int], frame
                 steps.setdefault(k, []).append(v)
         wall = time.perf_counter() - start
         cpu1 = process_cpu(pid)
-    return summary(totals, wall, None if cpu0 is None or cpu1 is None else cpu1 - cpu0, steps, frames)
+    row = summary(totals, wall, None if cpu0 is None or cpu1 is None else cpu1 - cpu0, steps, frames)
+    row["rays"] = median([r for r in rays if r is not None])
+    return row
 
 
-def serve(run: Path, data: Path) -> tuple[subprocess.Popen, str, str]:
-    """`hostd run` on `data`, whose job store holds RUN as a finished training job; returns
-    the process, its page's address and the job's id."""
+def serve(run: Path, data: Path, threads: int) -> tuple[subprocess.Popen, str, str]:
+    """`hostd run` on `data` with `threads` preview threads, whose job store holds RUN as a
+    finished training job; returns the process, its page's address and the job's id."""
     from hostd.config import read_runtime
     from hostd.jobs import JobStore
 
@@ -210,7 +233,7 @@ def serve(run: Path, data: Path) -> tuple[subprocess.Popen, str, str]:
     config = json.loads((run / "config.json").read_text())
     evaluation = json.loads((run / "eval.json").read_text()) if (run / "eval.json").is_file() else {}
     data.mkdir(parents=True)
-    (data / "hostd.toml").write_text("[pipeline]\ntrain = false\n")
+    (data / "hostd.toml").write_text(f"[pipeline]\ntrain = false\n[http]\npreview_threads = {threads}\n")
     meshes = sorted(p for p in (run / "mesh").glob("part.*") if p.suffix in (".stl", ".ply", ".glb"))
     stages = {"capture": "skipped", "train": "pending", "evaluate": "pending", "export": "pending"}
     done = [("train", {"step": evaluation.get("step")}),
@@ -307,7 +330,10 @@ def main() -> int:
                    "(desktop and phone) here")
     p.add_argument("--renderers", default=",".join(RENDERERS))
     p.add_argument("--sizes", default="160x120,320x240")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (local only)")
+    p.add_argument("--threads", default="1", help="onnxruntime threads, comma-separated: an in-process row "
+                   "each; hostd (--serve) gets the first")
+    p.add_argument("--coarse", default="4", help="coarse-pass strides, comma-separated (1: one pass): an "
+                   "in-process row each (hostd always uses its default, 4)")
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--busy", action="store_true", help="through the socket: one more row with the page's "
                    "status socket open and the rig's table moving meanwhile")
@@ -317,6 +343,14 @@ def main() -> int:
     args = p.parse_args()
     if args.url and not args.job:
         p.error("--url needs --job")
+    for name in ("threads", "coarse"):
+        try:
+            values = [int(v) for v in getattr(args, name).split(",")]
+            if not values or min(values) < 1:
+                raise ValueError
+        except ValueError:
+            p.error(f"--{name} must be whole numbers from 1, comma-separated, got {getattr(args, name)!r}")
+        setattr(args, name, values)
     if args.screenshots and not args.serve:
         p.error("--screenshots needs --serve")
     try:
@@ -327,7 +361,7 @@ def main() -> int:
     proc, scratch = None, None
     if args.serve:
         scratch = Path(tempfile.mkdtemp(prefix="web-preview-"))
-        proc, args.url, args.job = serve(args.run, scratch / "data")
+        proc, args.url, args.job = serve(args.run, scratch / "data", args.threads[0])
     try:
         return measure(args, proc.pid if proc is not None else None)
     finally:
@@ -349,15 +383,26 @@ def measure(args: argparse.Namespace, pid: int | None = None) -> int:
     flights = [int(v) for v in args.in_flight.split(",")]
     load = os.getloadavg()
     print(f"web preview, {args.frames} dragged views each, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    print("| renderer | size | where | frame ms (median) | frame ms (p90) | fps | CPU ms a frame | views dropped |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
-    rows = []
+    print("| renderer | size | where | frame ms (median) | frame ms (p90) | fps | CPU ms a frame | rays a frame "
+          "| views dropped |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
+    rows, opens = [], []
+    settings = [(t, c) for t in args.threads for c in args.coarse]
     for renderer in renderers:
         for size in sizes:
             plan = []
             if args.run is not None:
-                plan.append((f"in process, {args.threads} threads",
-                             lambda: local(args.run, renderer, size, args.threads, args.frames)))
+                names = [f"in process, {t} thread{'s' if t > 1 else ''}, " + (f"coarse {c}" if c > 1 else "one pass")
+                         for t, c in settings]
+                local_rows = []
+
+                def take(i: int, renderer=renderer, size=size, names=names, local_rows=local_rows) -> dict:
+                    if not local_rows:
+                        local_rows.extend(local(args.run, renderer, size, settings, args.frames))
+                        opens.extend((renderer, n, r["open"]) for n, r in zip(names, local_rows))
+                    return local_rows[i]
+
+                plan += [(n, functools.partial(take, i)) for i, n in enumerate(names)]
             if args.url:
                 for k in flights:
                     plan.append((f"hostd socket, {k} in flight", functools.partial(
@@ -370,7 +415,8 @@ def measure(args: argparse.Namespace, pid: int | None = None) -> int:
                 row = fn()
                 rows.append((renderer, size, where, row))
                 print(f"| {renderer} | {size[0]}x{size[1]} | {where} | {row['frame_ms']:.1f} | {row['p90_ms']:.1f} | "
-                      f"{row['fps']:.1f} | {fmt(row['cpu_ms'])} | {row['dropped']} |", flush=True)
+                      f"{row['fps']:.1f} | {fmt(row['cpu_ms'])} | {fmt(row.get('rays'), 0)} | {row['dropped']} |",
+                      flush=True)
                 if row.get("busy") is not None:
                     print(f"  meanwhile: {row['busy'].get('status', 0)} status messages, {row['busy'].get('moves', 0)} "
                           f"rig moves ({row['busy'].get('refused', 0)} refused)", flush=True)
@@ -385,6 +431,10 @@ def measure(args: argparse.Namespace, pid: int | None = None) -> int:
             wall, cpu = row["steps"].get(step, (None, None))
             cells.append("" if wall is None else f"{wall:.1f}" + ("" if cpu is None else f" / {cpu:.1f}"))
         print(f"| {renderer} | {size[0]}x{size[1]} | {where} | " + " | ".join(cells) + " |")
+    if opens:
+        print()
+        print("session open (from the ONNX file, optimised), ms wall / CPU: " + "; ".join(
+            f"{r} {n.split(', ', 1)[1]} {o[0]:.0f} / {o[1]:.0f}" for r, n, o in opens))
     load = os.getloadavg()
     print(f"load average after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     targets = [r for n, s, where, r in rows if n == "raymarcher" and s == (160, 120)]

@@ -210,6 +210,9 @@ class HttpConfig:
 
     listen: str = "127.0.0.1:8080"
     token_file: str | None = None
+    # onnxruntime threads of the preview's session: 1 is as fast as 2 on a 2-core host that
+    # also runs the broker and the rig link, at less CPU (README, Web page).
+    preview_threads: int = 1
 
     @property
     def enabled(self) -> bool:
@@ -372,6 +375,8 @@ def check(config: Config) -> Config:
     elif config.broker.tls_ca:
         raise ConfigError("broker.tls_ca is for a broker someone else runs (broker.url = \"host:port\"); "
                           "the embedded broker listens on loopback without TLS")
+    if not 1 <= config.http.preview_threads <= 64:
+        raise ConfigError(f"http.preview_threads {config.http.preview_threads} must be 1-64")
     if config.http.enabled:
         host, _ = config.http.host_port()
         if not is_loopback(host) and not config.http.token_file:

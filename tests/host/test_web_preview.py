@@ -1,9 +1,11 @@
 """The preview's pieces inside hostd: rays from the per-size direction cache, the scene-box cull,
-a frame composed from a real onnxruntime session, the one-thread worker that drops stale views,
-and the page's listening socket (Nagle off on what it accepts).
+a frame composed from a real onnxruntime session (one pass, or a coarse pass then the blocks
+near what it found), the session's settings and its cached optimised graph, the one-thread
+worker that drops stale views, and the page's listening socket (Nagle off on what it accepts).
 
-The graph is a tiny ONNX file written here with onnx's helpers (rgb = |directions|, depth =
-the sum of the origins), carrying the `arcscan` metadata the exported previews have.
+The graphs are tiny ONNX files written here with onnx's helpers (rgb = |directions|, or that
+only where the ray points along +x and the background elsewhere; depth = the sum of the
+origins), carrying the `arcscan` metadata the exported previews have.
 """
 
 from __future__ import annotations
@@ -19,9 +21,10 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
+from hostd.config import ConfigError, load
 from hostd.errors import HostdError
 from hostd.web import WebError, _view_request, listen_socket
-from hostd.web.preview import PreviewError, Renderer, Stages, Worker
+from hostd.web.preview import PreviewError, Previews, Renderer, Stages, Worker, open_session
 
 CAMERA = {"centre": [0.1, -0.2, 0.05], "radius": 3.0, "fov_x_deg": 50.0, "elevation_deg": 30.0,
           "up": [0.0, 0.0, 1.0]}
@@ -29,21 +32,40 @@ BOX = {"aabb_min": [-0.5, -0.5, -0.5], "aabb_max": [0.5, 0.5, 0.5]}
 BACKGROUND = [0.2, 0.4, 0.6]
 
 
-@pytest.fixture(scope="module")
-def renderer(tmp_path_factory) -> Renderer:
+def write_graph(path, sphere: float | None = None, scale: float = 1.0):
+    """A preview graph at `path`: rgb = scale * |directions|; with `sphere`, that only on rays
+    that pass within that distance of the world's origin (a ball, the 'object') and the
+    background on the rest (a miss)."""
     inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["n_rays", 3]) for n in ("origins", "directions")]
     outputs = [helper.make_tensor_value_info("rgb", TensorProto.FLOAT, ["n_rays", 3]),
                helper.make_tensor_value_info("depth", TensorProto.FLOAT, ["n_rays"])]
-    nodes = [helper.make_node("Abs", ["directions"], ["rgb"]),
+    const = [helper.make_tensor("scale", TensorProto.FLOAT, [1], [scale])]
+    nodes = [helper.make_node("Abs", ["directions"], ["abs"]),
+             helper.make_node("Mul", ["abs", "scale"], ["colour" if sphere is not None else "rgb"]),
              helper.make_node("ReduceSum", ["origins"], ["depth"], keepdims=0, axes=[1])]
-    model = helper.make_model(helper.make_graph(nodes, "preview", inputs, outputs),
+    if sphere is not None:  # closest point to the origin p = o - (o.d) d; hit where |p|^2 < r^2
+        const += [helper.make_tensor("r2", TensorProto.FLOAT, [1], [sphere * sphere]),
+                  helper.make_tensor("background", TensorProto.FLOAT, [1, 3], BACKGROUND)]
+        nodes += [helper.make_node("Mul", ["origins", "directions"], ["od3"]),
+                  helper.make_node("ReduceSum", ["od3"], ["od"], keepdims=1, axes=[1]),
+                  helper.make_node("Mul", ["od", "directions"], ["along"]),
+                  helper.make_node("Sub", ["origins", "along"], ["p"]),
+                  helper.make_node("Mul", ["p", "p"], ["p2"]),
+                  helper.make_node("ReduceSum", ["p2"], ["dist2"], keepdims=1, axes=[1]),
+                  helper.make_node("Less", ["dist2", "r2"], ["hit"]),
+                  helper.make_node("Where", ["hit", "colour", "background"], ["rgb"])]
+    model = helper.make_model(helper.make_graph(nodes, "preview", inputs, outputs, initializer=const),
                               opset_imports=[helper.make_opsetid("", 11)])
     model.ir_version = 7
     meta = {"format": 1, "camera": CAMERA, "scene_box": BOX, "near": 0.5, "far": 6.0, "background": BACKGROUND}
     helper.set_model_props(model, {"arcscan": json.dumps(meta)})
-    path = tmp_path_factory.mktemp("onnx") / "raymarcher.onnx"
     onnx.save(model, str(path))
-    return Renderer(path, threads=1)
+    return path
+
+
+@pytest.fixture(scope="module")
+def renderer(tmp_path_factory) -> Renderer:
+    return Renderer(write_graph(tmp_path_factory.mktemp("onnx") / "raymarcher.onnx"), threads=1)
 
 
 def fresh_rays(cam: dict, az_deg: float, el_deg: float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -123,6 +145,122 @@ def test_a_frame_is_the_graph_where_rays_hit_the_box_and_background_elsewhere(re
     np.testing.assert_array_equal(img, want)
     assert seconds >= 0 and list(stages.wall) == ["rays", "cull", "graph", "compose"]
     assert all(len(v) == 2 and v[0] >= 0 and v[1] >= 0 for v in stages.as_dict().values())
+
+
+@pytest.mark.parametrize("az, el", [(200.0, 10.0), (60.0, 40.0), (-90.0, -30.0)])
+def test_the_coarse_pass_then_its_neighbours_give_the_one_pass_frame_from_fewer_rays(tmp_path, az, el):
+    """Where the first pass (every 4th pixel of every 4th row) met only misses, the graph is
+    not run, and the frame is still the one-pass frame to the bit."""
+    path = write_graph(tmp_path / "raymarcher.onnx", sphere=0.3)
+    one, two = Renderer(path, coarse=1), Renderer(path)
+    assert two.coarse == 4
+    s1, s2 = Stages(), Stages()
+    img1, _ = one.frame(az, el, 160, 120, s1)
+    img2, _ = two.frame(az, el, 160, 120, s2)
+    o, d = one.rays(az, el, 160, 120)
+    hits = len(one._hits(o[0], d))
+    shown = (img1 != np.clip(np.rint(np.asarray(BACKGROUND) * 255), 0, 255)).any(-1).mean()
+    assert 0.5 * hits / len(d) > shown > 0.02  # the ball fills part of the box's part of the view
+    np.testing.assert_array_equal(img2, img1)
+    assert s1.rays == hits and s2.rays < 0.8 * hits
+    assert list(s2.wall) == ["rays", "cull", "graph", "compose"]
+
+
+def test_a_pixel_next_to_what_the_coarse_pass_found_is_rendered(tmp_path):
+    """An object narrower than the stride is kept when a first-pass pixel lies on it; blocks
+    away from every first-pass hit are background without the graph seeing them."""
+    path = write_graph(tmp_path / "raymarcher.onnx", sphere=0.3)
+    r = Renderer(path, coarse=4)
+    first, block = r.grid(64, 48)
+    assert first.shape == (12, 16) and block.reshape(48, 64)[5, 9] == 1 * 16 + 2
+    rgb = np.empty((64 * 48, 3), np.float32)
+    rgb[:] = r.background
+    rgb[first[3, 5]] = 0.5  # one first-pass pixel on the object
+    first_in = np.ones(first.shape, bool)
+    todo = r._second_pass(rgb, first, first_in, block, np.ones(64 * 48, bool)).reshape(-1)
+    rows, cols = np.divmod(todo, 64)
+    # blocks (2..4, 4..6) of 4 x 4 pixels, less the 9 first-pass pixels among them
+    assert rows.min() == 8 and rows.max() == 19 and cols.min() == 16 and cols.max() == 27
+    assert len(todo) == 12 * 12 - 9
+
+
+def test_the_session_is_made_with_the_threads_asked_for_and_no_spinning(tmp_path):
+    path = write_graph(tmp_path / "raymarcher.onnx")
+    for threads in (1, 2):
+        opts = Renderer(path, threads=threads).session.get_session_options()
+        assert opts.intra_op_num_threads == threads and opts.inter_op_num_threads == 1
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    run = tmp_path / "run"
+    (run / "onnx").mkdir(parents=True)
+    write_graph(run / "onnx" / "raymarcher.onnx")
+    got = Previews(2).get(run, "raymarcher").session.get_session_options()
+    assert got.intra_op_num_threads == 2
+    for bad in (0, 65, 1.5, True, "2"):
+        with pytest.raises(PreviewError, match="preview threads must be a whole number 1-64"):
+            Previews(bad)
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[http]\npreview_threads = 0\n", "http.preview_threads 0 must be 1-64"),
+    ("[http]\npreview_threads = 100\n", "http.preview_threads 100 must be 1-64"),
+    ("[http]\npreview_threads = \"two\"\n", "http.preview_threads: must be a number"),
+    ("[http]\npreview_thread = 2\n", "http.preview_thread: unknown setting"),
+])
+def test_a_bad_preview_threads_setting_is_refused_by_name(tmp_path, text, words):
+    path = tmp_path / "hostd.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=words):
+        load(path, tmp_path)
+
+
+def test_the_preview_threads_setting_reaches_hostd_s_config(tmp_path):
+    path = tmp_path / "hostd.toml"
+    path.write_text("[http]\npreview_threads = 2\n")
+    assert load(path, tmp_path).http.preview_threads == 2
+    assert load(None, tmp_path / "bare").http.preview_threads == 1
+
+
+def test_the_optimised_graph_is_cached_reused_and_replaced_when_the_onnx_file_changes(tmp_path):
+    path = write_graph(tmp_path / "raymarcher.onnx")
+    cache = tmp_path / "cache"
+    o = np.zeros((5, 3), np.float32)
+    d = np.linspace(-1, 1, 15, dtype=np.float32).reshape(5, 3)
+
+    def rgb(session):
+        return session.run(["rgb"], {"origins": o, "directions": d})[0]
+
+    session, how = open_session(path, 1, cache)
+    assert how == "optimised, cached"
+    files = sorted(p.name for p in cache.iterdir())
+    assert len(files) == 2 and files[0].endswith(".json") and files[1].endswith(".onnx")
+    stamp = (cache / files[1]).stat().st_mtime_ns
+    np.testing.assert_array_equal(rgb(session), np.abs(d))
+    again, how = open_session(path, 1, cache)
+    assert how == "cached" and (cache / files[1]).stat().st_mtime_ns == stamp
+    assert again.get_session_options().graph_optimization_level.name == "ORT_DISABLE_ALL"
+    np.testing.assert_array_equal(rgb(again), np.abs(d))
+    r = Renderer(path, cache_dir=cache)  # the cached graph keeps the preview metadata
+    assert r.opened == "cached" and r.camera == CAMERA
+    write_graph(path, scale=2.0)  # the run exported again
+    changed, how = open_session(path, 1, cache)
+    assert how == "optimised, cached"
+    assert sorted(p.name for p in cache.iterdir()) == files  # replaced, not added
+    np.testing.assert_array_equal(rgb(changed), 2.0 * np.abs(d))
+    assert open_session(path, 1, cache)[1] == "cached"
+    (cache / files[1]).write_bytes(b"not onnx")  # a damaged cache is optimised again
+    session, how = open_session(path, 1, cache)
+    assert how == "optimised, cached"
+    np.testing.assert_array_equal(rgb(session), 2.0 * np.abs(d))
+    assert open_session(path, 1, cache)[1] == "cached"
+
+
+def test_a_cache_folder_that_cannot_be_made_is_passed_over(tmp_path):
+    path = write_graph(tmp_path / "raymarcher.onnx")
+    (tmp_path / "file").write_text("")
+    session, how = open_session(path, 1, tmp_path / "file" / "cache")
+    assert how == "optimised"
+    assert session.run(["rgb"], {"origins": np.zeros((1, 3), np.float32),
+                                 "directions": np.ones((1, 3), np.float32)})[0].tolist() == [[1, 1, 1]]
 
 
 def test_a_stale_view_is_dropped_for_the_newer_one():

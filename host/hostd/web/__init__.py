@@ -115,7 +115,8 @@ class WebServer:
         self.port = self.sock.getsockname()[1]
         self.server = None
         self.thread: threading.Thread | None = None
-        self.previews = Previews(service.config.pipeline.threads or None)
+        self.previews = Previews(service.config.http.preview_threads,
+                                 cache_dir=service.config.data_dir / "cache" / "preview")
         self.preview_worker: PreviewWorker | None = None  # started by the first preview socket
         self._sheets: dict[str, tuple[float, bytes]] = {}  # job -> (transforms.json mtime, PNG)
         self._meshes = MeshCache()
@@ -626,7 +627,7 @@ class WebServer:
         meta = {"type": "frame", "seq": req["seq"], "renderer": req["renderer"], "w": req["w"], "h": req["h"],
                 "az": req["az"], "el": req["el"], "render_ms": round(graph_s * 1000, 1),
                 "frame_ms": round((done - start) * 1000, 1), "queued_ms": round((start - received) * 1000, 2),
-                "stages": stages.as_dict(), "t_received": received, "t_ready": done}
+                "stages": stages.as_dict(), "rays": stages.rays, "t_received": received, "t_ready": done}
         return meta, data
 
     # ------------------------------------------------------------ live

@@ -9,7 +9,9 @@ box, near/far, background and the training cameras' orbit), so this never import
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
+import logging
 import math
 import os
 import threading
@@ -34,35 +36,117 @@ class PreviewError(HostdError):
     """A run whose previews cannot be shown; the message says which file and why."""
 
 
-def session_options(threads: int | None) -> Any:
+THREADS_RANGE = (1, 64)
+# The first pass of a frame renders every COARSE-th pixel of every COARSE-th row; the rest are
+# rendered only near a first-pass pixel that is not background (see Renderer.frame).
+COARSE = 4
+CACHE_FORMAT = 1  # of the optimised graphs kept in a cache folder (see open_session)
+_log = logging.getLogger(__name__)
+
+
+def session_options(threads: int, optimized: Path | None = None, optimize: bool = True) -> Any:
+    """onnxruntime's settings for a preview session: `threads` intra-op threads, one inter-op
+    thread, nodes in sequence, no busy-waiting. `optimize` False: the graph is already
+    optimised (a cached one), take it as it is; `optimized`: write the optimised graph there."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimize
+                                     else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.intra_op_num_threads = int(threads or os.cpu_count() or 1)
+    opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
-    # No busy-waiting between frames: hostd shares the cores with the rig link and a training
-    # child, and spinning threads lose more than they win there (measured: 649 -> 444 ms a
-    # Raymarcher frame at 160x120 on a loaded 2-core machine).
+    # No busy-waiting between nodes and frames: hostd shares the cores with the rig link, the
+    # broker and a training child, and spinning threads lose more than they win there
+    # (measured: CPU a Raymarcher frame at 160x120 doubles, its wall time with it).
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if optimized is not None:
+        opts.optimized_model_filepath = str(optimized)
     return opts
+
+
+def check_threads(threads: Any, what: str = "preview threads") -> int:
+    lo, hi = THREADS_RANGE
+    if isinstance(threads, bool) or not isinstance(threads, int) or not lo <= threads <= hi:
+        raise PreviewError(f"{what} must be a whole number {lo}-{hi}, got {threads!r}")
+    return threads
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def open_session(path: Path, threads: int, cache_dir: Path | None = None) -> tuple[Any, str]:
+    """An onnxruntime session of the graph at `path`, and how it was opened ("optimised",
+    "cached" or "optimised, cached"). With `cache_dir`, the graph as onnxruntime optimised it is
+    kept there (one file per source path, beside a .json naming the source's sha256, the
+    onnxruntime version and CACHE_FORMAT) and the next open loads it without optimising again
+    (about half the open's CPU) while all three still match; a changed source replaces it. A
+    cache that cannot be read or written is passed over (logged): the session is made from the
+    source."""
+    import onnxruntime as ort
+
+    providers = ["CPUExecutionProvider"]
+    if cache_dir is None:
+        return ort.InferenceSession(str(path), session_options(threads), providers=providers), "optimised"
+    stem = f"{path.stem}-{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]}"
+    cached, note = cache_dir / f"{stem}.onnx", cache_dir / f"{stem}.json"
+    want = {"format": CACHE_FORMAT, "onnxruntime": ort.__version__, "sha256": file_sha256(path)}
+    try:
+        have = json.loads(note.read_text())
+    except (OSError, ValueError):
+        have = None
+    if have == want and cached.is_file():
+        try:
+            return ort.InferenceSession(str(cached), session_options(threads, optimize=False),
+                                        providers=providers), "cached"
+        except Exception as exc:  # onnxruntime's errors have no common type
+            _log.warning("preview cache %s: not loadable (%s); optimising %s again", cached,
+                         str(exc)[:120], path)
+    tmp = cache_dir / f".{stem}.{os.getpid()}.{threading.get_ident()}.onnx"
+    try:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _log.warning("preview cache %s: %s; not caching", cache_dir, exc.strerror)
+        return ort.InferenceSession(str(path), session_options(threads), providers=providers), "optimised"
+    try:
+        session = ort.InferenceSession(str(path), session_options(threads, tmp), providers=providers)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    try:
+        note.unlink(missing_ok=True)  # the note last: a half-written pair is never taken
+        os.replace(tmp, cached)
+        tmp_note = note.with_name(f".{note.name}.{os.getpid()}")
+        tmp_note.write_text(json.dumps(want))
+        os.replace(tmp_note, note)
+    except OSError as exc:
+        _log.warning("preview cache %s: %s; not caching", cache_dir, exc.strerror)
+        tmp.unlink(missing_ok=True)
+        return session, "optimised"
+    return session, "optimised, cached"
 
 
 class Renderer:
     """One exported graph in an onnxruntime session; `frame(az, el, w, h)` renders an orbit view."""
 
-    def __init__(self, path: Path, threads: int | None = None) -> None:
-        import onnxruntime as ort
-
+    def __init__(self, path: Path, threads: int = 1, cache_dir: Path | None = None,
+                 coarse: int = COARSE) -> None:
         self.path = Path(path)
+        check_threads(threads)
+        if isinstance(coarse, bool) or not isinstance(coarse, int) or coarse < 1:
+            raise PreviewError(f"coarse stride must be a whole number >= 1 (1: none), got {coarse!r}")
+        self.coarse = coarse
         if not self.path.is_file():
             raise PreviewError(f"{self.path.name} is not in {self.path.parent}: the run's export "
                                "has not written it")
         try:
-            self.session = ort.InferenceSession(str(self.path), session_options(threads),
-                                                providers=["CPUExecutionProvider"])
+            self.session, self.opened = open_session(self.path, threads, cache_dir)
         except Exception as exc:  # onnxruntime's errors have no common type
             raise PreviewError(f"{self.path}: not a loadable ONNX graph ({str(exc)[:160]})") from None
         raw = self.session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
@@ -86,6 +170,7 @@ class Renderer:
         self.near, self.far = float(meta["near"]), float(meta["far"])
         self.lock = threading.Lock()  # one frame at a time: the session's threads are the CPU
         self._dirs: dict[tuple[int, int], np.ndarray] = {}
+        self._grids: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def pose(self, az_deg: float, el_deg: float) -> tuple[np.ndarray, np.ndarray]:
         """The eye and the camera-to-world rotation (columns right, up, back) of a camera on the
@@ -145,35 +230,93 @@ class Renderer:
                 np.fmin(t1, np.fmax(ta, tb), out=t1)
         return np.flatnonzero(t1 > t0)
 
+    def grid(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """The first pass's pixels (flat indices of every `coarse`-th pixel of every
+        `coarse`-th row, (rows, columns)) and each pixel's block (the flat index in that grid of
+        the first-pass pixel at its block's top-left corner), made once per size."""
+        key = (width, height)
+        got = self._grids.get(key)
+        if got is None:
+            s = self.coarse
+            first = np.arange(height * width).reshape(height, width)[::s, ::s]
+            block = ((np.arange(height) // s)[:, None] * first.shape[1]
+                     + (np.arange(width) // s)[None, :]).ravel()
+            while len(self._grids) >= SIZES_KEPT:
+                self._grids.pop(next(iter(self._grids)))
+            got = self._grids[key] = (first, block)
+        return got
+
     def frame(self, az_deg: float, el_deg: float, width: int, height: int,
               stages: Stages | None = None) -> tuple[np.ndarray, float]:
         """RGB uint8 (height, width, 3) and the seconds the graph took; `stages` (if given)
-        gets each step's wall and CPU time."""
+        gets each step's wall and CPU time and the number of rays the graph ran on.
+
+        Only rays that cross the scene box go to the graph. With `coarse` > 1 it runs twice:
+        first on every coarse-th pixel of every coarse-th row inside the box, then only on the
+        pixels of the blocks next to a first-pass pixel that is not the background (a block
+        and its 8 neighbours); the rest draw as background. The object covers a third to
+        a half of an orbit view, and a ray through empty space still costs the graph ~1/3 of
+        one that hits, so this feeds it ~half the rays (Raymarcher: ~2/3 the CPU). A feature
+        smaller than the stride that falls between first-pass pixels would be lost; none was
+        in 40 views of the gear at strides 2-6 (every pixel within float rounding of the
+        one-pass frame)."""
         stages = stages if stages is not None else Stages()
         with stages("rays"):
             eye, rot = self.pose(az_deg, el_deg)
             d = self.directions(width, height) @ rot.T
+        n = width * height
+        rgb = np.empty((n, 3), np.float32)
+        rgb[:] = self.background
         with stages("cull"):
             hit = self._hits(eye, d)
-            everything = len(hit) == len(d)
-            if not everything:
-                d = d[hit]
-            o = np.ascontiguousarray(np.broadcast_to(eye, d.shape))
+            two = self.coarse > 1 and len(hit) > 0
+            if two:
+                inside = np.zeros(n, bool)
+                inside[hit] = True
+                first, block = self.grid(width, height)
+                first_in = inside[first]
+                hit = first[first_in]
         with self.lock:
-            t = time.perf_counter()
-            with stages("graph", process=True):
-                out = self.session.run(["rgb"], {"origins": o, "directions": d})[0] if len(d) else None
-            seconds = time.perf_counter() - t
+            seconds = self._run(eye, d, hit, rgb, stages)
+            if two:
+                with stages("cull"):
+                    rest = self._second_pass(rgb, first, first_in, block, inside)
+                seconds += self._run(eye, d, rest, rgb, stages)
         with stages("compose"):
-            if everything:
-                rgb = out
-            else:
-                rgb = np.empty((width * height, 3), np.float32)
-                rgb[:] = self.background
-                if out is not None:
-                    rgb[hit] = out
             img = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
         return img, seconds
+
+    def _run(self, eye: np.ndarray, d: np.ndarray, idx: np.ndarray, rgb: np.ndarray, stages: Stages) -> float:
+        """The graph on the rays of pixels `idx` (from `eye` along `d[idx]`), written into `rgb`;
+        the seconds it took."""
+        if not len(idx):
+            return 0.0
+        d = d if len(idx) == len(d) else d[idx]  # C-contiguous float32 either way
+        o = np.empty_like(d)
+        o[:] = eye
+        t = time.perf_counter()
+        with stages("graph", process=True):
+            rgb[idx] = self.session.run(["rgb"], {"origins": o, "directions": d})[0]
+        stages.rays += len(idx)
+        return time.perf_counter() - t
+
+    def _second_pass(self, rgb: np.ndarray, first: np.ndarray, first_in: np.ndarray,
+                     block: np.ndarray, inside: np.ndarray) -> np.ndarray:
+        """Pixels left to render after the first pass: inside the box, not first-pass pixels,
+        in a block next to (or at) a first-pass pixel that is not exactly the background (a
+        renderer's miss; a faint pixel that rounds to it is kept: skipping its neighbours lost
+        up to 7 levels of 255 on ~0.1 % of the pixels)."""
+        shown = np.zeros(first.shape, bool)
+        shown[first_in] = (rgb[first[first_in]] != self.background).any(axis=1)
+        rows, cols = shown.shape
+        padded = np.pad(shown, 1)
+        near = np.zeros_like(shown)
+        for dy in range(3):
+            for dx in range(3):
+                near |= padded[dy:dy + rows, dx:dx + cols]
+        todo = near.ravel()[block] & inside
+        todo[first.ravel()] = False
+        return np.flatnonzero(todo)
 
 
 class Stages:
@@ -184,6 +327,7 @@ class Stages:
     def __init__(self) -> None:
         self.wall: dict[str, float] = {}
         self.cpu: dict[str, float] = {}
+        self.rays = 0  # rays the graph ran on
 
     @contextlib.contextmanager
     def __call__(self, name: str, process: bool = False) -> Iterator[None]:
@@ -201,11 +345,12 @@ class Stages:
 
 
 class Previews:
-    """The renderers of the runs the page has opened, loaded once each (a session costs ~1 s);
-    the `keep` most recently used stay open."""
+    """The renderers of the runs the page has opened, loaded once each (a session costs
+    0.1-0.8 s, about half that with its optimised graph in `cache_dir`); the `keep` most
+    recently used stay open."""
 
-    def __init__(self, threads: int | None = None, keep: int = 6) -> None:
-        self.threads, self.keep = threads, keep
+    def __init__(self, threads: int = 1, keep: int = 6, cache_dir: Path | None = None) -> None:
+        self.threads, self.keep, self.cache_dir = check_threads(threads), keep, cache_dir
         self._lock = threading.Lock()
         self._loaded: OrderedDict[tuple[str, str], Renderer] = OrderedDict()
 
@@ -215,7 +360,8 @@ class Previews:
         key = (str(run_dir), renderer)
         with self._lock:
             if key not in self._loaded:
-                self._loaded[key] = Renderer(Path(run_dir) / "onnx" / f"{renderer}.onnx", self.threads)
+                self._loaded[key] = Renderer(Path(run_dir) / "onnx" / f"{renderer}.onnx", self.threads,
+                                                  self.cache_dir)
                 while len(self._loaded) > self.keep:
                     self._loaded.popitem(last=False)
             self._loaded.move_to_end(key)
