@@ -45,7 +45,9 @@ namespace {
 
 constexpr double kMinTimeScale = 0.1;
 constexpr double kMaxTimeScale = 200.0;  // 1 ms rig steps: 200k core loops per wall second
-constexpr int kServiceMs = 1;
+constexpr int kServiceMs = 1;       // socket wait per pass while an axis moves or settles
+constexpr int kIdleServiceMs = 20;  // and while the rig waits for a command: a command still
+                                    // wakes it at once, and rig time catches up before it runs
 constexpr uint32_t kMaxTicksPerPass = 2000;  // then serve the socket again
 constexpr double kStartTimeoutS = 10.0;
 constexpr double kBackoffFirstS = 1.0;
@@ -120,7 +122,27 @@ struct App : sim::MqttTransport::Handler {
   const char* rig_id = "";
   const char* broker = "";
   double scale = 1;
-  void on_command(const char* payload, size_t len) override { rig->handle(payload, len, now_ms); }
+  double start = 0;
+  uint32_t rig_now() const { return static_cast<uint32_t>((wall_s() - start) * 1000.0 * scale); }
+  // Advance rig time in 1 ms steps up to the wall clock (bounded per call).
+  void catch_up() {
+    uint32_t target = rig_now();
+    for (uint32_t n = 0; now_ms != target && n < kMaxTicksPerPass; ++n) {
+      ++now_ms;
+      rig->tick(now_ms);
+    }
+  }
+  // A command is taken at the rig time it arrives, not at the end of the last idle wait.
+  void on_command(const char* payload, size_t len) override {
+    catch_up();
+    rig->handle(payload, len, now_ms);
+  }
+  // Nothing changes in rig time but by a command: the socket may be waited on longer.
+  bool idle() const {
+    rigcore::Mode m = rig->rig().mode();
+    return !rig->rig().axes_moving() && m != rigcore::Mode::kHoming &&
+           m != rigcore::Mode::kMoving && m != rigcore::Mode::kSettling;
+  }
   void on_ready() override {
     rig->rig().on_connect(now_ms);
     if (!ready_printed) {
@@ -217,7 +239,7 @@ int main(int argc, char** argv) {
   rig.boot(cfg, 0);
 
   double start = wall_s();
-  auto rig_now = [&]() { return static_cast<uint32_t>((wall_s() - start) * 1000.0 * scale); };
+  app.start = start;
 
   // Connect at start: retry for kStartTimeoutS, then give up with exit 1.
   while (!mqtt.connect()) {
@@ -238,7 +260,7 @@ int main(int argc, char** argv) {
   uint32_t reboots_done = 0;
 
   while (!g_stop) {
-    if (link_up && !mqtt.service(kServiceMs)) {
+    if (link_up && !mqtt.service(app.idle() ? kIdleServiceMs : kServiceMs)) {
       link_up = false;
       retry_at = wall_s() + backoff;
     }
@@ -246,12 +268,7 @@ int main(int argc, char** argv) {
       struct timespec pause = {0, kServiceMs * 1000 * 1000};
       nanosleep(&pause, nullptr);
     }
-    // Advance rig time in 1 ms steps up to the wall clock (bounded per pass).
-    uint32_t target = rig_now();
-    for (uint32_t n = 0; app.now_ms != target && n < kMaxTicksPerPass; ++n) {
-      ++app.now_ms;
-      app.rig->tick(app.now_ms);
-    }
+    app.catch_up();
 
     double now = wall_s();
     if (drop_armed && mqtt.connected() && rig.rig().mode() == rigcore::Mode::kMoving) {
