@@ -104,6 +104,30 @@ def drive(broker: str, rig_id: str, seconds: float, pings_per_pose: int) -> dict
     return {"rig": rig_id, "latencies_ms": latencies, "poses": poses, "stray": stray}
 
 
+def drive_all(broker: str, rig_ids: list[str], seconds: float, pings_per_pose: int) -> dict:
+    """drive() each rig in a thread of this process (its own paho client and network thread,
+    as a hostd per rig would have); the results, and this process's CPU time over its wall
+    time from here (imports left out)."""
+    cpu0, t0 = time.process_time(), time.monotonic()
+    results: list[dict | None] = [None] * len(rig_ids)
+    errors: list[BaseException] = []
+
+    def one(i: int, rid: str) -> None:
+        try:
+            results[i] = drive(broker, rid, seconds, pings_per_pose)
+        except BaseException as exc:  # SystemExit from drive() too: reported, not lost in a thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=one, args=(i, rid), daemon=True) for i, rid in enumerate(rig_ids)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise SystemExit(f"fleet driver: {errors[0]}")
+    return {"results": results, "cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0}
+
+
 # ---------------------------------------------------------------- the run
 
 class Spy:
@@ -136,24 +160,47 @@ class Spy:
         self.client.disconnect()
 
 
-def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path) -> list[dict]:
+def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path,
+              one_client: bool = False) -> tuple[list[dict], dict]:
+    """The drivers' results, and where the CPU went: each rig-sim's share of one CPU while idle
+    (connected, no command) and while scanning, each client process's, as medians over them.
+    A client process per rig, or (`one_client`) one for all of them, a thread per rig."""
     sims = [RigSim(broker.address, rid, args.time_scale, log_path=work / f"{rid}.log").start()
             for rid in rig_ids]
     try:
-        drivers = [subprocess.Popen([sys.executable, __file__, "--driver", rid, "--broker",
+        pids = [sim.proc.pid for sim in sims]
+        idle = _cpu_shares(pids, args.idle)
+        cpu0, t0 = [cpu_seconds(pid) for pid in pids], time.monotonic()
+        groups = [rig_ids] if one_client else [[rid] for rid in rig_ids]
+        drivers = [subprocess.Popen([sys.executable, __file__, "--driver", ",".join(group), "--broker",
                                      broker.address, "--seconds", str(args.seconds),
                                      "--pings", str(args.pings)],
-                                    stdout=subprocess.PIPE, text=True) for rid in rig_ids]
-        results = []
+                                    stdout=subprocess.PIPE, text=True) for group in groups]
+        results, clients = [], []
         for d in drivers:
             out, _ = d.communicate(timeout=args.seconds + 300)
             if d.returncode != 0:
                 raise SystemExit(f"fleet: a driver failed ({d.returncode}): {out[-500:]}")
-            results.append(json.loads(out.strip().splitlines()[-1]))
-        return results
+            done = json.loads(out.strip().splitlines()[-1])
+            results += done["results"]
+            clients.append(done["cpu_s"] / done["wall_s"])
+        wall = time.monotonic() - t0
+        busy = [(cpu_seconds(pid) - c) / wall for pid, c in zip(pids, cpu0)]
+        cpu = {"sim_idle": statistics.median(idle), "sim_scanning": statistics.median(busy),
+               "client": statistics.median(clients),
+               "sims_total": sum(busy), "clients_total": sum(clients)}
+        return results, {k: round(v, 4) for k, v in cpu.items()}
     finally:
         for sim in sims:
             sim.stop()
+
+
+def _cpu_shares(pids: list[int], seconds: float) -> list[float]:
+    """Each process's share of one CPU over the next `seconds`."""
+    before, t0 = [cpu_seconds(pid) for pid in pids], time.monotonic()
+    time.sleep(seconds)
+    wall = time.monotonic() - t0
+    return [(cpu_seconds(pid) - b) / wall for pid, b in zip(pids, before)]
 
 
 def cpu_seconds(pid: int) -> float:
@@ -181,50 +228,77 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="scanning time per phase")
     ap.add_argument("--time-scale", type=float, default=50.0)
     ap.add_argument("--pings", type=int, default=3, help="pings after each move")
+    ap.add_argument("--clients", default="process,one",
+                    help="how the fleet is driven, one phase each: 'process' (a client process "
+                         "per rig) and/or 'one' (one process, a thread and a paho client per rig)")
+    ap.add_argument("--idle", type=float, default=2.0,
+                    help="seconds the rig-sims sit idle before scanning (their idle CPU is measured)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--driver", help=argparse.SUPPRESS)
     ap.add_argument("--broker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.driver:
-        print(json.dumps(drive(args.broker, args.driver, args.seconds, args.pings)))
+        print(json.dumps(drive_all(args.broker, args.driver.split(","), args.seconds, args.pings)))
         return 0
     if args.rigs < 1:
         ap.error("--rigs must be at least 1")
+    kinds = [k.strip() for k in args.clients.split(",") if k.strip()]
+    if not kinds or set(kinds) - {"process", "one"}:
+        ap.error(f"--clients {args.clients!r}: 'process', 'one' or both, comma-separated")
+    args.clients = [k == "one" for k in kinds]
     work = Path(tempfile.mkdtemp(prefix="arcscan-fleet-"))
     work.chmod(0o755)  # run by root, mosquitto drops to its own user, which must get in
     broker = EmbeddedBroker(folder=work / "broker").start()
     spy = Spy(broker)
     try:
         phases = []
-        for ids in (["solo"], [f"fleet-{i:03d}" for i in range(args.rigs)]):
+        fleet_ids = [f"fleet-{i:03d}" for i in range(args.rigs)]
+        runs = [(["solo"], False)] + [(fleet_ids, one) for one in args.clients]
+        for ids, one in runs:
             cpu0, t0 = cpu_seconds(broker.proc.pid), time.monotonic()
-            phase = summary(run_phase(broker, ids, args, work))
+            results, cpu = run_phase(broker, ids, args, work, one_client=one)
+            phase = summary(results)
+            phase["cpu"] = cpu
             # Is the broker the bottleneck? Its share of one CPU while the phase ran.
             phase["broker_cpu"] = round((cpu_seconds(broker.proc.pid) - cpu0)
                                         / (time.monotonic() - t0), 3)
+            phase["clients"] = "one process" if one else "a process per rig"
             phases.append(phase)
-        single, fleet = phases
+        single, fleets = phases[0], phases[1:]
     finally:
         spy.close()
         broker.close()
         shutil.rmtree(work, ignore_errors=True)
-    result = {"single": single, "fleet": fleet, "crossed": spy.crossed, "spied": spy.seen,
-              "p99_ratio": round(fleet["p99_ms"] / single["p99_ms"], 2),
-              "time_scale": args.time_scale, "seconds": args.seconds, "cpus": os.cpu_count()}
+    fleet = fleets[0]
+    result = {"single": single, "fleet": fleet, "fleets": fleets, "crossed": spy.crossed,
+              "spied": spy.seen, "p99_ratio": round(fleet["p99_ms"] / single["p99_ms"], 2),
+              "p99_ratios": [round(f["p99_ms"] / single["p99_ms"], 2) for f in fleets],
+              "time_scale": args.time_scale, "seconds": args.seconds, "cpus": os.cpu_count(),
+              "load": [round(x, 2) for x in os.getloadavg()]}
     if args.json:
         print(json.dumps(result))
         return 0
+    rows = [("single rig alone", single)] + [(f"fleet, {f['clients']}", f) for f in fleets]
     print(f"fleet: {args.rigs} rig-sims on one mosquitto, {args.seconds:g} s of scanning each "
-          f"phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs")
+          f"phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs, load at the end "
+          f"{result['load'][0]}")
     print("| run | rigs | acks | poses | ack median ms | ack p99 ms | worst rig's p99 ms | stray "
           "| broker CPU |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, s in (("single rig alone", single), ("fleet", fleet)):
+    for name, s in rows:
         print(f"| {name} | {s['rigs']} | {s['acks']} | {s['poses']} | {s['median_ms']} | "
               f"{s['p99_ms']} | {s['rig_p99_ms_worst']} | {s['stray']} | "
               f"{s['broker_cpu'] * 100:.0f} % |")
-    print(f"p99 fleet / single: {result['p99_ratio']}x (target 2x); cross-talk: {spy.crossed} "
-          f"of {spy.seen} acks and events")
+    ratios = ", ".join(f"{r}x ({f['clients']})" for r, f in zip(result["p99_ratios"], fleets))
+    print(f"p99 fleet / single: {ratios} (target 2x); cross-talk: {spy.crossed} of {spy.seen} "
+          "acks and events")
+    print("CPU, share of one core (median per process; totals over the phase's processes):")
+    print("| run | rig-sim idle | rig-sim scanning | client process | all rig-sims | all clients |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, s in rows:
+        c = s["cpu"]
+        print(f"| {name} | {c['sim_idle'] * 100:.1f} % | {c['sim_scanning'] * 100:.1f} % | "
+              f"{c['client'] * 100:.1f} % | {c['sims_total'] * 100:.0f} % | {c['clients_total'] * 100:.0f} % |")
     return 0
 
 

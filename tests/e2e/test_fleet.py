@@ -1,6 +1,7 @@
-"""The fleet bench, small: three rig-sims on one mosquitto scanning at once, each driven by its
-own client; no ack or event on one rig's topics answers another rig's command, and no driver
-sees a message it did not ask for."""
+"""The fleet bench, small: three rig-sims on one mosquitto scanning at once, driven by a client
+process each and then by one process for all three; no ack or event on one rig's topics answers
+another rig's command, no driver sees a message it did not ask for, and an idle rig-sim does not
+spin (its CPU while it waits for a command)."""
 
 from __future__ import annotations
 
@@ -13,12 +14,18 @@ FLEET = Path(__file__).resolve().parents[2] / "bench" / "fleet.py"
 
 
 def test_three_rigs_on_one_broker_scan_at_once_without_cross_talk():
-    out = subprocess.run([sys.executable, str(FLEET), "--rigs", "3", "--seconds", "3", "--json"],
-                         capture_output=True, text=True, timeout=180)
+    out = subprocess.run([sys.executable, str(FLEET), "--rigs", "3", "--seconds", "2", "--idle", "1",
+                          "--json"], capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["fleet"]["rigs"] == 3 and r["fleet"]["poses"] >= 3, r
     assert r["single"]["acks"] > 0 and r["fleet"]["acks"] > r["single"]["acks"], r
-    assert r["crossed"] == 0 and r["fleet"]["stray"] == 0 and r["single"]["stray"] == 0, r
+    assert [f["clients"] for f in r["fleets"]] == ["a process per rig", "one process"], r
+    for fleet in r["fleets"]:
+        assert fleet["rigs"] == 3 and fleet["poses"] >= 3 and fleet["stray"] == 0, r
+    assert r["crossed"] == 0 and r["single"]["stray"] == 0, r
+    # Waiting for a command, a rig-sim sleeps in its socket wait (it used 1-2.5 % of a core each
+    # when it woke every millisecond); a CPU-time tick is 10 ms, so over 1 s this is at most one.
+    assert max(f["cpu"]["sim_idle"] for f in [r["single"], *r["fleets"]]) <= 0.015, r
     # The spy heard every rig: each phase's acks and events, so a silent broker cannot pass.
     assert r["spied"] >= r["single"]["acks"] + r["fleet"]["acks"], r
