@@ -2,7 +2,7 @@
 graph on onnxruntime, the JPEG), per renderer and size, on a run's exported previews.
 
     python bench/web_preview.py --run RUN [--threads 1,2] [--coarse 1,4] [--frames 20] [--sizes 160x120,320x240]
-    python bench/web_preview.py --run RUN --serve [--in-flight 1,2] [--busy] [--screenshots docs]
+    python bench/web_preview.py --run RUN --serve [--socket-only] [--in-flight 1,2] [--busy] [--screenshots docs]
     python bench/web_preview.py --url http://127.0.0.1:8080/ --job JOB
 
 The first form runs hostd.web.preview in this process (the work alone): a row for each
@@ -326,11 +326,12 @@ def main() -> int:
     where.add_argument("--url", help="a running hostd's web page, e.g. http://127.0.0.1:8080/")
     p.add_argument("--job", help="with --url: the job whose previews to drive")
     p.add_argument("--serve", action="store_true", help="with --run: through a hostd started on RUN")
+    p.add_argument("--socket-only", action="store_true", help="with --serve: no in-process rows")
     p.add_argument("--screenshots", type=Path, help="with --serve: write the training, preview and mesh views "
                    "(desktop and phone) here")
     p.add_argument("--renderers", default=",".join(RENDERERS))
     p.add_argument("--sizes", default="160x120,320x240")
-    p.add_argument("--threads", default="1", help="onnxruntime threads, comma-separated: an in-process row "
+    p.add_argument("--threads", default="2", help="onnxruntime threads, comma-separated: an in-process row "
                    "each; hostd (--serve) gets the first")
     p.add_argument("--coarse", default="4", help="coarse-pass strides, comma-separated (1: one pass): an "
                    "in-process row each (hostd always uses its default, 4)")
@@ -351,6 +352,8 @@ def main() -> int:
         except ValueError:
             p.error(f"--{name} must be whole numbers from 1, comma-separated, got {getattr(args, name)!r}")
         setattr(args, name, values)
+    if args.socket_only and not args.serve:
+        p.error("--socket-only needs --serve")
     if args.screenshots and not args.serve:
         p.error("--screenshots needs --serve")
     try:
@@ -391,7 +394,7 @@ def measure(args: argparse.Namespace, pid: int | None = None) -> int:
     for renderer in renderers:
         for size in sizes:
             plan = []
-            if args.run is not None:
+            if args.run is not None and not args.socket_only:
                 names = [f"in process, {t} thread{'s' if t > 1 else ''}, " + (f"coarse {c}" if c > 1 else "one pass")
                          for t, c in settings]
                 local_rows = []

@@ -210,9 +210,9 @@ class HttpConfig:
 
     listen: str = "127.0.0.1:8080"
     token_file: str | None = None
-    # onnxruntime threads of the preview's session: 1 is as fast as 2 on a 2-core host that
-    # also runs the broker and the rig link, at less CPU (README, Web page).
-    preview_threads: int = 1
+    # onnxruntime threads of the preview's session (never spinning): on a loaded 2-core host
+    # 2 take the same CPU a frame as 1 and less wall time (README, Web page).
+    preview_threads: int = 2
 
     @property
     def enabled(self) -> bool:

@@ -193,8 +193,9 @@ def test_the_session_is_made_with_the_threads_asked_for_and_no_spinning(tmp_path
     run = tmp_path / "run"
     (run / "onnx").mkdir(parents=True)
     write_graph(run / "onnx" / "raymarcher.onnx")
-    got = Previews(2).get(run, "raymarcher").session.get_session_options()
-    assert got.intra_op_num_threads == 2
+    got = Previews(1).get(run, "raymarcher").session.get_session_options()
+    assert got.intra_op_num_threads == 1
+    assert Previews().get(run, "raymarcher").session.get_session_options().intra_op_num_threads == 2
     for bad in (0, 65, 1.5, True, "2"):
         with pytest.raises(PreviewError, match="preview threads must be a whole number 1-64"):
             Previews(bad)
@@ -215,9 +216,9 @@ def test_a_bad_preview_threads_setting_is_refused_by_name(tmp_path, text, words)
 
 def test_the_preview_threads_setting_reaches_hostd_s_config(tmp_path):
     path = tmp_path / "hostd.toml"
-    path.write_text("[http]\npreview_threads = 2\n")
-    assert load(path, tmp_path).http.preview_threads == 2
-    assert load(None, tmp_path / "bare").http.preview_threads == 1
+    path.write_text("[http]\npreview_threads = 1\n")
+    assert load(path, tmp_path).http.preview_threads == 1
+    assert load(None, tmp_path / "bare").http.preview_threads == 2
 
 
 def test_the_optimised_graph_is_cached_reused_and_replaced_when_the_onnx_file_changes(tmp_path):

@@ -256,7 +256,8 @@ class Renderer:
         pixels of the blocks next to a first-pass pixel that is not the background (a block
         and its 8 neighbours); the rest draw as background. The object covers a third to
         a half of an orbit view, and a ray through empty space still costs the graph ~1/3 of
-        one that hits, so this feeds it ~half the rays (Raymarcher: ~2/3 the CPU). A feature
+        one that hits, so this feeds it ~half the rays (Raymarcher at 160x120: 53 % of them, 55-67 % of the
+        CPU; AVR 97 % of the CPU, its misses being cheap). A feature
         smaller than the stride that falls between first-pass pixels would be lost; none was
         in 40 views of the gear at strides 2-6 (every pixel within float rounding of the
         one-pass frame)."""
@@ -349,7 +350,7 @@ class Previews:
     0.1-0.8 s, about half that with its optimised graph in `cache_dir`); the `keep` most
     recently used stay open."""
 
-    def __init__(self, threads: int = 1, keep: int = 6, cache_dir: Path | None = None) -> None:
+    def __init__(self, threads: int = 2, keep: int = 6, cache_dir: Path | None = None) -> None:
         self.threads, self.keep, self.cache_dir = check_threads(threads), keep, cache_dir
         self._lock = threading.Lock()
         self._loaded: OrderedDict[tuple[str, str], Renderer] = OrderedDict()
