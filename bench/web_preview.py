@@ -18,7 +18,9 @@ page does: --in-flight views asked for ahead (the page keeps 2), each answered f
 a 390 x 844 phone; --url drives a running hostd instead.
 
 Prints a table of fps, CPU ms a frame (this process's for the work alone; hostd's, all its
-threads, read from /proc, through the socket) and rays the graph ran on, and one of each step's median wall and CPU ms:
+threads, read from /proc, through the socket), rays the graph ran on and, in process, how many
+pixels differ from the one-pass row's frame of the same view (with --coarse 1 among the
+strides), and one of each step's median wall and CPU ms:
 the steps hostd's frame metadata reports, plus the request's way in (client send to hostd's
 reader) and the frame's way out (JPEG ready to the client holding it), both on the one
 monotonic clock of this machine. Exits 1 when the Raymarcher at 160x120 is under --target fps
@@ -85,7 +87,10 @@ def local(run: Path, renderer: str, size: tuple[int, int], settings: list[tuple[
     for r, _, _ in rs:
         r.frame(0.0, el, w, h)  # the session's first run allocates
     totals, cpus, steps, rays = [[] for _ in rs], [0.0] * len(rs), [{} for _ in rs], [[] for _ in rs]
+    one_pass = next((i for i, (_, c) in enumerate(settings) if c == 1), None)
+    differ = [0] * len(rs)
     for az, e in views(frames, el):
+        imgs = []
         for i, (r, _, _) in enumerate(rs):
             cpu0, t = time.process_time(), time.perf_counter()
             st = Stages()
@@ -95,12 +100,17 @@ def local(run: Path, renderer: str, size: tuple[int, int], settings: list[tuple[
             totals[i].append(time.perf_counter() - t)
             cpus[i] += time.process_time() - cpu0
             rays[i].append(st.rays)
+            imgs.append(img)
             for k, v in st.as_dict().items():
                 steps[i].setdefault(k, []).append(v)
+        if one_pass is not None:
+            for i, img in enumerate(imgs):
+                differ[i] += int((img != imgs[one_pass]).any(-1).sum())
     rows = []
     for i, (r, open_ms, open_cpu) in enumerate(rs):
         row = summary(totals[i], sum(totals[i]), cpus[i], steps[i], frames)
-        row.update(rays=median(rays[i]), open=(open_ms, open_cpu))
+        row.update(rays=median(rays[i]), open=(open_ms, open_cpu),
+                   differ=None if one_pass is None else f"{differ[i]} of {frames * w * h}")
         rows.append(row)
     return rows
 
@@ -387,8 +397,8 @@ def measure(args: argparse.Namespace, pid: int | None = None) -> int:
     load = os.getloadavg()
     print(f"web preview, {args.frames} dragged views each, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print("| renderer | size | where | frame ms (median) | frame ms (p90) | fps | CPU ms a frame | rays a frame "
-          "| views dropped |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
+          "| views dropped | pixels unlike one pass's |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     rows, opens = [], []
     settings = [(t, c) for t in args.threads for c in args.coarse]
     for renderer in renderers:
@@ -418,7 +428,8 @@ def measure(args: argparse.Namespace, pid: int | None = None) -> int:
                 row = fn()
                 rows.append((renderer, size, where, row))
                 print(f"| {renderer} | {size[0]}x{size[1]} | {where} | {row['frame_ms']:.1f} | {row['p90_ms']:.1f} | "
-                      f"{row['fps']:.1f} | {fmt(row['cpu_ms'])} | {fmt(row.get('rays'), 0)} | {row['dropped']} |",
+                      f"{row['fps']:.1f} | {fmt(row['cpu_ms'])} | {fmt(row.get('rays'), 0)} | {row['dropped']} | "
+                      f"{row.get('differ') or '-'} |",
                       flush=True)
                 if row.get("busy") is not None:
                     print(f"  meanwhile: {row['busy'].get('status', 0)} status messages, {row['busy'].get('moves', 0)} "
