@@ -3,7 +3,9 @@
 It refines a copy of a dataset's poses and never changes transforms.json; a solution that
 disagrees with the kinematics beyond stated bounds is refused with the reason, nothing written.
 
-rig+colmap: SIFT on the object (the dataset's masks when it has them), matching (exhaustive on a
+rig+colmap: SIFT on the object (the dataset's masks when it has them, else a background model:
+per arc ring the camera stands still while the table turns, so what stays the same over the ring is
+the room, and features there would contradict the turn), matching (exhaustive on a
 small scan, else each view with its nearest views by the rig's camera centres), points
 triangulated from the rig poses, then bundle adjustment of poses, points and focal length with
 the rig's camera centres as priors, and a similarity (Umeyama) back onto the rig's centres so
@@ -28,6 +30,10 @@ from hostd.errors import HostdError
 log = logging.getLogger(__name__)
 
 METHODS = ("rig", "colmap", "rig+colmap")
+# Where features may be: "alpha" (the dataset's masks), "background" (the ring model), "none" (the
+# whole image); "auto" is alpha when every frame has one, else the background model.
+MASKS = ("auto", "alpha", "background", "none")
+MIN_RING = 3  # views an arc ring needs for its background model; a smaller ring's views get no features
 INTRINSICS = ("focal", "principal")  # what rig+colmap fits of the camera (see _rig_colmap)
 REFINED = "transforms_refined.json"
 EXHAUSTIVE_UP_TO = 64  # views; above it each view is matched with its nearest neighbours only
@@ -80,22 +86,164 @@ def _c2w(rot: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out
 
 
-def _write_masks(dataset: Any, folder: Path) -> Path | None:
+def _alpha_masks(dataset: Any, folder: Path) -> None:
     """COLMAP masks from the dataset's alpha images (object only, grown by 3 px so features on its
-    outline survive), or None when any frame has none."""
+    outline survive)."""
     import cv2
     from PIL import Image
 
-    if not all("alpha_path" in f.arcscan for f in dataset.frames):
-        return None
+    missing = [f.file_path for f in dataset.frames if "alpha_path" not in f.arcscan]
+    if missing:
+        raise RefineError(f"{dataset.folder}: masks 'alpha' needs an alpha image for every frame; {len(missing)} have "
+                          f"none (first {missing[0]}); use masks 'background' or 'none'")
     kernel = np.ones((7, 7), np.uint8)
     for frame in dataset.frames:
         with Image.open(dataset.folder / frame.arcscan["alpha_path"]) as im:
             alpha = np.asarray(im.convert("L"))
-        out = folder / f"{frame.file_path}.png"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(cv2.dilate((alpha > 0).astype(np.uint8) * 255, kernel)).save(out)
-    return folder
+        _save_mask(folder, frame.file_path, cv2.dilate((alpha > 0).astype(np.uint8) * 255, kernel))
+
+
+def _save_mask(folder: Path, file_path: str, mask: np.ndarray) -> None:
+    from PIL import Image
+
+    out = folder / f"{file_path}.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(mask).save(out)
+
+
+def _others_median(stack: np.ndarray) -> np.ndarray:
+    """For each view of `stack` (N, H, W, C uint8), each pixel's median over the other views
+    (uint8, same shape): the room's still pixels are the same either way, but a view whose object
+    pixel would be the median of all (one view in three on a ring of three) is not compared with
+    itself."""
+    n = len(stack)
+    m = n - 1
+    k1, k2 = (m - 1) // 2, m // 2
+    out = np.empty_like(stack)
+    for row in range(0, stack.shape[1], 32):  # in bands: the sort's indices are 8 bytes a value
+        band = stack[:, row:row + 32]
+        order = np.argsort(band, axis=0, kind="stable")
+        ranked = np.take_along_axis(band, order, axis=0)
+        rank = np.empty_like(order)
+        np.put_along_axis(rank, order, np.arange(n).reshape(n, 1, 1, 1), axis=0)
+        for i in range(n):
+            # Among the others the k-th smallest is ranked[k] below view i's rank, ranked[k + 1] above it.
+            lo = np.where(k1 < rank[i], ranked[k1], ranked[k1 + 1]).astype(np.uint16)
+            hi = np.where(k2 < rank[i], ranked[k2], ranked[k2 + 1]).astype(np.uint16)
+            out[i, row:row + 32] = ((lo + hi + 1) // 2).astype(np.uint8)
+    return out
+
+
+def ring_object_masks(images: list[np.ndarray], threshold: float = 12.0) -> list[np.ndarray]:
+    """Object masks (bool HxW) of the views of one arc ring, where the camera stood still and the
+    table turned: the background of a view is each pixel's median over the ring's other views, a
+    pixel is the object's where the view differs from it by more than `threshold` 8-bit levels
+    plus 4 % in any channel (after matching the view's brightness to it, for a camera's auto
+    exposure), then specks are opened away, gaps closed, holes filled (the middle of an object
+    that looks the same at every turn) and the mask grown by 3 px like an alpha mask.
+    Views: HxW or HxWx3 uint8, one size."""
+    import cv2
+
+    if len(images) < MIN_RING:
+        raise RefineError(f"a background model needs at least {MIN_RING} views of a ring, got {len(images)}")
+    shapes = {np.shape(im) for im in images}
+    if len(shapes) != 1 or len(next(iter(shapes))) not in (2, 3):
+        raise RefineError(f"the views of a ring must be images of one size, got shapes {sorted(shapes)}")
+    stack = np.stack([np.asarray(im, dtype=np.uint8).reshape(im.shape[0], im.shape[1], -1) for im in images])
+    n, h, w, _ = stack.shape
+    backgrounds = _others_median(stack)
+    side = max(3, round(min(h, w) / 24)) | 1  # 21 px at 640x480
+    close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
+    bridge = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * side + 1, 2 * side + 1))
+    speck, grow = np.ones((3, 3), np.uint8), np.ones((7, 7), np.uint8)
+    min_area = 0.001 * h * w
+    masks = []
+    for view, background in zip(stack, backgrounds):
+        view, background = view.astype(np.float32), background.astype(np.float32)
+        lit = (view > 16) & (view < 250) & (background > 16)
+        gain = float(np.clip(np.median(background[lit] / view[lit]), 0.5, 2.0)) if lit.any() else 1.0
+        # An exposure error grows with the level (and a clipped bright pixel cannot be brought
+        # back), so the threshold does too: 4 % of the background's level on top.
+        changed = (np.abs(view * gain - background) > threshold + 0.04 * background).any(axis=2).astype(np.uint8)
+        changed = cv2.morphologyEx(changed, cv2.MORPH_OPEN, speck)
+        changed = cv2.morphologyEx(changed, cv2.MORPH_CLOSE, close)
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(changed, connectivity=8)
+        keep = np.zeros(count, bool)
+        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
+        solid = keep[labels].astype(np.uint8)
+        # Holes: what of the rest does not reach the border once small gaps in the outline are
+        # bridged (near the turn's axis the object barely changes, so its ring can have gaps).
+        outside = np.pad(1 - cv2.morphologyEx(solid, cv2.MORPH_CLOSE, bridge), 1, constant_values=1)
+        cv2.floodFill(outside, None, (0, 0), 2)
+        solid[outside[1:-1, 1:-1] == 1] = 1
+        masks.append(cv2.dilate(solid, grow) > 0)
+    return masks
+
+
+def rings(dataset: Any, tolerance_deg: float = 0.5) -> tuple[list[list[Any]], list[Any]]:
+    """The dataset's frames grouped by arc angle (commanded, else reported; within `tolerance_deg`
+    of the ring's first): ([ring, ...], frames with no arc angle)."""
+    angled, loose = [], []
+    for frame in dataset.frames:
+        arc = frame.arcscan.get("arc_cmd", frame.arcscan.get("arc"))
+        (loose if arc is None else angled).append((float(arc) if arc is not None else 0.0, frame))
+    groups: list[list[Any]] = []
+    start = None
+    for arc, frame in sorted(angled, key=lambda af: af[0]):
+        if start is None or arc - start > tolerance_deg:
+            groups.append([])
+            start = arc
+        groups[-1].append(frame)
+    return groups, [f for _, f in loose]
+
+
+def _background_masks(dataset: Any, folder: Path, threshold: float = 12.0) -> dict[str, Any]:
+    """COLMAP masks from the ring background model (ring_object_masks). A view on a ring of fewer
+    than MIN_RING views, or with no arc angle, gets an empty mask: no features, so it keeps its
+    kinematic pose rather than let the room in. Returns what the report says of the model."""
+    from PIL import Image
+
+    groups, loose = rings(dataset)
+    modelled, share = 0, []
+    blank: list[str] = [f.file_path for f in loose]
+    for ring in groups:
+        if len(ring) < MIN_RING:
+            blank.extend(f.file_path for f in ring)
+            continue
+        images = []
+        for frame in ring:
+            with Image.open(dataset.folder / frame.file_path) as im:
+                images.append(np.asarray(im.convert("RGB")))
+        for frame, mask in zip(ring, ring_object_masks(images, threshold)):
+            _save_mask(folder, frame.file_path, mask.astype(np.uint8) * 255)
+            share.append(float(mask.mean()))
+        modelled += 1
+    if not share:
+        raise RefineError(f"{dataset.folder}: no arc ring has {MIN_RING} views or more, so there is no background "
+                          f"model; use masks 'none' (or a scan whose cameras give alpha masks)")
+    for name in blank:
+        _save_mask(folder, name, np.zeros(images[0].shape[:2], np.uint8))
+    return {"rings": modelled, "views_without_model": len(blank), "object_share_median": float(np.median(share))}
+
+
+def _write_masks(dataset: Any, folder: Path, masks: str) -> tuple[Path | None, dict[str, Any]]:
+    """COLMAP's mask folder for `masks` (MASKS) and the report's word on them: {"masks": which was
+    used, "mask_model": the background model's counts, when it was used}."""
+    if masks not in MASKS:
+        raise RefineError(f"poses refine: masks must be one of {', '.join(MASKS)}, got {masks!r}")
+    if masks == "auto":
+        if all("alpha_path" in f.arcscan for f in dataset.frames):
+            masks = "alpha"
+        elif any(len(ring) >= MIN_RING for ring in rings(dataset)[0]):
+            masks = "background"
+        else:
+            return None, {"masks": "none", "mask_model": f"no alpha images and no arc ring of {MIN_RING} views"}
+    if masks == "none":
+        return None, {"masks": "none"}
+    if masks == "alpha":
+        _alpha_masks(dataset, folder)
+        return folder, {"masks": "alpha"}
+    return folder, {"masks": "background", "mask_model": _background_masks(dataset, folder)}
 
 
 def _match(db: Path, dataset: Any, threads: int) -> str:
@@ -147,7 +295,7 @@ def _observations(image: Any) -> int:
 
 
 def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
-                intrinsics: str = "focal") -> tuple[Any, dict[str, Any]]:
+                intrinsics: str = "focal", masks: str = "auto") -> tuple[Any, dict[str, Any]]:
     """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
     triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds; with
     `intrinsics` "principal" a third adjustment frees the principal point too)."""
@@ -155,8 +303,8 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
 
     from hostd.dataset import colmap_features
 
-    masks = _write_masks(dataset, work / "masks")
-    db = colmap_features(dataset, work, threads, mask_path=masks, match=False, camera_model="RADIAL")
+    mask_path, mask_info = _write_masks(dataset, work / "masks", masks)
+    db = colmap_features(dataset, work, threads, mask_path=mask_path, match=False, camera_model="RADIAL")
     matching = _match(db, dataset, threads)
     rec = _rig_reconstruction(db, rig)
     tri = pycolmap.IncrementalPipelineOptions()
@@ -208,7 +356,7 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
             tri.triangulation.merge_max_reproj_error = tri.triangulation.complete_max_reproj_error = 4.0
             tri.triangulation.create_max_angle_error = 2.0
             rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", clear_points=True, options=tri)
-    info = {"matching": matching, "masks": masks is not None, "first_triangulation": first}
+    info = {"matching": matching, **mask_info, "first_triangulation": first}
     if sigma:
         info["intrinsics_sigma"] = sigma
     return rec, info
@@ -234,18 +382,19 @@ def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
     return {"fl_x": float(sd[0]), "fl_y": float(sd[0]), "cx": float(sd[1]), "cy": float(sd[2])}
 
 
-def _colmap_alone(dataset: Any, work: Path, threads: int) -> tuple[Any, dict[str, Any]]:
+def _colmap_alone(dataset: Any, work: Path, threads: int, masks: str = "auto") -> tuple[Any, dict[str, Any]]:
     from hostd.dataset import colmap_model
 
-    masks = _write_masks(dataset, work / "masks")
-    rec = colmap_model(dataset, work, threads, mask_path=masks, refine_focal_length=True)
+    mask_path, mask_info = _write_masks(dataset, work / "masks", masks)
+    rec = colmap_model(dataset, work, threads, mask_path=mask_path, refine_focal_length=True)
     if rec is None:
         raise RefineError("COLMAP made no model from the images (too few views or matches); kinematic poses kept")
-    return rec, {"matching": "exhaustive", "masks": masks is not None}
+    return rec, {"matching": "exhaustive", **mask_info}
 
 
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
-           bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal") -> RefineResult:
+           bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal",
+           masks: str = "auto") -> RefineResult:
     """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
     a solution broke. The report has the registered views, reprojection error, change against the
     kinematics and, when the dataset has a transforms_true.json, the error against the truth
@@ -257,6 +406,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         raise RefineError(f"poses refine: method must be one of {', '.join(METHODS)}, got {method!r}")
     if intrinsics not in INTRINSICS:
         raise RefineError(f"poses refine: intrinsics must be one of {', '.join(INTRINSICS)}, got {intrinsics!r}")
+    if masks not in MASKS:
+        raise RefineError(f"poses refine: masks must be one of {', '.join(MASKS)}, got {masks!r}")
     if not math.isfinite(prior_mm) or prior_mm <= 0:
         raise RefineError(f"poses refine: prior_mm must be a positive number, got {prior_mm!r}")
     dataset = load_dataset(folder)
@@ -276,9 +427,9 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
             work = Path(workdir) if workdir is not None else Path(tmp)
             work.mkdir(parents=True, exist_ok=True)
             if method == "rig+colmap":
-                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics)
+                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks)
             else:
-                rec, info = _colmap_alone(dataset, work, threads)
+                rec, info = _colmap_alone(dataset, work, threads, masks)
             report.update(info)
             found = {im.name: im for im in rec.images.values()
                      if im.has_pose and _observations(im) >= MIN_OBSERVATIONS and im.name in rig}
@@ -386,4 +537,5 @@ def write_refined(folder: Path | str, result: RefineResult, name: str = REFINED)
     return atomic_write_json(out, doc)
 
 
-__all__ = ["INTRINSICS", "METHODS", "REFINED", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "write_refined"]
+__all__ = ["INTRINSICS", "MASKS", "METHODS", "REFINED", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "rings", "ring_object_masks",
+           "write_refined"]

@@ -61,6 +61,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="refuse above this mean reprojection error (default 2)")
     refine.add_argument("--intrinsics", choices=("focal", "principal"), default="focal",
                         help="rig+colmap: fit the focal length (default), or the principal point too")
+    refine.add_argument("--masks", choices=("auto", "alpha", "background", "none"), default="auto",
+                        help="where features may be: the dataset's alpha images, a background model (per arc ring, "
+                             "what stays the same while the table turns is the room), or the whole image; auto "
+                             "(default): alpha when every frame has one, else the background model")
     refine.add_argument("--json", action="store_true", help="print the report as one JSON object")
     refine.set_defaults(func=run_refine)
 
@@ -169,7 +173,7 @@ def run_refine(args: argparse.Namespace) -> int:
     bounds = RefineBounds(min_registered_share=args.min_registered, max_reprojection_px=args.max_reprojection,
                           max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
     result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds,
-                    intrinsics=args.intrinsics)
+                    intrinsics=args.intrinsics, masks=args.masks)
     path = write_refined(args.folder, result, args.out)
     report = dict(result.report, written=str(path))
     if args.json:
@@ -178,6 +182,11 @@ def run_refine(args: argparse.Namespace) -> int:
     r = report
     reproj = "-" if r.get("reprojection_px") is None else f"{r['reprojection_px']:.3f} px"
     print(f"{path}: {r['method']}, {r['registered']} of {r['views']} views registered, reprojection error {reproj}")
+    if "masks" in r:
+        model = r.get("mask_model")
+        detail = (f" ({model['rings']} rings, {model['views_without_model']} views without a model)"
+                  if isinstance(model, dict) else f" ({model})" if model else "")
+        print(f"features on: {r['masks']} masks{detail}")
     if "alignment" in r:
         print(f"aligned onto the rig: scale {r['alignment']['scale']:.5f}")
     if "intrinsics" in r:
