@@ -15,9 +15,11 @@ the same way. rig: the kinematic poses as they are (the baseline, and a pipeline
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
-import tempfile
+import os
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -392,6 +394,48 @@ def _colmap_alone(dataset: Any, work: Path, threads: int, masks: str = "auto") -
     return rec, {"matching": "exhaustive", **mask_info}
 
 
+WORK = ".poses_work"  # in the scan's folder, where a refine without a workdir keeps COLMAP's files
+
+
+@contextlib.contextmanager
+def _work_folder(scan: Path, workdir: Path | str | None) -> Any:
+    """The folder COLMAP works in: `workdir` as given (the caller's to clear), else SCAN/.poses_work,
+    locked while in use, emptied first (what a refine killed mid-way left) and removed however it
+    ends; beside the scan rather than in /tmp, so a kill -9 leaves nothing there, and the next
+    refine of the scan cleans it."""
+    import fcntl
+
+    if workdir is not None:
+        work = Path(workdir)
+        work.mkdir(parents=True, exist_ok=True)
+        yield work
+        return
+    work = scan / WORK
+    try:
+        work.mkdir(exist_ok=True)
+        fd = os.open(work, os.O_RDONLY)
+    except OSError as exc:
+        raise RefineError(f"{work}: cannot make the refine's work folder in the scan ({exc.strerror}); "
+                          f"give --workdir DIR") from exc
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RefineError(f"{work}: another poses refine of this scan is working in it; wait for it to end "
+                              f"(or give --workdir DIR)") from None
+        for stale in work.iterdir():
+            if stale.is_dir() and not stale.is_symlink():
+                shutil.rmtree(stale)
+            else:
+                stale.unlink()
+        try:
+            yield work
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    finally:
+        os.close(fd)
+
+
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
            bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal",
            masks: str = "auto") -> RefineResult:
@@ -423,9 +467,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         if n < need:
             raise RefineError(f"{dataset.folder}: {n} views, {need} needed to refine (min_registered "
                               f"{bounds.min_registered}, share {bounds.min_registered_share}); kinematic poses kept")
-        with tempfile.TemporaryDirectory(prefix="arcscan-refine-") as tmp:
-            work = Path(workdir) if workdir is not None else Path(tmp)
-            work.mkdir(parents=True, exist_ok=True)
+        with _work_folder(dataset.folder, workdir) as work:
             if method == "rig+colmap":
                 rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks)
             else:
@@ -537,5 +579,5 @@ def write_refined(folder: Path | str, result: RefineResult, name: str = REFINED)
     return atomic_write_json(out, doc)
 
 
-__all__ = ["INTRINSICS", "MASKS", "METHODS", "REFINED", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "rings", "ring_object_masks",
+__all__ = ["INTRINSICS", "MASKS", "METHODS", "REFINED", "WORK", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "rings", "ring_object_masks",
            "write_refined"]

@@ -50,7 +50,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="file name to write in the dataset folder (default transforms_refined.json)")
     refine.add_argument("--threads", type=int, default=1, help="CPU threads for pycolmap (default 1)")
     refine.add_argument("--workdir", default=None, metavar="DIR",
-                        help="keep COLMAP's database and model here (default: a temporary folder)")
+                        help="keep COLMAP's database and model here (default: SCAN/.poses_work, removed when the "
+                             "refine ends; one a killed refine left is cleared by the next)")
     refine.add_argument("--min-registered", type=float, default=0.5, metavar="SHARE",
                         help="refuse unless this share of the views registers (default 0.5)")
     refine.add_argument("--max-rotation-change", type=float, default=10.0, metavar="DEG",
