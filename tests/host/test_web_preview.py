@@ -312,6 +312,23 @@ def test_the_next_view_is_taken_before_the_client_hears_of_this_one():
         worker.close()
 
 
+def test_a_view_sent_to_an_idle_worker_is_not_replaced_by_the_one_right_after():
+    """The page sends its two views in flight back to back; on a loaded machine the worker's
+    thread may not have woken for the first when the second comes. Holding the worker's lock
+    across both submits makes that moment certain: the first must still be rendered."""
+    worker = Worker()
+    try:
+        with worker._cond:  # the worker's thread cannot take anything meanwhile
+            first = worker.submit("page", lambda: "first")
+            second = worker.submit("page", lambda: "second")
+        assert first.result(10) == "first" and second.result(10) == "second"
+        assert not first.cancelled()
+        third = worker.submit("page", lambda: "third")  # idle again after both
+        assert third.result(10) == "third"
+    finally:
+        worker.close()
+
+
 def test_a_gone_client_s_waiting_view_is_forgotten_and_close_cancels_the_rest():
     worker = Worker()
     gate = threading.Event()

@@ -373,11 +373,14 @@ class Worker:
     """One thread that renders every preview frame hostd makes (the cores are the renderer's:
     two frames at once only slow both). Each client (`owner`) has at most one frame waiting:
     a newer `submit` replaces the one not yet started, whose future is cancelled, so a drag
-    never queues stale views. Waiting owners take turns in the order they asked."""
+    never queues stale views. Waiting owners take turns in the order they asked. A view that
+    comes while the worker is idle is its next at once (not replaceable)."""
 
     def __init__(self, name: str = "preview") -> None:
         self._cond = threading.Condition()
         self._waiting: OrderedDict[Any, tuple[Callable[[], Any], Future]] = OrderedDict()
+        self._next: tuple[Callable[[], Any], Future] | None = None  # handed to an idle worker
+        self._busy = False  # rendering, or holding its next frame
         self._closed = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
@@ -387,6 +390,13 @@ class Worker:
         with self._cond:
             if self._closed:
                 raise PreviewError("the preview worker has stopped")
+            if not self._busy:
+                # An idle worker takes this view now, whether or not its thread has woken yet:
+                # the page's second view in flight comes right after and would replace it.
+                future.set_running_or_notify_cancel()
+                self._next, self._busy = (fn, future), True
+                self._cond.notify()
+                return future
             stale = self._waiting.pop(owner, None)
             self._waiting[owner] = (fn, future)
             self._cond.notify()
@@ -436,12 +446,18 @@ class Worker:
         """The next waiting frame, marked running (None: none waits and `wait` is False, or closed)."""
         with self._cond:
             while True:
-                while wait and not self._waiting and not self._closed:
-                    self._cond.wait()
+                if self._next is not None:
+                    job, self._next = self._next, None
+                    return job
                 if self._closed or not self._waiting:
-                    return None
+                    self._busy = False
+                    if not wait or self._closed:
+                        return None
+                    self._cond.wait()
+                    continue
                 _, job = self._waiting.popitem(last=False)
                 if job[1].set_running_or_notify_cancel():
+                    self._busy = True
                     return job
 
 
