@@ -254,13 +254,12 @@ class Renderer:
         Only rays that cross the scene box go to the graph. With `coarse` > 1 it runs twice:
         first on every coarse-th pixel of every coarse-th row inside the box, then only on the
         pixels of the blocks next to a first-pass pixel that is not the background (a block
-        and its 8 neighbours); the rest draw as background. The object covers a third to
-        a half of an orbit view, and a ray through empty space still costs the graph ~1/3 of
-        one that hits, so this feeds it ~half the rays (Raymarcher at 160x120: 53 % of them, 55-67 % of the
-        CPU; AVR 97 % of the CPU, its misses being cheap). A feature
-        smaller than the stride that falls between first-pass pixels would be lost; none was
-        in 40 views of the gear at strides 2-6 (every pixel within float rounding of the
-        one-pass frame)."""
+        and its 8 neighbours); the rest draw as background. The object covers a quarter to a
+        half of an orbit view, and a ray through empty space still costs the graph ~1/3 of one
+        that hits, so this feeds it ~half the rays (Raymarcher at 160x120: 53 % of them, 55-67 %
+        of the CPU; AVR 97 % of the CPU, its misses being cheap). A feature smaller than the
+        stride that falls between first-pass pixels would be lost; none was in 40 views of the
+        gear at strides 2-6 (every pixel within float rounding of the one-pass frame)."""
         stages = stages if stages is not None else Stages()
         with stages("rays"):
             eye, rot = self.pose(az_deg, el_deg)
