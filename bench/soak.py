@@ -14,7 +14,7 @@ hostd rides out) and the cable pulled for 0.5-5 s (past hostd's ~3 s of retries 
 fails naming the camera; `--faults camera` names both); and kill -9 of hostd while a job's
 train or export stage runs in its radiance child (`--faults training`): every `--train-every`th
 job trains a tiny model for a few steps and exports it, and each such fault waits for the next
-child of that stage to be running. After the run: each job in a named final state; every frame
+child of that stage to be running (each job's stage is hit once). After the run: each job in a named final state; every frame
 the store says is written is on disk once with its sha256, no image the store does not know;
 done scans load as verified datasets; a training job's stages are done, its run folder and its
 ONNX files are there and onnxruntime runs them, no radiance child outlived the hostd it was
@@ -250,6 +250,7 @@ class Soak:
         self.pending: list[tuple[str, float]] = []  # faults waiting for the next frame
         self.notes: list[str] = []
         self.submitted: list[str] = []
+        self.tries = 0  # start requests sent, each with its own name
         self.resumes = Counter()
         self.api: ApiClient | None = None
         self.frames_seen = 0
@@ -261,6 +262,7 @@ class Soak:
         self.training = any(k in STAGE_KILLS for k in args.faults)
         self.armed: dict[str, float] = {}  # stage kills waiting for their stage: kind -> since
         self.fire_at: dict[str, float] = {}  # an armed kill whose stage runs: kind -> when it hits
+        self.hit: set[tuple[str, str]] = set()  # (job, stage) killed once already
         self.stage_pending: list[tuple[str, str, str, float]] = []  # (kind, job, stage, at)
         self.killed_children: list[tuple[int, str, float]] = []  # (pid, stage, killed at)
         self.outlived: list[str] = []  # radiance children still alive 10 s after their hostd
@@ -361,8 +363,9 @@ class Soak:
             return
         for kind in list(self.armed):
             stage = STAGE_KILLS[kind]
-            running = [j["job"] for j in jobs if j["state"] == "running" and any(
-                s["name"] == stage and s["state"] == "running" for s in j.get("stages", []))]
+            # Each job's stage is killed once: a training killed at every try would never end.
+            running = [j["job"] for j in jobs if j["state"] == "running" and (j["job"], stage) not in self.hit
+                       and _stage_state(j, stage) == "running"]
             children = radiance_children(self.hostd.proc.pid, stage)
             if not (running and children):
                 self.fire_at.pop(kind, None)  # the stage ended first: wait for the next one
@@ -380,6 +383,7 @@ class Soak:
             del self.armed[kind]
             self.faults[kind] += 1
             self.stage_pending += [(kind, job, stage, now) for job in running]
+            self.hit.update((job, stage) for job in running)
             return  # one kill at a time: the other waits for the new hostd's children
 
     def watch_children(self, jobs: list[dict], final: bool = False) -> None:
@@ -452,7 +456,9 @@ class Soak:
         # The queue depth counts scans: a job past its capture trains beside the next scans.
         active = [j for j in jobs if j["state"] not in FINAL and _stage_state(j, "capture") != "done"]
         if submit and len(active) < self.args.depth:
-            n = len(self.submitted)
+            # A new name at every try: a start whose ack was lost (a slow hostd) made its job,
+            # and trying that name again would be refused for good (E_EXISTS).
+            n, self.tries = self.tries, self.tries + 1
             # One training job at a time, every --train-every th job, or at once while a stage
             # kill waits for a stage to run.
             training = self.training and not any(_trains(j["request"]) and j["state"] not in FINAL
