@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,7 @@ def refined(scan) -> dict:
 def test_rig_colmap_brings_the_hobby_rigs_poses_closer_to_the_truth(refined):
     report = refined["arcscan"]["refine"]
     assert report["method"] == "rig+colmap" and report["views"] == 48
+    assert report["masks"] == "alpha"  # the simulated camera gives alpha
     assert report["registered"] >= 24
     assert report["reprojection_px"] < 1.0
     for where in ("truth", "truth_registered"):
@@ -90,6 +92,32 @@ def test_poses_error_reads_the_refined_file_and_agrees_with_the_report(scan, ref
     after = refined["arcscan"]["refine"]["truth"]["after"]
     assert measured["aligned"]["rotation_deg"]["median"] == pytest.approx(after["aligned"]["rotation_deg"]["median"])
     assert measured["raw"]["centre_mm"]["median"] == pytest.approx(after["raw"]["centre_mm"]["median"])
+
+
+def test_a_scan_without_alpha_is_refined_with_the_background_models_masks(scan, refined, tmp_path, capsys):
+    bare = tmp_path / "bare"
+    shutil.copytree(scan, bare, ignore=shutil.ignore_patterns("masks", "transforms_refined*.json"))
+    doc = json.loads((bare / "transforms.json").read_text())
+    for frame in doc["frames"]:  # what a USB camera's scan looks like
+        del frame["arcscan"]["alpha_path"], frame["arcscan"]["alpha_sha256"]
+    (bare / "transforms.json").write_text(json.dumps(doc))
+    work = tmp_path / "work"
+    capsys.readouterr()
+    assert arcscan(["poses", "refine", str(bare), "--workdir", str(work)]) == 0
+    report = json.loads((bare / "transforms_refined.json").read_text())["arcscan"]["refine"]
+    model = report["mask_model"]
+    assert report["masks"] == "background" and model["rings"] >= 6
+    assert f"features on: background masks ({model['rings']} rings" in capsys.readouterr().out
+    covered = []
+    for frame in load_dataset(scan).frames:
+        mask = np.asarray(Image.open(work / "masks" / f"{frame.file_path}.png")) > 0
+        if mask.any():  # a view on a ring too short for a model has none
+            alpha = np.asarray(Image.open(scan / frame.arcscan["alpha_path"])) > 0
+            covered.append((mask & alpha).sum() / alpha.sum())
+    assert len(covered) == report["views"] - model["views_without_model"]
+    assert np.median(covered) > 0.97
+    # In the white room there is nothing to lose: about as many views as with the alpha masks.
+    assert report["registered"] >= refined["arcscan"]["refine"]["registered"] - 4
 
 
 def test_a_second_refine_never_replaces_the_file(scan, refined, capsys):
@@ -148,6 +176,8 @@ def test_bad_bounds_and_methods_are_named():
         refine("/nonexistent", method="sfm")
     with pytest.raises(RefineError, match="intrinsics must be one of focal, principal, got 'fisheye'"):
         refine("/nonexistent", intrinsics="fisheye")
+    with pytest.raises(RefineError, match="masks must be one of auto, alpha, background, none, got 'room'"):
+        refine("/nonexistent", masks="room")
 
 
 def test_a_scan_of_over_64_views_is_matched_with_each_views_nearest_and_refined(tmp_path):

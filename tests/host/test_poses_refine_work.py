@@ -5,7 +5,9 @@ the next refine of the scan clears it; a second refine of the same scan at once 
 from __future__ import annotations
 
 import fcntl
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -57,10 +59,16 @@ def test_a_refine_killed_mid_way_leaves_its_work_in_the_scan_and_the_next_clears
     assert not (scan / WORK).exists() and list(tmp.iterdir()) == []
 
 
-def test_a_refused_refine_removes_its_work_too(scan):
-    with pytest.raises(RefineError, match="above the bound 0.0 px; kinematic poses kept"):
-        refine(scan, bounds=RefineBounds(max_reprojection_px=0.0, min_registered_share=0.3))
-    assert not (scan / WORK).exists()
+def test_a_refused_refine_removes_its_work_too(scan, tmp_path):
+    bare = tmp_path / "bare"  # refused inside the work folder, before COLMAP: no alpha for masks "alpha"
+    shutil.copytree(scan, bare, ignore=shutil.ignore_patterns("masks"))
+    doc = json.loads((bare / "transforms.json").read_text())
+    for frame in doc["frames"]:
+        del frame["arcscan"]["alpha_path"], frame["arcscan"]["alpha_sha256"]
+    (bare / "transforms.json").write_text(json.dumps(doc))
+    with pytest.raises(RefineError, match="masks 'alpha' needs an alpha image for every frame"):
+        refine(bare, masks="alpha")
+    assert not (bare / WORK).exists()
 
 
 def test_a_second_refine_of_a_scan_at_once_is_refused(scan):
