@@ -251,6 +251,7 @@ class Soak:
         self.notes: list[str] = []
         self.submitted: list[str] = []
         self.tries = 0  # start requests sent, each with its own name
+        self.past_end = False  # the fault phase's time is up and every kind injected (or armed)
         self.resumes = Counter()
         self.api: ApiClient | None = None
         self.frames_seen = 0
@@ -455,14 +456,17 @@ class Soak:
                 self.resumes[f"failed ({why})" if why else j["state"]] += 1
         # The queue depth counts scans: a job past its capture trains beside the next scans.
         active = [j for j in jobs if j["state"] not in FINAL and _stage_state(j, "capture") != "done"]
+        # Past the end (a stage kill still waiting for its stage), only the training it waits for.
+        trains_now = any(_trains(j["request"]) and j["state"] not in FINAL for j in jobs)
+        if self.past_end and (trains_now or not self.armed):
+            submit = False
         if submit and len(active) < self.args.depth:
             # A new name at every try: a start whose ack was lost (a slow hostd) made its job,
             # and trying that name again would be refused for good (E_EXISTS).
             n, self.tries = self.tries, self.tries + 1
             # One training job at a time, every --train-every th job, or at once while a stage
             # kill waits for a stage to run.
-            training = self.training and not any(_trains(j["request"]) and j["state"] not in FINAL
-                                                  for j in jobs) and (
+            training = self.training and not trains_now and (
                 n % self.args.train_every == 0 or bool(self.armed))
             train = ({"steps": self.args.train_steps, "evaluate": False, "export": self.args.export}
                      if training else False)
@@ -480,6 +484,7 @@ class Soak:
         next_fault = t0 + self.rng.expovariate(1 / self.args.mean_gap)
         # A loaded machine still meets every kind once (a stage kill once its stage has run).
         while time.monotonic() < end or first or self.armed:
+            self.past_end = time.monotonic() >= end and not first  # every kind met, or armed
             self.tend(submit=True)
             # Past the end, only the kinds not met yet (an armed stage kill fires on its own).
             if time.monotonic() >= next_fault and (first or time.monotonic() < end):
