@@ -161,12 +161,12 @@ class Spy:
 
 
 def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path,
-              one_client: bool = False) -> tuple[list[dict], dict]:
+              one_client: bool = False, binary: str = "") -> tuple[list[dict], dict]:
     """The drivers' results, and where the CPU went: each rig-sim's share of one CPU while idle
     (connected, no command) and while scanning, each client process's, as medians over them.
     A client process per rig, or (`one_client`) one for all of them, a thread per rig."""
-    sims = [RigSim(broker.address, rid, args.time_scale, log_path=work / f"{rid}.log").start()
-            for rid in rig_ids]
+    sims = [RigSim(broker.address, rid, args.time_scale, binary=binary,
+                   log_path=work / f"{rid}.log").start() for rid in rig_ids]
     try:
         pids = [sim.proc.pid for sim in sims]
         idle = _cpu_shares(pids, args.idle)
@@ -231,6 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", default="process,one",
                     help="how the fleet is driven, one phase each: 'process' (a client process "
                          "per rig) and/or 'one' (one process, a thread and a paho client per rig)")
+    ap.add_argument("--rig-sim", action="append", default=[], metavar="LABEL=PATH",
+                    help="a rig-sim binary to run the phases with, named LABEL in the table "
+                         "(repeatable, e.g. to compare a build before a change; default: the built one)")
     ap.add_argument("--idle", type=float, default=2.0,
                     help="seconds the rig-sims sit idle before scanning (their idle CPU is measured)")
     ap.add_argument("--json", action="store_true")
@@ -246,6 +249,13 @@ def main(argv: list[str] | None = None) -> int:
     if not kinds or set(kinds) - {"process", "one"}:
         ap.error(f"--clients {args.clients!r}: 'process', 'one' or both, comma-separated")
     args.clients = [k == "one" for k in kinds]
+    sims = []
+    for item in args.rig_sim:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not Path(path).is_file():
+            ap.error(f"--rig-sim {item!r}: give LABEL=PATH of a rig-sim binary")
+        sims.append((label, path))
+    args.rig_sim = sims or [("", "")]
     work = Path(tempfile.mkdtemp(prefix="arcscan-fleet-"))
     work.chmod(0o755)  # run by root, mosquitto drops to its own user, which must get in
     broker = EmbeddedBroker(folder=work / "broker").start()
@@ -253,18 +263,22 @@ def main(argv: list[str] | None = None) -> int:
     try:
         phases = []
         fleet_ids = [f"fleet-{i:03d}" for i in range(args.rigs)]
-        runs = [(["solo"], False)] + [(fleet_ids, one) for one in args.clients]
-        for ids, one in runs:
+        runs = [(label, binary, ids, one) for label, binary in args.rig_sim
+                for ids, one in [(["solo"], False)] + [(fleet_ids, one) for one in args.clients]]
+        for label, binary, ids, one in runs:
             cpu0, t0 = cpu_seconds(broker.proc.pid), time.monotonic()
-            results, cpu = run_phase(broker, ids, args, work, one_client=one)
+            results, cpu = run_phase(broker, ids, args, work, one_client=one, binary=binary)
             phase = summary(results)
             phase["cpu"] = cpu
             # Is the broker the bottleneck? Its share of one CPU while the phase ran.
             phase["broker_cpu"] = round((cpu_seconds(broker.proc.pid) - cpu0)
                                         / (time.monotonic() - t0), 3)
             phase["clients"] = "one process" if one else "a process per rig"
+            phase["rig_sim"] = label
             phases.append(phase)
-        single, fleets = phases[0], phases[1:]
+        # The first rig-sim's phases are the result; any other's are printed beside them.
+        per_sim = 1 + len(args.clients)
+        single, fleets = phases[0], phases[1:per_sim]
     finally:
         spy.close()
         broker.close()
@@ -273,12 +287,15 @@ def main(argv: list[str] | None = None) -> int:
     result = {"single": single, "fleet": fleet, "fleets": fleets, "crossed": spy.crossed,
               "spied": spy.seen, "p99_ratio": round(fleet["p99_ms"] / single["p99_ms"], 2),
               "p99_ratios": [round(f["p99_ms"] / single["p99_ms"], 2) for f in fleets],
+              "phases": phases,
               "time_scale": args.time_scale, "seconds": args.seconds, "cpus": os.cpu_count(),
               "load": [round(x, 2) for x in os.getloadavg()]}
     if args.json:
         print(json.dumps(result))
         return 0
-    rows = [("single rig alone", single)] + [(f"fleet, {f['clients']}", f) for f in fleets]
+    rows = [(("" if not ph["rig_sim"] else f"{ph['rig_sim']}: ")
+             + ("single rig alone" if ph["rigs"] == 1 and n % per_sim == 0 else f"fleet, {ph['clients']}"), ph)
+            for n, ph in enumerate(phases)]
     print(f"fleet: {args.rigs} rig-sims on one mosquitto, {args.seconds:g} s of scanning each "
           f"phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs, load at the end "
           f"{result['load'][0]}")
@@ -289,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {s['rigs']} | {s['acks']} | {s['poses']} | {s['median_ms']} | "
               f"{s['p99_ms']} | {s['rig_p99_ms_worst']} | {s['stray']} | "
               f"{s['broker_cpu'] * 100:.0f} % |")
-    ratios = ", ".join(f"{r}x ({f['clients']})" for r, f in zip(result["p99_ratios"], fleets))
+    ratios = ", ".join(f"{round(f['p99_ms'] / phases[n - n % per_sim]['p99_ms'], 2)}x ({name})"
+                       for n, (name, f) in enumerate(rows) if n % per_sim)
     print(f"p99 fleet / single: {ratios} (target 2x); cross-talk: {spy.crossed} of {spy.seen} "
           "acks and events")
     print("CPU, share of one core (median per process; totals over the phase's processes):")
