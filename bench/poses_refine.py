@@ -5,9 +5,9 @@ before and after, as a table.
 Usage: .venv/bin/python bench/poses_refine.py [--views 96] [--size 640x480] [--object gear]
        [--errors hobby] [--methods rig,colmap,rig+colmap] [--threads 2] [--out DIR] [--json FILE]
        [--scan DIR] [--backdrop] [--masks alpha,background,none]
-Synthesises the scan into DIR (default a temporary folder; an existing synth of the same options
-is reused) with `arcscan synth --true-geometry`, or takes `--scan DIR` (e.g. one the sim camera
-took through hostd), then runs hostd.poses_refine.refine on it per method and per mask source.
+Synthesises the scan into DIR (default a temporary folder; a partial synth of the same options
+is resumed, a complete one refused: give it as --scan) with `arcscan synth --true-geometry`, or
+takes `--scan DIR` (e.g. one the sim camera took through hostd), then runs hostd.poses_refine.refine on it per method and per mask source.
 It writes no refined file into the scan unless `--write` (each accepted rig+colmap or colmap
 result of the scan itself as transforms_refined.json / transforms_refined_colmap.json, what
 `arcscan rig calibrate` reads). A refused method is a row saying why.
