@@ -257,7 +257,7 @@ class Renderer:
         and its 8 neighbours); the rest draw as background. The object covers a quarter to a
         half of an orbit view, and a ray through empty space still costs the graph ~1/3 of one
         that hits, so this feeds it ~half the rays (Raymarcher at 160x120: 53 % of them, 55-67 %
-        of the CPU; AVR 97 % of the CPU, its misses being cheap). A feature smaller than the
+        of the CPU; AVR 89-97 %, its misses being cheap; volume 46 %). A feature smaller than the
         stride that falls between first-pass pixels would be lost; none was in 40 views of the
         gear at strides 2-6 (every pixel within float rounding of the one-pass frame)."""
         stages = stages if stages is not None else Stages()
