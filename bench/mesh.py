@@ -3,7 +3,8 @@
 watertightness and extraction time; writes a rendering of the mesh next to a photo of the scan.
 
 Usage: .venv/bin/python bench/mesh.py RUN [--resolution 256] [--thresholds 150] [--hidden 0.3]
-       [--carve 0,0.15] [--silhouettes 0,32] [--min-piece 1,0.02] [--smooth 0] [--threads 2] [--samples 200000]
+       [--carve 0,0.15] [--silhouettes 0,32] [--min-piece 1,0.02] [--flat-tops 0,1] [--smooth 0] [--threads 2]
+       [--samples 200000]
        [--report-dir DIR]
 RUN must be trained on an `arcscan synth` scan (or a sim-camera scan): its transforms.json names
 the gear (`arcscan.source.gear`) or another simulated object (`arcscan.source.object` and
@@ -182,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
                     "0 = off; default the command's default")
     ap.add_argument("--min-piece", default="", help="comma-separated fractions of the largest piece's area a "
                     "piece needs to be kept; default the command's default")
+    ap.add_argument("--flat-tops", default="", help="comma-separated 0 (off) / 1 (on) for flat tops; default the "
+                    "command's default")
+    ap.add_argument("--flat-depth", type=float, default=MeshOptions.flat_depth)
     ap.add_argument("--smooth", type=int, default=0)
     ap.add_argument("--faces", type=int)
     ap.add_argument("--samples", type=int, default=200_000, help="surface samples on each mesh")
@@ -202,16 +206,19 @@ def main(argv: list[str] | None = None) -> int:
         carves = [float(c) or None for c in args.carve.split(",") if c] or [MeshOptions.carve]
         pieces = [float(p) for p in args.min_piece.split(",") if p] or [MeshOptions.min_piece]
         masks = [int(m) for m in args.silhouettes.split(",") if m] or [MeshOptions.silhouettes]
-        for t, hid, cv, mp, sil in ((t, h, c, p, m) for t in thresholds for h in hiddens for c in carves
-                                    for p in pieces for m in masks):
+        flats = [bool(int(f)) for f in args.flat_tops.split(",") if f] or [MeshOptions.flat_tops]
+        for t, hid, cv, mp, sil, flat in ((t, h, c, p, m, f) for t in thresholds for h in hiddens for c in carves
+                                          for p in pieces for m in masks for f in flats):
             opts = replace(MeshOptions(), resolution=args.resolution, threshold=t, hidden=hid, carve=cv,
                            carve_agree=args.carve_agree, carve_views=args.carve_views, smooth=args.smooth,
-                           faces=args.faces, min_piece=mp, silhouettes=sil)
+                           faces=args.faces, min_piece=mp, silhouettes=sil, flat_tops=flat,
+                           flat_depth=args.flat_depth)
             load_before = os.getloadavg()[0]
             mesh = extract_mesh(args.run, opts)
             first = first or mesh
             row = {"threshold": mesh.info["threshold"], "hidden": hid, "carve": mesh.info["carve"],
-                   "min_piece": mp, "silhouettes": (mesh.info["silhouettes"] or {}).get("views", 0), "pieces": [mesh.info["pieces_kept"], mesh.info["pieces"]],
+                   "min_piece": mp, "flat_tops": len((mesh.info["flat_tops"] or {}).get("planes", [])) if flat else None,
+                   "silhouettes": (mesh.info["silhouettes"] or {}).get("views", 0), "pieces": [mesh.info["pieces_kept"], mesh.info["pieces"]],
                    "faces": len(mesh.faces), "extract_s": mesh.info["timing_s"]["total"],
                    "timing_s": mesh.info["timing_s"], "cpu_s": mesh.info["cpu_s"],
                    "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
@@ -222,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench/mesh.py: error: {exc}", file=sys.stderr)
         return 2
     assert first is not None
-    head = ("threshold", "hidden", "carve", "masks", "pieces kept", "faces", "Chamfer mean mm", "Chamfer p95 mm", "acc / comp mm", "normal cons.",
+    head = ("threshold", "hidden", "carve", "masks", "flat tops", "pieces kept", "faces", "Chamfer mean mm", "Chamfer p95 mm", "acc / comp mm", "normal cons.",
             "F@0.5mm", "F@1mm", "volume err %", "bbox err %", "watertight", "extract s")
     print(f"mesh of {args.run} at {args.resolution} (box {first.info['box_source']}, voxel "
           f"{1000 * first.info['voxel']:.3f} mm, grid {'x'.join(map(str, first.info['grid_shape']))})")
@@ -230,14 +237,17 @@ def main(argv: list[str] | None = None) -> int:
     print("| " + " | ".join("---" for _ in head) + " |")
     for r in rows:
         carve = "off" if r["carve"] is None else f"{r['carve']:g}"
-        print(f"| {r['threshold']:g} | {r['hidden']:g} | {carve} | {r['silhouettes'] or 'off'} | {r['pieces'][0]} of {r['pieces'][1]} "
+        flat = "off" if r["flat_tops"] is None else f"{r['flat_tops']} planes"
+        print(f"| {r['threshold']:g} | {r['hidden']:g} | {carve} | {r['silhouettes'] or 'off'} | {flat} | {r['pieces'][0]} of {r['pieces'][1]} "
               f"(min {r['min_piece']:g}) | {r['faces']} | {r['chamfer_mean_mm']:.3f} | {r['chamfer_p95_mm']:.3f} | "
               f"{r['accuracy_mean_mm']:.3f} / {r['completeness_mean_mm']:.3f} | {r['normal_consistency']:.4f} | "
               f"{r['fscore_0.5mm']:.3f} | {r['fscore_1mm']:.3f} | {r['volume_error_pct']:+.2f} | "
               f"{r['bbox_error_pct']:.2f} | {'yes' if r['watertight'] else 'no'} | {r['extract_s']:.1f} |")
-    r0 = rows[0]
-    print(f"extents {r0['extents_mm']} mm (truth {r0['extents_gt_mm']}); volume {r0['volume_cm3']:.2f} cm3 "
-          f"(truth {r0['volume_gt_cm3']:.2f}); peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+    for i, r in enumerate(rows):
+        print(f"row {i + 1}: extents {r['extents_mm']} mm (truth {r['extents_gt_mm']}), per axis "
+              f"{', '.join(f'{100 * (e / g - 1):+.2f}' for e, g in zip(r['extents_mm'], r['extents_gt_mm']))} %; "
+              f"volume {r['volume_cm3']:.2f} cm3 (truth {r['volume_gt_cm3']:.2f})")
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     print(f"time per phase, {args.threads} threads (wall s / CPU s, all threads; load average at start and end "
           "of each extraction: other work on the machine slows the wall clock):")
     longest = max((list(r["timing_s"]) for r in rows), key=len)

@@ -66,6 +66,14 @@ DEFAULT_SILHOUETTES = 0
 # Pieces kept besides the largest: those with at least this fraction of its surface area.
 DEFAULT_MIN_PIECE = 0.02
 
+# Flat tops (radiance.mesh_flat): a horizontal face goes onto one plane, at the height where the
+# training cameras that see it most head-on meet this optical depth (e^-0.25: 78 % of the light
+# left), within DEFAULT_FLAT_BAND voxels of it, when it has DEFAULT_FLAT_AREA of the surface.
+# Chosen on the demo gear's field (README, Meshes).
+DEFAULT_FLAT_DEPTH = 0.25
+DEFAULT_FLAT_BAND = 4.0
+DEFAULT_FLAT_AREA = 0.01
+
 
 @dataclass(frozen=True)
 class MeshOptions:
@@ -84,6 +92,9 @@ class MeshOptions:
     what projects outside the object (0 = none); silhouette_agree: in how many of them.
     min_piece: keep every connected piece with at least this fraction of the largest piece's
     surface area (1 = the largest only).
+    flat_tops: put each horizontal face on one plane (radiance.mesh_flat) at the height where the
+    training cameras meet flat_depth; flat_band (voxels): how far from the plane a vertex may lie
+    and be moved onto it; flat_area: the least fraction of the surface a face needs.
     smooth: Taubin smoothing iterations (0 = none). faces: decimate to about this many triangles.
     chunk: points per field evaluation; bounds the memory a grid of any size needs.
     """
@@ -99,6 +110,10 @@ class MeshOptions:
     silhouettes: int = DEFAULT_SILHOUETTES
     silhouette_agree: int = DEFAULT_CARVE_AGREE
     min_piece: float = DEFAULT_MIN_PIECE
+    flat_tops: bool = False
+    flat_depth: float = DEFAULT_FLAT_DEPTH
+    flat_band: float = DEFAULT_FLAT_BAND
+    flat_area: float = DEFAULT_FLAT_AREA
     smooth: int = 0
     faces: int | None = None
     chunk: int = 1 << 18
@@ -522,6 +537,12 @@ def _check(options: MeshOptions) -> None:
     if options.silhouettes and not 1 <= options.silhouette_agree <= options.silhouettes:
         raise RadianceError(f"--silhouette-agree must be in 1..{options.silhouettes} (--silhouettes), "
                             f"got {options.silhouette_agree}")
+    if not (math.isfinite(options.flat_depth) and options.flat_depth > 0):
+        raise RadianceError(f"--flat-depth must be a positive optical depth, got {options.flat_depth}")
+    if not (math.isfinite(options.flat_band) and options.flat_band > 0):
+        raise RadianceError(f"--flat-band must be a positive number of voxels, got {options.flat_band}")
+    if not (math.isfinite(options.flat_area) and 0 < options.flat_area <= 1):
+        raise RadianceError(f"--flat-area must be a fraction of the surface in (0, 1], got {options.flat_area}")
     if options.carve_views < 1:
         raise RadianceError(f"--carve-views must be at least 1, got {options.carve_views}")
     if not 1 <= options.carve_agree <= options.carve_views:
@@ -550,18 +571,25 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         raise RadianceError(f"{name}: no surface, the density is above the threshold all over the box "
                             f"(lowest {low:.3g}); pass a higher --threshold")
     carving = None
-    if cameras is not None and options.carve is not None:
+    flat_maps = None
+    if cameras is not None and (options.carve is not None or options.flat_tops):
         from radiance import mesh_carve
 
         t_c = time.perf_counter()
         views = mesh_carve.pick_views(len(cameras.c2w), options.carve_views)
         cameras = mesh_carve.Cameras(cameras.c2w[views], cameras.intrinsics[views], cameras.width, cameras.height)
         # Before inside_levels, which overwrites the log densities the rays are marched through.
+        # Flat tops need the depth at their own optical depth too: the same march.
+        ods = (options.carve or DEFAULT_CARVE,) + ((options.flat_depth,) if options.flat_tops else ())
         with clock("carving"):
-            depths = [mesh_carve.median_depths(levels, grid.origin, grid.voxel, cameras, v, options.carve)
-                      for v in range(len(views))]
-        carving = {"views": len(views), "agree": min(options.carve_agree, len(views)),
-                   "depth_s": round(time.perf_counter() - t_c, 3)}
+            maps = [mesh_carve.depth_maps(levels, grid.origin, grid.voxel, cameras, v, ods) for v in range(len(views))]
+        depths = [m[0] for m in maps]
+        if options.flat_tops:
+            flat_maps = ([m[1] for m in maps], depths)
+        del maps
+        if options.carve is not None:
+            carving = {"views": len(views), "agree": min(options.carve_agree, len(views)),
+                       "depth_s": round(time.perf_counter() - t_c, 3)}
     with clock("levels"):
         levels = inside_levels(levels, grid, threshold, options.hidden)
     if carving is not None:
@@ -619,6 +647,12 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
     # No vertex merging: marching cubes already shares vertices, and merging two that lie closer
     # than trimesh's tolerance makes edges with four faces.
     mesh = trimesh.Trimesh(verts, faces, process=False)
+    clock.stop("cleanup")
+    flat = None
+    if options.flat_tops:
+        with clock("flat_tops"):
+            mesh, flat = _flat_tops(mesh, options, grid, cameras if flat_maps is not None else None, flat_maps)
+    clock.start("cleanup")
     if options.smooth:
         trimesh.smoothing.filter_taubin(mesh, iterations=options.smooth)
     if options.faces is not None and len(mesh.faces) > options.faces:
@@ -643,6 +677,7 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         "pieces": pieces,
         "pieces_kept": kept,
         "min_piece": options.min_piece,
+        "flat_tops": flat,
         "cavity_points_filled": filled,
         "base_layers_settled": base,
         "smooth": options.smooth,
@@ -651,6 +686,31 @@ def mesh_from_field(field_: Any, scene: Any, options: MeshOptions,
         "cpu_s": clock.cpu_s(),
     }
     return Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), colours, info)
+
+
+def _flat_tops(mesh: Any, options: MeshOptions, grid: Grid, cameras: Any, maps: Any) -> tuple[Any, dict[str, Any]]:
+    """The mesh with its flat tops on their planes (radiance.mesh_flat), and what was done: the
+    planes' heights from the cameras' depth at options.flat_depth (moves bounded to 2 voxels),
+    or from the faces' own median height without cameras."""
+    import trimesh
+
+    from radiance.mesh_flat import flatten_tops, view_offsets
+
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    n = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    heights = v[:, 2].copy()
+    source = "the faces' own median height"
+    if cameras is not None:
+        # Only the vertices that can belong to a flat top need the cameras' word.
+        up = np.flatnonzero(n[:, 2] > math.cos(math.radians(20.0)))
+        off, _ = view_offsets(v[up], n[up], maps[0], maps[1], cameras, grid.cell)
+        heights[up] += np.clip(off, -2 * grid.cell, 2 * grid.cell) * n[up, 2]
+        source = f"the training cameras' depth at optical depth {options.flat_depth:g}"
+    flat_v, planes = flatten_tops(v, np.asarray(mesh.faces), n, band=options.flat_band * grid.cell,
+                                  min_area=options.flat_area, heights=heights)
+    info = {"source": source, "planes": [{"height": round(p.height, 6), "area": round(p.area, 8), "vertices": p.vertices,
+                                          "spread": round(p.spread, 6), "highest": round(p.highest, 6)} for p in planes]}
+    return trimesh.Trimesh(flat_v, np.asarray(mesh.faces), process=False), info
 
 
 def write_mesh(mesh: Mesh, path: Path | str) -> str:

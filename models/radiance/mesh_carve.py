@@ -43,13 +43,21 @@ def _grid_tensor(log_sigma: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(log_sigma.transpose(2, 1, 0)))[None, None]
 
 
-@torch.no_grad()
 def median_depths(log_sigma: np.ndarray, origin: np.ndarray, voxel: np.ndarray, cameras: Cameras, view: int,
                   hidden: float, step: float = 0.5, rays_per_chunk: int = 4096, segment: int = 48) -> np.ndarray:
     """float32 (height, width): how far along each pixel's ray of camera `view` its optical depth
     through the grid (trilinear in log density) first reaches `hidden` (ln 2: half the light);
     inf where it never does inside the grid. Marched in steps of `step` voxels, in segments so
     rays stop once they are done."""
+    return depth_maps(log_sigma, origin, voxel, cameras, view, (hidden,), step, rays_per_chunk, segment)[0]
+
+
+@torch.no_grad()
+def depth_maps(log_sigma: np.ndarray, origin: np.ndarray, voxel: np.ndarray, cameras: Cameras, view: int,
+               levels: tuple[float, ...], step: float = 0.5, rays_per_chunk: int = 4096,
+               segment: int = 48) -> np.ndarray:
+    """float32 (len(levels), height, width): median_depths for several optical depths in one march
+    (each ray runs until it has met the largest)."""
     from radiance.data.rays import pixel_rays
 
     h, w = cameras.height, cameras.width
@@ -65,10 +73,13 @@ def median_depths(log_sigma: np.ndarray, origin: np.ndarray, voxel: np.ndarray, 
     t_a, t_b = (lo - o) * inv, (hi - o) * inv
     t0 = torch.minimum(t_a, t_b).amax(1).clamp(min=0.0)
     t1 = torch.maximum(t_a, t_b).amin(1)
-    out = torch.full((n,), math.inf, dtype=torch.float64)
+    if not levels or not all(math.isfinite(x) and x > 0 for x in levels):
+        raise ValueError(f"optical depths must be positive, got {levels!r}")
+    out = torch.full((len(levels), n), math.inf, dtype=torch.float64)
     hits = torch.nonzero(t1 > t0).squeeze(1)
     if len(hits) == 0:
-        return out.reshape(h, w).float().numpy()
+        return out.reshape(len(levels), h, w).float().numpy()
+    deepest = max(levels)
     grid = _grid_tensor(log_sigma)
     dt = step * float(voxel.min())
     scale = torch.from_numpy(2.0 / (voxel * (shape - 1)))  # world -> [-1, 1] per axis
@@ -87,21 +98,23 @@ def median_depths(log_sigma: np.ndarray, origin: np.ndarray, voxel: np.ndarray, 
             sig = sig.reshape(len(live), segment).double()
             sig = torch.where(t < stop[live, None], sig, torch.zeros_like(sig))
             cum = od[live, None] + torch.cumsum(sig * dt, 1)
-            done = cum[:, -1] >= hidden
-            if done.any():
-                rows = torch.nonzero(done).squeeze(1)
+            for li, hidden in enumerate(levels):
+                # Rays that meet this optical depth within this segment (not before it).
+                rows = torch.nonzero((cum[:, -1] >= hidden) & (od[live] < hidden)).squeeze(1)
+                if len(rows) == 0:
+                    continue
                 first = torch.argmax((cum[rows] >= hidden).to(torch.int8), 1)
                 before = torch.where(first > 0, cum[rows, (first - 1).clamp(min=0)], od[live[rows]])
                 after = cum[rows, first]
                 # Linear within the sample's own interval, which starts half a step before its midpoint.
                 frac = (hidden - before) / (after - before).clamp(min=1e-30)
-                t_hit = t[rows, first] - 0.5 * dt + frac * dt
-                out[idx[live[rows]]] = t_hit
+                out[li, idx[live[rows]]] = t[rows, first] - 0.5 * dt + frac * dt
+            done = cum[:, -1] >= deepest
             od[live] = cum[:, -1]
             base[live] = base[live] + segment * dt
             keep = ~done & (base[live] < stop[live])
             live = live[keep]
-    return out.reshape(h, w).float().numpy()
+    return out.reshape(len(levels), h, w).float().numpy()
 
 
 @torch.no_grad()

@@ -12,8 +12,8 @@ from pathlib import Path
 import torch
 
 from radiance.errors import RadianceError
-from radiance.mesh import (DEFAULT_CARVE, DEFAULT_HIDDEN, DEFAULT_THRESHOLD, FORMATS, MeshOptions, extract_mesh,
-                           parse_box, write_mesh)
+from radiance.mesh import (DEFAULT_CARVE, DEFAULT_FLAT_DEPTH, DEFAULT_HIDDEN, DEFAULT_THRESHOLD, FORMATS, MeshOptions,
+                           extract_mesh, parse_box, write_mesh)
 
 
 def _box(text: str):
@@ -53,6 +53,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-piece", type=float, default=MeshOptions.min_piece,
                    help=f"keep every piece with at least this fraction of the largest piece's surface area "
                         f"(default {MeshOptions.min_piece:g}; 1 = the largest only)")
+    p.add_argument("--flat-tops", action=argparse.BooleanOptionalAction, default=MeshOptions.flat_tops,
+                   help="put each horizontal face (a plate's, a seat's, a gear's face) on one plane, at the height "
+                        "where the training cameras see it (default off)")
+    p.add_argument("--flat-depth", type=float, default=DEFAULT_FLAT_DEPTH,
+                   help=f"optical depth along the cameras' rays where a flat top's plane lies "
+                        f"(default {DEFAULT_FLAT_DEPTH:g})")
+    p.add_argument("--flat-band", type=float, default=MeshOptions.flat_band,
+                   help=f"voxels from its plane a vertex may lie and be moved onto it (default {MeshOptions.flat_band:g})")
+    p.add_argument("--flat-area", type=float, default=MeshOptions.flat_area,
+                   help=f"least fraction of the surface a flat top needs (default {MeshOptions.flat_area:g})")
     p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations (default 0)")
     p.add_argument("--faces", type=int, help="decimate to about this many triangles")
     p.add_argument("--checkpoint", type=Path, help="mesh this checkpoint instead of the run's latest")
@@ -68,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     options = MeshOptions(resolution=args.resolution, threshold=args.threshold, hidden=args.hidden, box=args.box,
                           carve=args.carve or None, carve_views=args.carve_views, carve_agree=args.carve_agree,
                           silhouettes=args.silhouettes, silhouette_agree=args.silhouette_agree,
-                          min_piece=args.min_piece, smooth=args.smooth, faces=args.faces)
+                          min_piece=args.min_piece, flat_tops=args.flat_tops, flat_depth=args.flat_depth,
+                          flat_band=args.flat_band, flat_area=args.flat_area, smooth=args.smooth, faces=args.faces)
     mesh = extract_mesh(args.run, options, checkpoint=args.checkpoint)
     unit = write_mesh(mesh, args.out)
     scale = 1000.0 if unit == "mm" else 1.0
