@@ -99,3 +99,20 @@ def test_the_traced_graph_keeps_the_plain_ops() -> None:
         graph = str(traced.graph)
         assert "view_as_complex" not in graph and "index_select" in graph
         assert torch.allclose(traced(x), _reference(enc, x), atol=1e-6)
+
+
+def test_an_empty_batch_and_an_upstream_gradient_at_an_odd_offset() -> None:
+    enc = _encoding()
+    out = enc(torch.rand(0, 3))
+    out.sum().backward()
+    assert out.shape == (0, enc.n_output_dims) and float(enc.table.grad.abs().sum()) == 0.0
+    enc.table.grad = None
+    # A contiguous gradient one float into its storage cannot be viewed as complex pairs as it is.
+    x = _points(enc)[:50]
+    g = torch.randn(1 + 50 * enc.n_output_dims)[1:].view(50, enc.n_output_dims)
+    assert g.storage_offset() == 1 and g.is_contiguous()
+    enc(x).backward(g)
+    got = enc.table.grad.clone()
+    enc.table.grad = None
+    _reference(enc, x).backward(g)
+    assert float((got - enc.table.grad).abs().max()) <= 1e-6 * float(enc.table.grad.abs().max())

@@ -161,7 +161,7 @@ def _pairs(table: Tensor) -> Tensor | None:
     """Two features a row as one complex64 element (a view, no copy), or None for other tables:
     a gather or index_add of single 8-byte elements is 2-4x cheaper on CPU than one of 2-float
     rows, and complex addition adds the two floats exactly as float addition does."""
-    if table.dtype != torch.float32 or table.shape[1] != 2 or not table.is_contiguous():
+    if table.dtype != torch.float32 or table.shape[1] != 2 or not table.is_contiguous() or table.storage_offset() % 2:
         return None
     return torch.view_as_complex(table)
 
@@ -202,6 +202,7 @@ class _InterpolateGather(torch.autograd.Function):
         pairs = _pairs(grad)
         if pairs is not None:
             # (8, M) real times (M,) complex: each float of the pair times its corner's weight.
+            g = g if g.storage_offset() % 2 == 0 else g.clone()  # a complex view needs an even offset
             pairs.index_add_(0, idx.reshape(-1), (w * torch.view_as_complex(g)).reshape(-1))
         else:
             grad.index_add_(0, idx.reshape(-1), (w.unsqueeze(-1) * g).reshape(-1, f))
