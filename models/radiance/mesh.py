@@ -110,7 +110,7 @@ class MeshOptions:
     silhouettes: int = DEFAULT_SILHOUETTES
     silhouette_agree: int = DEFAULT_CARVE_AGREE
     min_piece: float = DEFAULT_MIN_PIECE
-    flat_tops: bool = False
+    flat_tops: bool = True
     flat_depth: float = DEFAULT_FLAT_DEPTH
     flat_band: float = DEFAULT_FLAT_BAND
     flat_area: float = DEFAULT_FLAT_AREA

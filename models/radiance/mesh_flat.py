@@ -238,6 +238,26 @@ def flatten_tops(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, b
             planes.append(Plane(height=height, area=float(patch_area[p]), vertices=int(moved.sum()),
                                 spread=float(q3 - q1), highest=float(z[flank].max() - height) if flank.any() else 0.0))
             out[moved, 2] = height
+            _keep_apart(out, moved, 1e-4 * band)
             if len(planes) >= max_planes:
                 break
     return out, planes
+
+
+def _keep_apart(vertices: np.ndarray, moved: np.ndarray, step: float) -> None:
+    """In place: a moved vertex that landed within `step` of another vertex (a wall's column of
+    them brought down onto the plane) goes 2 * step lower, until none is that close, so that a
+    format without shared vertices (STL, single precision), whose reader merges equal positions,
+    reads the same closed surface back."""
+    from scipy.spatial import cKDTree
+
+    for _ in range(8):
+        idx = np.flatnonzero(moved)
+        if len(idx) == 0:
+            return
+        near = cKDTree(vertices).query_ball_point(vertices[idx], r=step)
+        # Of each close pair the moved vertex with the higher index goes down.
+        crowded = [i for i, others in zip(idx, near) if any(j != i and (j < i or not moved[j]) for j in others)]
+        if not crowded:
+            return
+        vertices[crowded, 2] -= 2 * step

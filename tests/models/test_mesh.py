@@ -305,7 +305,7 @@ def test_bench_scores_a_mesh_of_a_tiny_synth_scan_against_the_gear(tmp_path, cap
     out = capsys.readouterr().out
     assert "| Chamfer mean mm |" in out and "F@1mm" in out and "watertight" in out
     assert "time per phase" in out
-    assert "| read run | grid | carving | levels | marching_cubes | cleanup | colours | total |" in out
+    assert "| read run | grid | carving | levels | marching_cubes | cleanup | flat_tops | colours | total |" in out
     result = json.loads((run / "bench" / "mesh.json").read_text())
     row = result["rows"][0]
     assert {"chamfer_mean_mm", "chamfer_p95_mm", "normal_consistency", "fscore_0.5mm", "fscore_1mm",

@@ -61,6 +61,11 @@ def test_a_wavy_lumpy_top_goes_onto_one_plane_and_the_walls_stay():
     assert np.all(np.abs(v[moved, 2] - plane.height) < 4 * VOXEL)
     out = trimesh.Trimesh(flat, f, process=False)
     assert out.is_watertight and out.volume == pytest.approx(tm.volume, rel=0.02)
+    # The walls' columns of vertices come down onto the plane apart: an STL, whose reader merges
+    # equal positions, reads the same closed surface back.
+    assert len(np.unique(flat, axis=0)) == len(flat)
+    back = trimesh.load(trimesh.util.wrap_as_stream(out.export(file_type="stl")), file_type="stl")
+    assert back.is_watertight and len(back.vertices) == len(flat)
 
 
 def test_a_post_rising_from_a_plate_keeps_its_base():
@@ -78,6 +83,18 @@ def test_a_post_rising_from_a_plate_keeps_its_base():
     assert wall.sum() > 50 and np.array_equal(flat[wall], v[wall])
     plate_top = (n[:, 2] > 0.9) & (np.abs(v[:, 2]) < 0.02) & (np.abs(v[:, :2]).max(1) < 0.37)
     assert np.ptp(flat[plate_top, 2]) < 1e-12
+
+
+def test_vertices_brought_onto_the_plane_together_are_kept_apart_for_stl():
+    from radiance.mesh_flat import _keep_apart
+
+    # A column of a wall's vertices, all brought down to z = 0.1, two of them a hair apart in x.
+    v = np.array([[0.3, 0.0, 0.1], [0.3, 0.0, 0.1], [0.3 + 1e-12, 0.0, 0.1], [0.3, 0.0, 0.1], [0.0, 0.0, 0.1]])
+    moved = np.array([False, True, True, True, True])
+    _keep_apart(v, moved, 1e-5)
+    assert v[0, 2] == 0.1 and v[4, 2] == 0.1  # the one that was there and a lone one stay
+    gaps = np.linalg.norm(v[:4, None] - v[None, :4], axis=2) + np.eye(4)
+    assert gaps.min() >= 1e-5 and np.all(v[:, 2] <= 0.1)
 
 
 def test_the_planes_height_comes_from_the_heights_given():
@@ -156,7 +173,7 @@ class LumpyBox(torch.nn.Module):
 def test_flat_tops_in_an_extraction_put_a_lumpy_top_on_the_plane_the_cameras_see():
     opts = MeshOptions(resolution=48, threshold=100.0, hidden=1e6, carve_views=13)
     cams = ring_cameras()
-    plain = mesh_from_field(LumpyBox(), SCENE, opts, name="box", cameras=cams)
+    plain = mesh_from_field(LumpyBox(), SCENE, replace(opts, flat_tops=False), name="box", cameras=cams)
     flat = mesh_from_field(LumpyBox(), SCENE, replace(opts, flat_tops=True), name="box", cameras=cams)
     voxel = flat.info["voxel"]
     assert plain.info["flat_tops"] is None and plain.vertices[:, 2].max() > TOP + 0.04

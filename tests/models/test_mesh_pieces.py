@@ -79,7 +79,7 @@ def test_the_default_keeps_the_part_and_times_each_phase_in_wall_and_cpu_seconds
     m = _mesh()
     info = m.info
     assert (info["pieces"], info["pieces_kept"]) == (3, 2) and _centres_kept(m) == [0, 1] and info["watertight"]
-    phases = ["grid", "levels", "marching_cubes", "cleanup", "colours"]
+    phases = ["grid", "levels", "marching_cubes", "cleanup", "flat_tops", "colours"]
     assert list(info["timing_s"]) == phases + ["total"] and list(info["cpu_s"]) == phases + ["total"]
     assert all(v >= 0 for v in info["timing_s"].values()) and info["cpu_s"]["total"] > 0
     assert info["timing_s"]["total"] == pytest.approx(sum(info["timing_s"][p] for p in phases), abs=0.01)

@@ -55,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"(default {MeshOptions.min_piece:g}; 1 = the largest only)")
     p.add_argument("--flat-tops", action=argparse.BooleanOptionalAction, default=MeshOptions.flat_tops,
                    help="put each horizontal face (a plate's, a seat's, a gear's face) on one plane, at the height "
-                        "where the training cameras see it (default off)")
+                        "where the training cameras see it (default on; --no-flat-tops: off)")
     p.add_argument("--flat-depth", type=float, default=DEFAULT_FLAT_DEPTH,
                    help=f"optical depth along the cameras' rays where a flat top's plane lies "
                         f"(default {DEFAULT_FLAT_DEPTH:g})")
