@@ -29,7 +29,9 @@ from radiance.renderers.raymarcher import (
     PointField,
     Raymarcher,
     RaymarcherConfig,
+    blend_points,
     ray_box,
+    rays_to_blend,
     rays_to_render,
     render_raymarcher,
     scene_tensors,
@@ -48,7 +50,9 @@ class FitConfig:
     teacher depth| (normalised units, foreground rays) + opacity_weight * BCE(opacity) +
     range_weight * (distance outside [near, far])^2 + window_weight * |window - the stretch that
     holds the teacher's light, padded by window_pad| (a pinball loss at window_reach: normalised
-    units, weighted by the teacher's opacity; when the Raymarcher has a window head). Gradients are clipped to clip_norm.
+    units, weighted by the teacher's opacity; when the Raymarcher has a window head) + blend_weight *
+    (the blend head's cross-entropy to the teacher's split of the light + 10 |its reach - where
+    the split's parts lie|, when it has one). Gradients are clipped to clip_norm.
 
     surface: "carved" (the feature volume's distance is to the surface the teacher rays carve) or
     "density" (to where the density crosses a threshold). colour: "copy" gives the Raymarcher its own
@@ -84,6 +88,7 @@ class FitConfig:
     window_weight: float = 4.0
     window_pad: float = 0.01
     window_reach: float = 0.9
+    blend_weight: float = 1.0
     clip_norm: float = 1.0
     surface: str = "carved"
     colour: str = "copy"
@@ -299,15 +304,22 @@ class Teacher:
     front: where the accumulated opacity first reaches FRONT_OPACITY (far where it never does):
     space in front of it is free. opacity: the ray's total. near, back: where the ray has lost
     WINDOW_QUANTILE and 1 - WINDOW_QUANTILE of its own light (far where it loses none): the stretch
-    that holds the light, what AVR's learned window is fitted to."""
+    that holds the light, what AVR's learned window is fitted to. front_share, back_share: the
+    share of the ray's light more than the split band in front of / behind the median depth;
+    front_at, back_at: where the light of each part lies on average (the median depth where a part
+    holds none): the split the Raymarcher's blend head is fitted to (teacher_from_weights)."""
 
     depth: Tensor
     front: Tensor
     opacity: Tensor
     near: Tensor
     back: Tensor
+    front_share: Tensor
+    back_share: Tensor
+    front_at: Tensor
+    back_at: Tensor
 
-    FIELDS = ("depth", "front", "opacity", "near", "back")
+    FIELDS = ("depth", "front", "opacity", "near", "back", "front_share", "back_share", "front_at", "back_at")
 
     def __getitem__(self, index: Tensor) -> "Teacher":
         return Teacher(*(getattr(self, k)[index] for k in self.FIELDS))
@@ -326,6 +338,9 @@ FRONT_OPACITY = 0.05
 # scored +0.16 dB on the glossy object and the gear where +/-0.08 around the march scored -1.27
 # and +0.10: the field spreads a glossy surface's light deep along the ray, a matte one's narrowly.
 WINDOW_QUANTILE = 0.02
+# The teacher's split of the light (Teacher.front_share ...): light within this many box sides of
+# the median depth is the march's point's; the rest is in front of it or behind it.
+BLEND_BAND = 0.02
 
 
 def uniform_weights(field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int) -> PackedWeights:
@@ -344,8 +359,11 @@ def uniform_weights(field: PointField, scene: SceneBox, origins: Tensor, directi
     return PackedWeights(weights.reshape(-1), t_starts.reshape(-1), t_ends.reshape(-1), rays, n)
 
 
-def teacher_from_weights(w: PackedWeights, far: float) -> Teacher:
-    """Median depth, front and opacity of each ray from its compositing weights."""
+def teacher_from_weights(w: PackedWeights, far: float, band: float | None = None) -> Teacher:
+    """Median depth, front and opacity of each ray from its compositing weights, and with `band`
+    (world units) the split of its light around the median depth: what lies more than band in
+    front of it and behind it (Teacher.front_share ...; without band, no light on either side).
+    The split costs ~8 s of CPU per million rays of 40 samples, so only a fit that uses it asks."""
     opacity = torch.zeros(w.n_rays, dtype=w.weights.dtype).index_add(0, w.ray_indices, w.weights)
     far_t = torch.full((w.n_rays,), float(far), dtype=w.weights.dtype)
     args = (w.weights, w.t_starts, w.t_ends, w.ray_indices, w.n_rays)
@@ -354,18 +372,31 @@ def teacher_from_weights(w: PackedWeights, far: float) -> Teacher:
     depth, front, near, back = depths_at_opacities_packed(*args, levels=levels, default=far_t)
     lit = opacity > 0
     depth, near, back = (torch.where(lit, x, far_t) for x in (depth, near, back))
-    return Teacher(depth, front, opacity, near, back)
+    if band is None:
+        none = torch.zeros_like(opacity)
+        return Teacher(depth, front, opacity, near, back, none, none, depth, depth)
+    mid = 0.5 * (w.t_starts + w.t_ends)
+    rel = mid - depth.index_select(0, w.ray_indices)
+    split = []
+    for part in (rel < -band, rel > band):
+        wp = torch.where(part, w.weights, torch.zeros_like(w.weights))
+        total = torch.zeros_like(opacity).index_add(0, w.ray_indices, wp)
+        at = torch.zeros_like(opacity).index_add(0, w.ray_indices, wp * mid)
+        split.append((total / torch.clamp(opacity, min=1e-10), torch.where(total > 1e-10, at / total.clamp(min=1e-10), depth)))
+    (front_share, front_at), (back_share, back_at) = split
+    return Teacher(depth, front, opacity, near, back, front_share, back_share, front_at, back_at)
 
 
 @torch.no_grad()
 def teacher_targets(
     field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int, background: Tensor,
-    chunk: int = 8192,
+    chunk: int = 8192, split: bool = False,
 ) -> Teacher:
     """The Teacher of each ray: what the march is supervised with and the feature volume is carved
     by. From the field's own renderer when it has one (`render_weights`: the same weights as the
     uniform baseline's at a fraction of the cost, so the fit can afford every training ray), else
-    from the uniform baseline with `samples`."""
+    from the uniform baseline with `samples`. `split`: with the split of the light around the
+    depth that a blend head is fitted to (teacher_from_weights)."""
     own = getattr(field, "render_weights", None)
     own = own if callable(own) else None
     t_start = time.monotonic()
@@ -373,7 +404,7 @@ def teacher_targets(
     for s in range(0, origins.shape[0], chunk):
         o, d = origins[s : s + chunk], directions[s : s + chunk]
         w = own(o, d, scene) if own else uniform_weights(field, scene, o, d, samples)
-        parts.append(teacher_from_weights(w, scene.far))
+        parts.append(teacher_from_weights(w, scene.far, band=BLEND_BAND * float(max(scene.size)) if split else None))
     source = "the field's own renderer" if own else f"{samples} uniform samples"
     log.info("teacher depth/opacity for %d rays (%s) in %.1fs", origins.shape[0], source, time.monotonic() - t_start)
     return Teacher.cat(parts)
@@ -410,6 +441,18 @@ def preview_loss(
         window = torch.sum(lit.unsqueeze(-1) * miss) / (lit.sum() + 1.0) / unit
         total = total + cfg.window_weight * window
         parts["window"] = window.item()
+    if "blend_logits" in out:
+        # The share of the light in front of / at / behind the point (soft cross-entropy) and
+        # where the two side parts lie (L1, weighted by each part's share), on lit rays.
+        lit = target * out["hit"].to(rgb.dtype)
+        side = torch.stack([teacher.front_share, teacher.back_share], dim=-1).clamp(0.0, 1.0)
+        want = torch.cat([side[:, :1], (1.0 - side.sum(-1, keepdim=True)).clamp(min=0.0), side[:, 1:]], dim=-1)
+        ce = -(want * torch.log_softmax(out["blend_logits"], dim=-1)).sum(-1)
+        at = torch.stack([teacher.depth - teacher.front_at, teacher.back_at - teacher.depth], dim=-1).clamp(min=0.0)
+        reach = (side * (out["blend_reach"] - at).abs()).sum(-1) / unit
+        blend = torch.sum(lit * (ce + 10.0 * reach)) / (lit.sum() + 1.0)
+        total = total + cfg.blend_weight * blend
+        parts["blend"] = blend.item()
     return total, parts
 
 
@@ -471,7 +514,8 @@ def fit_raymarcher(
 
         k = m if fit.teacher_rays <= 0 else min(m, fit.teacher_rays)  # the pool is in random order
         if seen is None:
-            seen = teacher_targets(field, scene, origins[:k], directions[:k], fit.teacher_samples, background)
+            seen = teacher_targets(field, scene, origins[:k], directions[:k], fit.teacher_samples, background,
+                                   split=marcher_config.blend_head)
         else:
             seen = seen[:k]
         lap("teacher_s")
@@ -500,7 +544,7 @@ def fit_raymarcher(
         for step in range(1, fit.iterations + 1):
             idx = torch.randint(0, k, (min(fit.batch, k),), generator=gen)
             out = render_raymarcher(field, marcher, origins[idx], directions[idx], background,
-                                    detach_point=colour is not None)
+                                    detach_point=colour is not None, blend=False)
             loss, parts = preview_loss(out, rgb[idx], seen[idx], scene, marcher.unit, fit)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -538,22 +582,43 @@ def polish_colour(
     if marcher.colour is None or fit.colour_iterations < 1:
         return {}
 
-    def reached(s: slice) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    blending = marcher.blend_head is not None
+
+    def reached(s: slice) -> tuple[Tensor, ...]:
         o, d = origins[s], directions[s]
         march = marcher.march(o, d)
-        _, index = rays_to_render(march, marcher.config.skip_below)
-        return (o + march["t"].unsqueeze(-1) * d)[index], march["opacity"][index], d[index], rgb[s][index]
+        keep, index = rays_to_render(march, marcher.config.skip_below)
+        points = o + march["t"].unsqueeze(-1) * d
+        # The rays that read three colours (rays_to_blend): their shares and side points, by
+        # ray in this chunk's kept list.
+        shares = torch.zeros(index.shape[0], 3)
+        sides = torch.zeros(index.shape[0], 2, 3)
+        blended = torch.zeros(index.shape[0], dtype=torch.bool)
+        if blending:
+            all_shares, b_index = rays_to_blend(march, keep, marcher.config.blend_min)
+            pos = torch.full((o.shape[0],), -1, dtype=torch.int64)
+            pos[index] = torch.arange(index.shape[0])
+            at = pos[b_index]
+            shares[at] = all_shares[b_index]
+            sides[at] = blend_points(march, o, d, b_index)
+            blended[at] = True
+        return (points[index], march["opacity"][index], d[index], rgb[s][index], shares, sides, blended)
 
     t_start = time.monotonic()
     with torch.no_grad():
         parts = list(_chunked(reached, origins.shape[0], chunk))
-    points, opacity, dirs, target = (torch.cat(x) for x in zip(*parts))
+    points, opacity, dirs, target, shares, sides, blended = (torch.cat(x) for x in zip(*parts))
     m = points.shape[0]
+    # Each kept ray's row among the blended ones (-1: one colour).
+    b_rows = torch.nonzero(blended).reshape(-1)
+    b_pos = torch.full((m,), -1, dtype=torch.int64)
+    b_pos[b_rows] = torch.arange(b_rows.shape[0])
+    shares, sides = shares[b_rows], sides[b_rows]
     if m == 0:
         log.warning("colour polish: the march finds nothing on any fit ray; skipped")
         return {}
-    log.info("colour polish: %d of %d fit rays reach the field (%.1fs)", m, origins.shape[0],
-             time.monotonic() - t_start)
+    log.info("colour polish: %d of %d fit rays reach the field, %d of them blend three colours (%.1fs)", m,
+             origins.shape[0], b_rows.shape[0], time.monotonic() - t_start)
     colour = marcher.colour
     for p in colour.parameters():  # the copy is the Raymarcher's own: all of it trains
         p.requires_grad_(True)
@@ -565,10 +630,23 @@ def polish_colour(
     for step in range(1, fit.colour_iterations + 1):
         idx = torch.randint(0, m, (min(fit.colour_batch, m),), generator=gen)
         at = points[idx]
+        shift = None
         if fit.colour_jitter > 0:  # along the ray, as the march's depth varies between views
             shift = fit.colour_jitter * marcher.unit * torch.randn(at.shape[0], 1, generator=gen)
             at = at + shift * dirs[idx]
         _, c = colour.query(at, dirs[idx])
+        rows = torch.nonzero(b_pos[idx] >= 0).reshape(-1)
+        if rows.shape[0]:  # the blended rays of the batch: their two side colours too
+            bi = b_pos[idx[rows]]
+            side_at = sides[bi]
+            d_rows = dirs[idx[rows]]
+            if shift is not None:
+                side_at = side_at + (shift[rows] * d_rows).unsqueeze(1)
+            nb = rows.shape[0]
+            _, cs = colour.query(side_at.reshape(2 * nb, 3), d_rows.unsqueeze(1).expand(nb, 2, 3).reshape(2 * nb, 3))
+            cs = cs.reshape(nb, 2, 3)
+            w = shares[bi]
+            c = c.index_copy(0, rows, w[:, 0:1] * cs[:, 0] + w[:, 1:2] * c[rows] + w[:, 2:3] * cs[:, 1])
         op = opacity[idx].unsqueeze(-1)
         loss = torch.mean((op * c + (1.0 - op) * bg - target[idx]) ** 2)
         opt.zero_grad(set_to_none=True)
@@ -604,7 +682,7 @@ def load_raymarcher(path: Path, field: PointField | None = None) -> tuple[Raymar
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         # A fit from before the window head had none: it loads as it was fitted.
-        config = RaymarcherConfig(**{"window_head": False, **ckpt["config"]})
+        config = RaymarcherConfig(**{"window_head": False, "blend_head": False, **ckpt["config"]})
         scene = SceneBox.from_dict(ckpt["scene"])
         r = config.grid
         volume = FeatureVolume(scene, r, torch.zeros(r**3), torch.zeros(r**3), learned=config.learned,

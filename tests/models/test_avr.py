@@ -138,3 +138,31 @@ def test_the_learned_window_holds_the_light_where_the_field_puts_it(sphere_field
     assert lost < 0.02, lost
     assert _psnr(learned["rgb"], dense["rgb"]) > _psnr(fixed["rgb"], dense["rgb"]) + 1.0
 
+
+
+def test_the_fill_takes_the_raymarchers_blended_colour_where_its_rays_blend(sphere_field):
+    """A march whose blend head blends every ray: a window that holds nothing is filled with the
+    Raymarcher's three-read colour (fill_blend), or its one read at the point without it."""
+    from radiance.distill import build_feature_volume
+    from radiance.renderers.raymarcher import Raymarcher, RaymarcherConfig, render_raymarcher
+
+    cfg = RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True)
+    marcher = Raymarcher(SCENE, build_feature_volume(sphere_field, SCENE, cfg), cfg).eval()
+    with torch.no_grad():  # a third of the light in front, at the point and behind, 0.2 box sides off
+        last = marcher.blend_head[2]
+        last.weight.zero_()
+        last.bias[:3].zero_()
+        last.bias[3:].fill_(math.log(math.expm1(2.0)))
+    o, d, _ = orbit_rays(1, 32, 24, seed=13)
+    bg = torch.ones(3)
+    narrow = dict(samples=2, delta=1e-6, window="fixed")
+    with torch.no_grad():
+        blended = render_raymarcher(sphere_field, marcher, o, d, bg)
+        single = render_raymarcher(sphere_field, marcher, o, d, bg, blend=False)
+        fill_b = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow))
+        fill_1 = render_avr(sphere_field, marcher, o, d, bg, AVRConfig(**narrow, fill_blend=False))
+    fg = blended["opacity"] > 0.05  # rays the march finds something on (an untrained opacity: ~0.5)
+    assert int(fg.sum()) > 20
+    assert (blended["rgb"][fg] - single["rgb"][fg]).abs().max() > 0.05
+    assert torch.allclose(fill_b["rgb"][fg], blended["rgb"][fg], atol=2e-3)
+    assert torch.allclose(fill_1["rgb"][fg], single["rgb"][fg], atol=2e-3)

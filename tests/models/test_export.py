@@ -216,3 +216,42 @@ def test_a_bad_avr_or_teacher_option_is_refused_before_any_work(tmp_path, capsys
         assert main(["export", str(tmp_path), *args]) != 0
         err = capsys.readouterr().err
         assert words in err and "not a run directory" not in err and "Traceback" not in err, err
+
+
+def test_a_raymarcher_whose_rays_blend_three_colours_exports_a_graph_that_matches_torch(sphere_field, tmp_path):
+    """The blend head's rays (rays_to_blend) are a second data-dependent subset inside the skip's:
+    a march whose head blends some rays and not others, its graph against torch."""
+    import math
+
+    from radiance.distill import build_feature_volume
+    from radiance.export import PreviewSpec, RaymarcherGraph, export_previews
+    from radiance.renderers.raymarcher import Raymarcher, RaymarcherConfig, rays_to_blend
+
+    torch.manual_seed(0)
+    cfg = RaymarcherConfig(hidden=8, steps=3, grid=16, blend_head=True)
+    marcher = Raymarcher(SCENE, build_feature_volume(sphere_field, SCENE, cfg), cfg).eval()
+    with torch.no_grad():  # shares that vary with the ray, about half of them over blend_min
+        last = marcher.blend_head[2]
+        last.weight.normal_(0.0, 1.5)
+        last.bias.zero_()
+        last.bias[3:].fill_(math.log(math.expm1(1.5)))
+        o, d = _random_rays(600, 5)
+        logits = marcher.march(o, d)["blend_logits"]
+        # The centre's bias at which a ray's two side shares make blend_min: its median over rays.
+        need = torch.logsumexp(logits[:, [0, 2]], dim=-1) + math.log((1.0 - cfg.blend_min) / cfg.blend_min) - logits[:, 1]
+        last.bias[1] = need.median()
+    spec = PreviewSpec(sphere_field, marcher, SCENE, (1.0, 1.0, 1.0), volume_samples=16,
+                       info={"camera": {"centre": [0.0, 0.0, 0.0], "radius": 3.0, "elevation_deg": 25.0,
+                                        "fov_x_deg": 55.0, "width": 40, "height": 30, "up": [0.0, 0.0, 1.0]}})
+    path = export_previews(spec, tmp_path / "onnx", renderers=("raymarcher",))["raymarcher"]
+    graph = RaymarcherGraph(sphere_field, marcher, torch.ones(3)).eval()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        m = marcher.march(o, d)
+        _, blended = rays_to_blend(m, m["hit"] & (m["opacity"] >= cfg.skip_below), cfg.blend_min)
+        want = graph(o, d)
+    n_hit = int(m["hit"].sum())
+    assert 0.1 * n_hit < blended.shape[0] < 0.9 * n_hit, (blended.shape[0], n_hit)
+    got = sess.run(None, {"origins": o.numpy(), "directions": d.numpy()})
+    np.testing.assert_allclose(got[0], want[0].numpy(), rtol=0, atol=TOL)
+    np.testing.assert_allclose(got[1] / SCENE.far, want[1].numpy() / SCENE.far, rtol=0, atol=TOL)

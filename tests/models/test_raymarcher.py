@@ -374,3 +374,116 @@ def test_the_teacher_renders_only_teacher_rays_of_the_pool(monkeypatch):
                             colour_iterations=2, colour_batch=64)
     distill.fit_raymarcher(field, SCENE, o, d, torch.rand(o.shape[0], 3), torch.ones(3), small_marcher_config(), fit)
     assert seen_counts == [100] and polished == [384]
+
+
+class _RedPlateBeforeBlueWall(_PlateBeforeWall):
+    """The plate before the wall, each with its own colour (a ray's colour blends the two), the
+    plate's density `plate` (12: about half the light)."""
+
+    def __init__(self, plate: float = 12.0) -> None:
+        super().__init__()
+        self.plate = plate
+
+    def density(self, points: torch.Tensor) -> torch.Tensor:
+        x = points[:, 0]
+        return ((x - 0.3).abs() < 0.03).float() * self.plate + (x < -0.4).float() * 200.0
+
+    def query(self, points: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = points[:, 0:1]
+        red, blue = torch.tensor([0.9, 0.1, 0.1]), torch.tensor([0.1, 0.1, 0.9])
+        return self.density(points), torch.where(x > 0.0, red, blue)
+
+
+@pytest.mark.parametrize("plate", (8.0, 20.0))
+def test_the_teacher_splits_each_rays_light_around_its_median_depth(plate):
+    from radiance.distill import teacher_targets
+
+    field, (o, d) = _RedPlateBeforeBlueWall(plate), _rays_along_minus_x()
+    seen = teacher_targets(field, SCENE, o, d, 512, torch.ones(3), split=True)
+    plate_light = 1.0 - math.exp(-plate * 0.06)
+    x_depth = o[:, 0] - seen.depth
+    if plate_light < 0.5:  # the median on the wall: the plate's light lies in front, on the plate
+        assert bool((x_depth < -0.39).all()), x_depth
+        assert bool(((seen.front_share - plate_light).abs() < 0.03).all()), seen.front_share
+        assert bool(((o[:, 0] - seen.front_at - 0.3).abs() < 0.02).all())
+        assert bool((seen.back_share < 0.01).all())
+    else:  # the median on the plate: the wall's light lies behind it, at the wall's face
+        assert bool(((x_depth - 0.3).abs() < 0.04).all()), x_depth
+        assert bool(((seen.back_share - (1.0 - plate_light)).abs() < 0.05).all()), seen.back_share
+        assert bool(((o[:, 0] - seen.back_at + 0.41).abs() < 0.03).all())
+    assert bool((seen.front_share + seen.back_share <= 1.0 + 1e-5).all())
+    plain = teacher_targets(field, SCENE, o, d, 512, torch.ones(3))  # no split asked: none computed
+    assert torch.equal(plain.depth, seen.depth) and not bool(plain.front_share.any() or plain.back_share.any())
+
+
+def _blending_marcher(field, cfg=None):
+    from radiance.renderers.raymarcher import RaymarcherConfig
+
+    cfg = cfg or RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True)
+    marcher = Raymarcher(SCENE, build_feature_volume(field, SCENE, cfg), cfg).eval()
+    with torch.no_grad():  # a third of the light in front, at the point and behind, 0.2 box sides off
+        last = marcher.blend_head[2]
+        last.weight.zero_()
+        last.bias[:3].zero_()
+        last.bias[3:].fill_(math.log(math.expm1(0.2 / 0.1)))
+    return marcher
+
+
+def test_an_untrained_blend_head_reads_one_colour_and_a_blending_one_mixes_three_reads(sphere_field):
+    from radiance.renderers.raymarcher import RaymarcherConfig
+
+    cfg = RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True)
+    assert not RaymarcherConfig().blend_head  # opt-in
+    o, d, _ = orbit_rays(1, 24, 16, seed=3)
+    bg = torch.ones(3)
+    fresh = Raymarcher(SCENE, build_feature_volume(sphere_field, SCENE, cfg), cfg).eval()
+    with torch.no_grad():
+        one = render_raymarcher(sphere_field, fresh, o, d, bg, blend=False)
+        assert torch.equal(render_raymarcher(sphere_field, fresh, o, d, bg)["rgb"], one["rgb"])
+        marcher = _blending_marcher(sphere_field, cfg)
+        out = render_raymarcher(sphere_field, marcher, o, d, bg)
+        m = marcher.march(o, d)
+        reach = m["blend_reach"]
+        assert torch.allclose(reach, torch.full_like(reach, 0.2 * marcher.unit), rtol=1e-4)
+        t_f = torch.maximum(m["t"] - reach[:, 0], m["t0"])
+        t_b = torch.minimum(m["t"] + reach[:, 1], m["t1"])
+        cols = [sphere_field.query(o + t.unsqueeze(-1) * d, d)[1] for t in (t_f, m["t"], t_b)]
+        op = m["opacity"].unsqueeze(-1)
+        want = torch.where(m["hit"].unsqueeze(-1), op * sum(cols) / 3.0 + (1.0 - op) * bg, bg)
+        assert torch.allclose(out["rgb"], want, atol=1e-6)
+        assert (out["rgb"] - one["rgb"]).abs().max() > 0.05  # the blend changed something
+        skipped = render_raymarcher(sphere_field, marcher, o, d, bg, skip_empty=True)
+        kept = skipped["opacity"] > 0
+        assert torch.allclose(skipped["rgb"][kept], out["rgb"][kept], atol=1e-6)
+
+
+def test_the_blend_head_learns_the_teachers_split_and_the_polish_blends_the_colours():
+    """A plate before a wall of another colour: the fitted head says how the light is shared and
+    where; the colour polish then fits the copy's three reads, and the render lands near the truth."""
+    from radiance.distill import FitConfig, fit_raymarcher, teacher_targets
+    from radiance.renderers.raymarcher import RaymarcherConfig
+
+    torch.manual_seed(0)
+    field = _RedPlateBeforeBlueWall(8.0)
+    o, d = _rays_along_minus_x(1024)
+    bg = torch.ones(3)
+    with torch.no_grad():
+        rgb = render_volume_uniform(field, SCENE, o, d, 256, bg)["rgb"]
+    cfg = RaymarcherConfig(hidden=8, steps=4, grid=16, blend_head=True)
+    marcher, parts = fit_raymarcher(field, SCENE, o, d, rgb, bg, cfg,
+                                    FitConfig(iterations=120, batch=256, pool=1024, teacher_samples=256,
+                                              colour="shared", colour_iterations=0, lr=2e-2))
+    assert "blend" in parts
+    seen = teacher_targets(field, SCENE, o, d, 256, bg, split=True)
+    with torch.no_grad():
+        m = marcher.march(o, d)
+        shares = torch.softmax(m["blend_logits"], dim=-1)
+    side = shares[:, 0] + shares[:, 2]
+    want = seen.front_share + seen.back_share
+    assert float((side - want).abs().mean()) < 0.15, (side.mean(), want.mean())
+    assert bool((side > cfg.blend_min).float().mean() > 0.8)  # nearly every ray here blends
+    with torch.no_grad():
+        blended = render_raymarcher(field, marcher, o, d, bg)["rgb"]
+        single = render_raymarcher(field, marcher, o, d, bg, blend=False)["rgb"]
+    err_b, err_s = ((blended - rgb) ** 2).mean(), ((single - rgb) ** 2).mean()
+    assert err_b < 0.5 * err_s, (err_b, err_s)

@@ -12,7 +12,15 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
-from radiance.renderers.raymarcher import PointField, Raymarcher, ray_box, rays_to_render, scatter_rays, scene_tensors
+from radiance.renderers.raymarcher import (
+    PointField,
+    Raymarcher,
+    blend_colours,
+    ray_box,
+    rays_to_render,
+    scatter_rays,
+    scene_tensors,
+)
 from radiance.renderers.volume import composite_dense
 from radiance.scene import SceneBox
 
@@ -37,7 +45,9 @@ class AVRConfig:
     Torch, 3 held-out views at 160x120, dPSNR against the 96-sample baseline: cup -3.88 -> -0.13,
     spokes -0.67 -> -0.02, gear +0.04 -> +0.10; adding the whole gap in the Raymarcher's colour
     instead (no blend) gave -0.77, -0.29, -0.73 (README, Previews). One more field evaluation per
-    ray (the colour copy's).
+    ray (the colour copy's). fill_blend: the fill's colour is the Raymarcher's as it renders it,
+    three reads blended on the rays its blend head blends (RaymarcherConfig.blend_head), one read
+    elsewhere.
 
     window: "learned" renders the stretch the march says holds the light (its window head: how
     far in front of and behind its depth), "fixed" +/-delta. A Raymarcher without a window head
@@ -50,7 +60,11 @@ class AVRConfig:
     spreads a ray's light over more than 16 samples can hold (the cup's pale turntable, rendered
     as fog along the whole ray), a shorter window and the fill do better than a window over all
     of it. Torch, 3 held-out views at 160x120, on the same fits: glossy -0.66 dB unlimited, -0.44
-    at 0.12, -0.58 at 0.10, -1.16 fixed +/-0.08; cup -0.88, -0.14, -0.14, -0.23.
+    at 0.12, -0.58 at 0.10, -1.16 fixed +/-0.08; cup -0.88, -0.14, -0.14, -0.23. On the
+    family's later fits, 0.16 against 0.12 (torch, same views): glossy -0.46 -> -0.37 dB at
+    160x120 and -0.68 -> -0.48 at 320x240, where the field spreads the sphere's light behind its
+    surface; cup -0.18 -> -0.20 and -0.13 -> -0.14; gear +0.08 -> +0.04 and -0.03 -> -0.05;
+    assembly -0.22 -> -0.19 at 160x120 (README, Previews).
 
     Evenly spaced over the window, not finest at the depth: with half the samples on each side,
     spaced as |u|^1.5 toward the ends, the glossy object went from -0.90 to -0.33 dB, but the
@@ -60,7 +74,8 @@ class AVRConfig:
     delta: float = 0.08
     fill: bool = True
     window: str = "learned"
-    reach: float = 0.12
+    reach: float = 0.16
+    fill_blend: bool = True
 
     def __post_init__(self) -> None:
         if self.window not in ("learned", "fixed"):
@@ -143,6 +158,12 @@ def render_avr(
         if config.fill:
             colour = marcher.colour if marcher.colour is not None else field
             _, c_march = colour.query(o + pick(m["t"]).unsqueeze(-1) * d, d)
+            if config.fill_blend and "blend_logits" in m:
+                # The Raymarcher's colour as it renders it: three reads on the rays that blend,
+                # so the light the window misses behind an edge is what lies behind it.
+                sub = {k: pick(m[k]) for k in ("t", "t0", "t1", "blend_logits", "blend_reach")}
+                c_march = blend_colours(colour, sub, o, d, c_march, torch.ones_like(sub["t"], dtype=torch.bool),
+                                        marcher.config.blend_min)
             expected = pick(m["opacity"])
             share = torch.clamp((expected - out["opacity"]) / torch.clamp(expected, min=1e-3), 0.0, 1.0)
             keep = (1.0 - share).unsqueeze(-1)

@@ -164,7 +164,22 @@ class RaymarcherConfig:
     window_head: the march also says where along the ray the light lies, as how far in front of
     and behind its depth (`window`, world units, at least window_min normalised units each way),
     from the same inputs as the opacity (detached: fitting it leaves the march alone); AVR renders
-    that stretch instead of a fixed one. It starts at +/-window_init."""
+    that stretch instead of a fixed one. It starts at +/-window_init.
+    blend_head: the march also says how the ray's light is shared between the point it ends at
+    (within a narrow band around it, distill.BLEND_BAND), what lies in front of that and what lies behind
+    it, and how far in front and behind those two parts' light sits (a small MLP on the same
+    detached inputs as the window, fitted to the teacher's split of the light around its depth).
+    A ray whose two side parts hold at least blend_min of its light reads its colour at those two
+    points as well and blends the three by the shares: the rays that graze an edge, where the
+    field renders part of the near surface and part of what is behind it, which one colour at one
+    point cannot be (the glossy object's dark sphere over its pale turntable lost the Raymarcher
+    1.2 of its 1.6 dB at 320x240 on the sphere's outline, 2 % of the pixels). Every other ray
+    reads one colour, as without the head. It starts below blend_min everywhere. Off by default:
+    on the glossy object (refit, torch on the 3 held-out views) it took the Raymarcher from -0.95
+    to -1.41 dB at 160x120 and from -1.62 to -1.74 at 320x240 (AVR, whose fill takes the blended
+    colour: -0.46 to -0.39, -0.68 to -0.63), with half the rays blending at blend_min 0.1 and the
+    colour polish twice as long; with teacher-given shares and points, on the sphere's outline
+    only, the same three reads halved the outline's error (README, Previews)."""
 
     hidden: int = 8
     steps: int = 10
@@ -178,6 +193,9 @@ class RaymarcherConfig:
     window_head: bool = True
     window_min: float = 0.01
     window_init: float = 0.08
+    blend_head: bool = False
+    blend_min: float = 0.1
+    blend_hidden: int = 16
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -223,6 +241,16 @@ class Raymarcher(nn.Module):
                 self.window_head.weight.zero_()
                 x = max(config.window_init - config.window_min, 1e-3)
                 self.window_head.bias.fill_(math.log(math.expm1(x / _WINDOW_SCALE)))
+        self.blend_head = None
+        if config.blend_head:
+            n_sum = config.hidden + volume.channels + 2
+            self.blend_head = nn.Sequential(nn.Linear(n_sum, config.blend_hidden), nn.ReLU(),
+                                            nn.Linear(config.blend_hidden, 5))
+            with torch.no_grad():  # all light at the point (side shares ~2 % each), reaches ~0.05
+                last = self.blend_head[2]
+                last.weight.mul_(0.1)
+                last.bias.copy_(torch.tensor([0.0, 4.0, 0.0, 0.0, 0.0]))
+                last.bias[3:].fill_(math.log(math.expm1(0.05 / _WINDOW_SCALE)))
         # Network inputs in normalised units: log density / 10, distance / box side; learned as is.
         if config.bounded and not volume.has_clearance:
             raise ValueError("a bounded march needs a feature volume with a clearance channel")
@@ -285,6 +313,10 @@ class Raymarcher(nn.Module):
             # through the shared state (the cup's Raymarcher lost 0.6 dB).
             reach = _WINDOW_SCALE * nn.functional.softplus(self.window_head(summary.detach())) + self.config.window_min
             out["window"] = reach * self.unit  # (N, 2): in front of t, behind it
+        if self.blend_head is not None:
+            b = self.blend_head(summary.detach())
+            out["blend_logits"] = b[:, :3]  # (N, 3): light in front of t, at t, behind it
+            out["blend_reach"] = _WINDOW_SCALE * nn.functional.softplus(b[:, 3:]) * self.unit  # (N, 2) world
         return out
 
 
@@ -301,16 +333,52 @@ def scatter_rays(values: Tensor, index: Tensor, fill: Tensor) -> Tensor:
     return fill.index_copy(0, index, values)
 
 
+def rays_to_blend(march: dict[str, Tensor], keep: Tensor, blend_min: float) -> tuple[Tensor, Tensor]:
+    """(shares (N, 3) of the light in front of the march's point, at it and behind it; indices
+    (B,) of the `keep` rays whose two side shares reach blend_min, the ones that read three colours)."""
+    shares = torch.softmax(march["blend_logits"], dim=-1)
+    side = shares[:, 0] + shares[:, 2]
+    return shares, torch.nonzero(keep & (side >= blend_min)).reshape(-1)
+
+
+def blend_points(march: dict[str, Tensor], origins: Tensor, directions: Tensor, index: Tensor) -> Tensor:
+    """(B, 2, 3): the points in front of and behind the march's point where rays `index` read
+    their side colours, within the ray's box span."""
+    t = march["t"].index_select(0, index)
+    reach = march["blend_reach"].index_select(0, index)
+    t_front = torch.maximum(t - reach[:, 0], march["t0"].index_select(0, index))
+    t_back = torch.minimum(t + reach[:, 1], march["t1"].index_select(0, index))
+    ts = torch.stack([t_front, t_back], dim=-1)  # (B, 2)
+    o, d = origins.index_select(0, index), directions.index_select(0, index)
+    return o.unsqueeze(1) + ts.unsqueeze(-1) * d.unsqueeze(1)
+
+
+def blend_colours(colour_field: PointField, march: dict[str, Tensor], origins: Tensor, directions: Tensor,
+                  rgb_point: Tensor, keep: Tensor, blend_min: float) -> Tensor:
+    """rgb_point (N, 3) with the rays_to_blend rows replaced by the share-weighted colours at the
+    front point, the march's point and the back point (one field evaluation of 2B points)."""
+    shares, index = rays_to_blend(march, keep, blend_min)
+    b = index.shape[0]
+    pts = blend_points(march, origins, directions, index)
+    d = directions.index_select(0, index)
+    _, side = colour_field.query(pts.reshape(2 * b, 3), d.unsqueeze(1).expand(b, 2, 3).reshape(2 * b, 3))
+    side = side.reshape(b, 2, 3)
+    s = shares.index_select(0, index)
+    mixed = s[:, 0:1] * side[:, 0] + s[:, 1:2] * rgb_point.index_select(0, index) + s[:, 2:3] * side[:, 1]
+    return rgb_point.index_copy(0, index, mixed)
+
+
 def render_raymarcher(
     field: PointField, marcher: Raymarcher, origins: Tensor, directions: Tensor, background: Tensor,
-    detach_point: bool = False, skip_empty: bool = False,
+    detach_point: bool = False, skip_empty: bool = False, blend: bool = True,
 ) -> dict[str, Tensor]:
     """March, then one full-field evaluation at the final point (in the marcher's own colour copy
     of the field if it has one): rgb (N, 3), depth (N,) (far for rays that miss the box or are
     skipped), opacity (N,), plus the march's t and t_raw for the fit's losses. `detach_point` keeps
     the image loss from moving the final point (the fit supervises depth on its own). `skip_empty`
     evaluates the field only on rays_to_render (the exported graph does; the fit does not, so
-    every ray's opacity gets its gradient)."""
+    every ray's opacity gets its gradient). `blend` (with a blend head) reads the rays_to_blend
+    three colours (blend_colours); the march's fit leaves it off."""
     m = marcher.march(origins, directions)
     t_point = m["t"].detach() if detach_point else m["t"]
     colour_field = marcher.colour if marcher.colour is not None else field
@@ -324,11 +392,15 @@ def render_raymarcher(
         depth = torch.where(keep, m["t"], far)
     else:
         _, rgb_point = colour_field.query(points, directions)
+        keep = m["hit"]
         opacity = m["opacity"]
         depth = torch.where(m["hit"], m["t"], far)
+    if blend and "blend_logits" in m:
+        rgb_point = blend_colours(colour_field, m, origins, directions, rgb_point, keep, marcher.config.blend_min)
     op = opacity.unsqueeze(-1)
     rgb = op * rgb_point + (1.0 - op) * background
     out = {"rgb": rgb, "depth": depth, "opacity": opacity, "t": m["t"], "t_raw": m["t_raw"], "hit": m["hit"]}
-    if "window" in m:
-        out["window"] = m["window"]
+    for k in ("window", "blend_logits", "blend_reach"):
+        if k in m:
+            out[k] = m[k]
     return out
