@@ -179,7 +179,7 @@ class RaymarcherConfig:
     to -1.41 dB at 160x120 and from -1.62 to -1.74 at 320x240 (AVR, whose fill takes the blended
     colour: -0.46 to -0.39, -0.68 to -0.63), with half the rays blending at blend_min 0.1 and the
     colour polish twice as long; with teacher-given shares and points, on the sphere's outline
-    only, the same three reads halved the outline's error (README, Previews)."""
+    only, the same three reads cut the outline's error by 40 % (README, Previews)."""
 
     hidden: int = 8
     steps: int = 10
