@@ -25,7 +25,9 @@ def test_soak_kills_hostd_during_training_and_the_job_resumes_to_done(tmp_path):
     assert r["faults"] == {"train_kill9": 1} and r["hostd_starts"] == 2, r
     assert r["recovery_s"]["train_kill9"]["n"] == 1, r  # the killed stage ended done
     assert r["training"] == {"jobs": 1, "verified": 1, "children_outlived": 0, "kills_unfired": []}, r
-    assert r["jobs"] == {"done": 1} and r["unfinished"] == 0, r
+    # How many capture-only jobs start before the fault phase ends is the machine's speed (one
+    # on a loaded machine, two idle); every one of them must end done.
+    assert set(r["jobs"]) == {"done"} and r["jobs"]["done"] >= 1 and r["unfinished"] == 0, r
     assert (r["lost"], r["duplicated"], r["inconsistent"], r["bad_datasets"]) == (0, 0, 0, 0), r
     assert (r["temp_files"], r["orphans"]) == (0, 0), r
     assert r["notes"] == [] and r["problems"] == [] and r["ok"], r
