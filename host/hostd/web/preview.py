@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from hostd.dataset import sha256_file
 from hostd.errors import HostdError
 
 RENDERERS = ("raymarcher", "avr", "volume")
@@ -73,14 +74,6 @@ def check_threads(threads: Any, what: str = "preview threads") -> int:
     return threads
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def open_session(path: Path, threads: int, cache_dir: Path | None = None) -> tuple[Any, str]:
     """An onnxruntime session of the graph at `path`, and how it was opened ("optimised",
     "cached" or "optimised, cached"). With `cache_dir`, the graph as onnxruntime optimised it is
@@ -96,7 +89,7 @@ def open_session(path: Path, threads: int, cache_dir: Path | None = None) -> tup
         return ort.InferenceSession(str(path), session_options(threads), providers=providers), "optimised"
     stem = f"{path.stem}-{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]}"
     cached, note = cache_dir / f"{stem}.onnx", cache_dir / f"{stem}.json"
-    want = {"format": CACHE_FORMAT, "onnxruntime": ort.__version__, "sha256": file_sha256(path)}
+    want = {"format": CACHE_FORMAT, "onnxruntime": ort.__version__, "sha256": sha256_file(path)}
     try:
         have = json.loads(note.read_text())
     except (OSError, ValueError):
