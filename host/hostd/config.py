@@ -203,6 +203,10 @@ class PipelineConfig:
     poses_intrinsics: str = "focal"
 
 
+# onnxruntime intra-op threads a preview session may have (config key and web.preview alike).
+PREVIEW_THREADS = (1, 64)
+
+
 @dataclass
 class HttpConfig:
     """The web page (hostd.web): ``listen = "host:port"``, ``""`` for none. Any address but
@@ -375,8 +379,9 @@ def check(config: Config) -> Config:
     elif config.broker.tls_ca:
         raise ConfigError("broker.tls_ca is for a broker someone else runs (broker.url = \"host:port\"); "
                           "the embedded broker listens on loopback without TLS")
-    if not 1 <= config.http.preview_threads <= 64:
-        raise ConfigError(f"http.preview_threads {config.http.preview_threads} must be 1-64")
+    lo, hi = PREVIEW_THREADS
+    if not lo <= config.http.preview_threads <= hi:
+        raise ConfigError(f"http.preview_threads {config.http.preview_threads} must be {lo}-{hi}")
     if config.http.enabled:
         host, _ = config.http.host_port()
         if not is_loopback(host) and not config.http.token_file:

@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from hostd.config import PREVIEW_THREADS
 from hostd.dataset import sha256_file
 from hostd.errors import HostdError
 
@@ -37,7 +38,6 @@ class PreviewError(HostdError):
     """A run whose previews cannot be shown; the message says which file and why."""
 
 
-THREADS_RANGE = (1, 64)
 # The first pass of a frame renders every COARSE-th pixel of every COARSE-th row; the rest are
 # rendered only near a first-pass pixel that is not background (see Renderer.frame).
 COARSE = 4
@@ -68,7 +68,7 @@ def session_options(threads: int, optimized: Path | None = None, optimize: bool 
 
 
 def check_threads(threads: Any, what: str = "preview threads") -> int:
-    lo, hi = THREADS_RANGE
+    lo, hi = PREVIEW_THREADS
     if isinstance(threads, bool) or not isinstance(threads, int) or not lo <= threads <= hi:
         raise PreviewError(f"{what} must be a whole number {lo}-{hi}, got {threads!r}")
     return threads
