@@ -24,6 +24,7 @@ from torch import Tensor
 
 from radiance.atomic import atomic_write_bytes
 from radiance.errors import RadianceError
+from radiance.mesh_flat import face_areas
 
 log = logging.getLogger(__name__)
 
@@ -409,9 +410,7 @@ def keep_pieces(vertices: np.ndarray, faces: np.ndarray, min_piece: float
     cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
     count, label = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
     face_label = label[faces[:, 0]]
-    tri = vertices[faces]
-    area = np.bincount(face_label, weights=0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
-                                                                  axis=1), minlength=count)
+    area = np.bincount(face_label, weights=face_areas(vertices, faces), minlength=count)
     chosen = area >= min_piece * area.max()
     chosen[int(area.argmax())] = True
     faces = faces[chosen[face_label]]
