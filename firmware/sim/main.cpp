@@ -6,6 +6,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 #include <time.h>
 
 #include "codec.h"
@@ -52,8 +53,10 @@ constexpr uint32_t kMaxTicksPerPass = 2000;  // then serve the socket again
 constexpr double kStartTimeoutS = 10.0;
 constexpr double kBackoffFirstS = 1.0;
 constexpr double kBackoffMaxS = 8.0;
+constexpr double kRetryUnansweredS = 0.2;
 constexpr int kSimRssi = -50;
 constexpr size_t kConfigFileMax = 4096;
+constexpr size_t kPasswordMax = 256;
 
 volatile sig_atomic_t g_stop = 0;
 void on_signal(int) { g_stop = 1; }
@@ -64,10 +67,17 @@ double wall_s() {
   return static_cast<double>(ts.tv_sec) + static_cast<double>(ts.tv_nsec) * 1e-9;
 }
 
+// A failure no retry mends (a refused login, a failed TLS handshake): one line, exit 1.
+int fail(const char* why) {
+  fprintf(stderr, "rig-sim: %s\n", why);
+  return 1;
+}
+
 int usage(const char* why) {
   fprintf(stderr,
           "rig-sim: %s\n"
           "usage: rig-sim --broker HOST:PORT --rig-id ID [--time-scale N] [--config FILE]\n"
+          "               [--username USER [--password-file FILE]] [--tls-ca FILE]\n"
           "               [--fault NAME]... [--log-level error|info|debug]\n"
           "faults: endstop-never, arc-stall, reboot-after:N, drop-connection:T, slow-settle\n",
           why);
@@ -95,6 +105,38 @@ bool load_config(const char* path, rigcore::Config* cfg, char* why, size_t why_l
   if (err != rigcore::Err::kOk) {
     snprintf(why, why_len, "config %s: %s %s", path, rigcore::err_name(err), msg.c_str());
     return false;
+  }
+  return true;
+}
+
+// The login password, from a file (never the command line, which any local user can read):
+// its first line, without trailing white space. Warns, as hostd does, when others can read it.
+bool read_password(const char* path, char* out, size_t cap, char* why, size_t why_len) {
+  FILE* f = fopen(path, "rb");
+  if (!f) {
+    snprintf(why, why_len, "--password-file %s: %s", path, strerror(errno));
+    return false;
+  }
+  struct stat st;
+  bool others = fstat(fileno(f), &st) == 0 && (st.st_mode & 077) != 0;
+  size_t n = fread(out, 1, cap, f);
+  fclose(f);
+  if (n == cap) {
+    snprintf(why, why_len, "--password-file %s: over %zu bytes", path, cap - 1);
+    return false;
+  }
+  out[n] = '\0';
+  char* nl = strpbrk(out, "\r\n");
+  if (nl) *nl = '\0';
+  n = strlen(out);
+  while (n > 0 && (out[n - 1] == ' ' || out[n - 1] == '\t')) out[--n] = '\0';
+  if (n == 0) {
+    snprintf(why, why_len, "--password-file %s: the file is empty", path);
+    return false;
+  }
+  if (others) {
+    fprintf(stderr, "rig-sim: warning: password file %s can be read by other users (mode %o); "
+            "`chmod 600 %s`\n", path, static_cast<unsigned>(st.st_mode & 0777), path);
   }
   return true;
 }
@@ -160,6 +202,9 @@ int main(int argc, char** argv) {
   const char* broker = nullptr;
   const char* rig_id = nullptr;
   const char* config_path = nullptr;
+  const char* username = nullptr;
+  const char* password_file = nullptr;
+  const char* tls_ca = nullptr;
   double scale = 1.0;
   sim::Faults faults;
   char why[256];
@@ -186,6 +231,16 @@ int main(int argc, char** argv) {
       }
     } else if (strcmp(a, "--config") == 0) {
       config_path = v;
+    } else if (strcmp(a, "--username") == 0) {
+      if (!*v || strlen(v) > 64) return usage("--username: 1-64 characters");
+      username = v;
+    } else if (strcmp(a, "--password-file") == 0) {
+      password_file = v;
+    } else if (strcmp(a, "--password") == 0) {
+      return usage("--password: a password on the command line is visible to every local "
+                   "user; put it in a file (mode 0600) and give --password-file");
+    } else if (strcmp(a, "--tls-ca") == 0) {
+      tls_ca = v;
     } else if (strcmp(a, "--fault") == 0) {
       if (!sim::parse_fault(v, &faults, why, sizeof(why))) return usage(why);
     } else if (strcmp(a, "--log-level") == 0) {
@@ -201,6 +256,7 @@ int main(int argc, char** argv) {
   if (!broker) return usage("--broker HOST:PORT is required");
   if (!rig_id) return usage("--rig-id ID is required");
   if (!rigcore::rig_id_valid(rig_id)) return usage("--rig-id: 1-32 chars of [a-z0-9-]");
+  if (password_file && !username) return usage("--password-file needs --username");
   char host[128];
   const char* colon = strrchr(broker, ':');
   char* port_end = nullptr;
@@ -218,6 +274,12 @@ int main(int argc, char** argv) {
     fprintf(stderr, "rig-sim: %s\n", why);
     return 2;
   }
+  static char password[kPasswordMax + 1];
+  if (password_file && !read_password(password_file, password, sizeof(password), why,
+                                      sizeof(why))) {
+    fprintf(stderr, "rig-sim: %s\n", why);
+    return 2;
+  }
 
   signal(SIGTERM, on_signal);
   signal(SIGINT, on_signal);
@@ -232,6 +294,12 @@ int main(int argc, char** argv) {
     fprintf(stderr, "rig-sim: cannot create an MQTT client\n");
     return 1;
   }
+  if ((username && !mqtt.set_login(username, password_file ? password : nullptr, why,
+                                   sizeof(why))) ||
+      (tls_ca && !mqtt.set_tls(tls_ca, why, sizeof(why)))) {
+    fprintf(stderr, "rig-sim: %s\n", why);
+    return 2;
+  }
   TapSink tap(mqtt);
   static sim::SimRig rig(tap, faults);  // static: no heap for the core, as on the device
   app.rig = &rig;
@@ -243,6 +311,7 @@ int main(int argc, char** argv) {
 
   // Connect at start: retry for kStartTimeoutS, then give up with exit 1.
   while (!mqtt.connect()) {
+    if (mqtt.fatal()[0]) return fail(mqtt.fatal());
     if (g_stop) return 0;
     if (wall_s() - start > kStartTimeoutS) {
       fprintf(stderr, "rig-sim: broker %s unreachable for %.0f s\n", broker, kStartTimeoutS);
@@ -261,8 +330,10 @@ int main(int argc, char** argv) {
 
   while (!g_stop) {
     if (link_up && !mqtt.service(app.idle() ? kIdleServiceMs : kServiceMs)) {
+      if (mqtt.fatal()[0]) return fail(mqtt.fatal());
       link_up = false;
-      retry_at = wall_s() + backoff;
+      // Before the first CONNACK a hang-up is retried soon: it may be a TLS listener.
+      retry_at = wall_s() + (app.ready_printed ? backoff : kRetryUnansweredS);
     }
     if (!link_up) {
       struct timespec pause = {0, kServiceMs * 1000 * 1000};
@@ -293,6 +364,8 @@ int main(int argc, char** argv) {
       if (mqtt.reconnect()) {
         link_up = true;
         backoff = kBackoffFirstS;
+      } else if (mqtt.fatal()[0]) {
+        return fail(mqtt.fatal());
       } else {
         backoff = backoff * 2 > kBackoffMaxS ? kBackoffMaxS : backoff * 2;
         retry_at = now + backoff;

@@ -15,6 +15,9 @@ namespace {
 constexpr const char* kOnline = "online";
 constexpr const char* kOffline = "offline";
 constexpr int kFlushPasses = 50;  // socket service passes to push queued messages out
+// A broker that accepts the TCP connection and hangs up before any CONNACK this many times in
+// a row, before rig-sim was ever let in, is not restarting: it does not speak to this client.
+constexpr int kMaxHangups = 3;
 }  // namespace
 
 MqttTransport::MqttTransport(const char* host, int port, const char* rig_id, Handler& handler)
@@ -38,6 +41,48 @@ MqttTransport::MqttTransport(const char* host, int port, const char* rig_id, Han
   mosquitto_message_callback_set(mosq_, on_message_cb);
   mosquitto_disconnect_callback_set(mosq_, on_disconnect_cb);
   mosquitto_publish_callback_set(mosq_, on_publish_cb);
+  mosquitto_log_callback_set(mosq_, on_log_cb);
+}
+
+bool MqttTransport::set_login(const char* user, const char* pass, char* why, size_t why_len) {
+  snprintf(user_, sizeof(user_), "%s", user);
+  int rc = mosquitto_username_pw_set(mosq_, user, pass);
+  if (rc != MOSQ_ERR_SUCCESS) {
+    snprintf(why, why_len, "--username %s: %s", user, mosquitto_strerror(rc));
+    return false;
+  }
+  return true;
+}
+
+bool MqttTransport::set_tls(const char* ca_file, char* why, size_t why_len) {
+  int rc = mosquitto_tls_set(mosq_, ca_file, nullptr, nullptr, nullptr, nullptr);
+  if (rc == MOSQ_ERR_INVAL) {  // libmosquitto opens the file here to check it
+    snprintf(why, why_len, "--tls-ca %s: cannot read it", ca_file);
+    return false;
+  }
+  // SSL_VERIFY_PEER, and "tlsv1.2" lets OpenSSL pick TLS 1.2 or later, never older.
+  if (rc == MOSQ_ERR_SUCCESS) rc = mosquitto_tls_opts_set(mosq_, 1, "tlsv1.2", nullptr);
+  if (rc == MOSQ_ERR_SUCCESS) rc = mosquitto_tls_insecure_set(mosq_, false);  // host name checked
+  if (rc != MOSQ_ERR_SUCCESS) {
+    snprintf(why, why_len, "--tls-ca %s: %s", ca_file, mosquitto_strerror(rc));
+    return false;
+  }
+  tls_ = true;
+  return true;
+}
+
+void MqttTransport::failed(int rc) {
+  if (fatal_[0] || connected_) return;
+  if (rc == MOSQ_ERR_TLS) {
+    snprintf(fatal_, sizeof(fatal_), "TLS with the broker at %s:%d failed (%s); check --tls-ca",
+             host_, port_, last_error_[0] ? last_error_ : mosquitto_strerror(rc));
+  } else if (!ever_connected_ && (rc == MOSQ_ERR_CONN_LOST || rc == MOSQ_ERR_ERRNO ||
+                                  rc == MOSQ_ERR_PROTOCOL) &&
+             ++hangups_ >= kMaxHangups) {
+    snprintf(fatal_, sizeof(fatal_), "the broker at %s:%d hung up %d times before answering "
+             "CONNECT (%s)", host_, port_, hangups_,
+             tls_ ? "is it an MQTT broker?" : "a TLS listener answers no plain client: give --tls-ca");
+  }
 }
 
 MqttTransport::~MqttTransport() {
@@ -53,6 +98,7 @@ bool MqttTransport::connect() {
   int rc = mosquitto_connect(mosq_, host_, port_, kKeepaliveS);
   if (rc != MOSQ_ERR_SUCCESS) {
     log_debug("connect to %s:%d: %s", host_, port_, mosquitto_strerror(rc));
+    if (rc == MOSQ_ERR_TLS) failed(rc);
     return false;
   }
   return true;
@@ -62,6 +108,7 @@ bool MqttTransport::reconnect() {
   int rc = mosquitto_reconnect(mosq_);
   if (rc != MOSQ_ERR_SUCCESS) {
     log_debug("reconnect to %s:%d: %s", host_, port_, mosquitto_strerror(rc));
+    if (rc == MOSQ_ERR_TLS) failed(rc);
     return false;
   }
   return true;
@@ -71,6 +118,8 @@ bool MqttTransport::service(int timeout_ms) {
   int rc = mosquitto_loop(mosq_, timeout_ms, 1);
   if (rc != MOSQ_ERR_SUCCESS) {
     if (connected_) log_info("connection lost: %s", mosquitto_strerror(rc));
+    else log_debug("connection closed before it was up: %s", mosquitto_strerror(rc));
+    failed(rc);
     connected_ = false;
     return false;
   }
@@ -118,14 +167,32 @@ void MqttTransport::publish(rigcore::Topic t, const char* payload, size_t len) {
 void MqttTransport::on_connect_cb(struct mosquitto* m, void* self, int rc) {
   auto* t = static_cast<MqttTransport*>(self);
   if (rc != 0) {
-    log_info("broker refused the connection: %s", mosquitto_connack_string(rc));
+    // Retrying with the same credentials would be refused again: say so once, and stop.
+    if (t->user_[0]) {
+      snprintf(t->fatal_, sizeof(t->fatal_), "the broker at %s:%d refused the login as %s: %s",
+               t->host_, t->port_, t->user_, mosquitto_connack_string(rc));
+    } else {
+      snprintf(t->fatal_, sizeof(t->fatal_), "the broker at %s:%d refused the connection "
+               "(no --username given): %s", t->host_, t->port_, mosquitto_connack_string(rc));
+    }
     return;
   }
+  t->ever_connected_ = true;
+  t->hangups_ = 0;
   mosquitto_subscribe(m, nullptr, t->cmd_topic_, 1);
 }
 
-void MqttTransport::on_subscribe_cb(struct mosquitto* m, void* self, int, int, const int*) {
+void MqttTransport::on_subscribe_cb(struct mosquitto* m, void* self, int, int qos_count,
+                                    const int* granted) {
   auto* t = static_cast<MqttTransport*>(self);
+  log_debug("subscribed to %s: granted %d", t->cmd_topic_, qos_count > 0 ? granted[0] : -1);
+  if (qos_count < 1 || granted[0] >= 0x80) {  // 0x80: the broker's ACL refused it
+    snprintf(t->fatal_, sizeof(t->fatal_), "the broker at %s:%d refused the subscription to %s "
+             "(its ACL: is user %s rig %s?)", t->host_, t->port_, t->cmd_topic_,
+             t->user_[0] ? t->user_ : "(none)", t->rig_id_);
+    mosquitto_disconnect(m);
+    return;
+  }
   t->connected_ = true;
   char status[kTopicMax];
   t->topic("status", status);
@@ -145,6 +212,12 @@ void MqttTransport::on_message_cb(struct mosquitto*, void* self,
 void MqttTransport::on_publish_cb(struct mosquitto*, void* self, int mid) {
   auto* t = static_cast<MqttTransport*>(self);
   if (mid == t->offline_mid_) t->offline_acked_ = true;
+}
+
+void MqttTransport::on_log_cb(struct mosquitto*, void* self, int level, const char* text) {
+  auto* t = static_cast<MqttTransport*>(self);
+  if (level == MOSQ_LOG_ERR) snprintf(t->last_error_, sizeof(t->last_error_), "%s", text);
+  log_debug("libmosquitto: %s", text);
 }
 
 void MqttTransport::on_disconnect_cb(struct mosquitto*, void* self, int rc) {

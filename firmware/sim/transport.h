@@ -28,6 +28,15 @@ class MqttTransport : public rigcore::Sink {
   ~MqttTransport();
   bool ok() const { return mosq_ != nullptr; }
 
+  // Before connect(): log in as `user` (`pass` may be null), and speak TLS 1.2 or later,
+  // trusting `ca_file` and checking the broker's host name. False with the reason in `why`.
+  bool set_login(const char* user, const char* pass, char* why, size_t why_len);
+  bool set_tls(const char* ca_file, char* why, size_t why_len);
+  // Non-empty once a connection attempt failed in a way no retry mends: the broker refused
+  // the login (CONNACK), the TLS handshake failed, or the broker hung up on every CONNECT
+  // before it answered (a TLS listener spoken to in plain MQTT).
+  const char* fatal() const { return fatal_; }
+
   // Starts connecting (non-blocking); false with errno-style reason logged when it cannot.
   bool connect();
   // Services the socket for at most timeout_ms. False when the connection is down.
@@ -48,6 +57,8 @@ class MqttTransport : public rigcore::Sink {
   static void on_message_cb(struct mosquitto*, void* self, const struct mosquitto_message* msg);
   static void on_disconnect_cb(struct mosquitto*, void* self, int rc);
   static void on_publish_cb(struct mosquitto*, void* self, int mid);
+  static void on_log_cb(struct mosquitto*, void* self, int level, const char* text);
+  void failed(int rc);
   void topic(const char* name, char* out) const;
 
   struct mosquitto* mosq_ = nullptr;
@@ -59,6 +70,12 @@ class MqttTransport : public rigcore::Sink {
   bool connected_ = false;
   int offline_mid_ = -1;
   bool offline_acked_ = false;
+  char user_[65] = "";
+  bool tls_ = false;
+  bool ever_connected_ = false;  // a CONNACK that accepted us has come, once
+  int hangups_ = 0;              // connections closed before any CONNACK, in a row
+  char last_error_[160] = "";    // libmosquitto's last error line (OpenSSL's reason)
+  char fatal_[512] = "";
 };
 
 }  // namespace sim

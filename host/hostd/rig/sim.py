@@ -45,8 +45,12 @@ class RigSim:
 
     def __init__(self, broker: str, rig_id: str, time_scale: float = 1.0,
                  binary: str = "", config: str = "", faults: Sequence[str] = (),
-                 log_path: Path | None = None) -> None:
+                 log_path: Path | None = None, username: str = "", password_file: str = "",
+                 tls_ca: str = "") -> None:
         self.broker, self.rig_id, self.time_scale = broker, rig_id, time_scale
+        # The login is the rig's own (a locked broker lets a rig write only its topics); the
+        # password stays in its file, never on rig-sim's command line.
+        self.username, self.password_file, self.tls_ca = username, password_file, tls_ca
         self.binary = find_rig_sim(binary)
         self.config, self.faults = config, list(faults)
         self.log_path = log_path
@@ -59,6 +63,12 @@ class RigSim:
             cmd += ["--config", self.config]
         for fault in self.faults:
             cmd += ["--fault", fault]
+        if self.username:
+            cmd += ["--username", self.username]
+        if self.password_file:
+            cmd += ["--password-file", str(self.password_file)]
+        if self.tls_ca:
+            cmd += ["--tls-ca", str(self.tls_ca)]
         return cmd
 
     def start(self, timeout: float = 15.0) -> "RigSim":
