@@ -5,8 +5,9 @@ disagrees with the kinematics beyond stated bounds is refused with the reason, n
 
 rig+colmap: SIFT on the object (the dataset's masks when it has them, else a background model:
 per arc ring the camera stands still while the table turns, so what stays the same over the ring is
-the room, and features there would contradict the turn), matching (exhaustive on a
-small scan, else each view with its nearest views by the rig's camera centres), points
+the room, and features there would contradict the turn; or against photos of the empty rig),
+matching (exhaustive on a small scan, else each view with its nearest views by the rig's camera
+centres), points
 triangulated from the rig poses, then bundle adjustment of poses, points and focal length with
 the rig's camera centres as priors, and a similarity (Umeyama) back onto the rig's centres so
 the frame and the metric scale are the rig's. colmap: COLMAP's own incremental mapping, aligned
@@ -139,47 +140,52 @@ def _others_median(stack: np.ndarray) -> np.ndarray:
 def ring_object_masks(images: list[np.ndarray], threshold: float = 12.0) -> list[np.ndarray]:
     """Object masks (bool HxW) of the views of one arc ring, where the camera stood still and the
     table turned: the background of a view is each pixel's median over the ring's other views, a
-    pixel is the object's where the view differs from it by more than `threshold` 8-bit levels
-    plus 4 % in any channel (after matching the view's brightness to it, for a camera's auto
-    exposure), then specks are opened away, gaps closed, holes filled (the middle of an object
-    that looks the same at every turn) and the mask grown by 3 px like an alpha mask.
-    Views: HxW or HxWx3 uint8, one size."""
-    import cv2
-
+    pixel is the object's where the view differs from it (object_mask). Views: HxW or HxWx3 uint8,
+    one size."""
     if len(images) < MIN_RING:
         raise RefineError(f"a background model needs at least {MIN_RING} views of a ring, got {len(images)}")
+    stack = _stack(images, "the views of a ring")
+    return [object_mask(view, background, threshold) for view, background in zip(stack, _others_median(stack))]
+
+
+def _stack(images: list[np.ndarray], what: str) -> np.ndarray:
     shapes = {np.shape(im) for im in images}
     if len(shapes) != 1 or len(next(iter(shapes))) not in (2, 3):
-        raise RefineError(f"the views of a ring must be images of one size, got shapes {sorted(shapes)}")
-    stack = np.stack([np.asarray(im, dtype=np.uint8).reshape(im.shape[0], im.shape[1], -1) for im in images])
-    n, h, w, _ = stack.shape
-    backgrounds = _others_median(stack)
+        raise RefineError(f"{what} must be images of one size, got shapes {sorted(shapes)}")
+    return np.stack([np.asarray(im, dtype=np.uint8).reshape(im.shape[0], im.shape[1], -1) for im in images])
+
+
+def object_mask(view: np.ndarray, background: np.ndarray, threshold: float = 12.0) -> np.ndarray:
+    """The object's mask (bool HxW) in `view` against a `background` of the same size (HxWxC uint8):
+    where the view differs from it by more than `threshold` 8-bit levels plus 4 % in any channel
+    (after matching the view's brightness to it, for a camera's auto exposure); then specks are
+    opened away, gaps closed, holes filled (the middle of an object that looks the same at every
+    turn) and the mask grown by 3 px like an alpha mask."""
+    import cv2
+
+    h, w = view.shape[:2]
     side = max(3, round(min(h, w) / 24)) | 1  # 21 px at 640x480
     close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
     bridge = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * side + 1, 2 * side + 1))
     speck, grow = np.ones((3, 3), np.uint8), np.ones((7, 7), np.uint8)
-    min_area = 0.001 * h * w
-    masks = []
-    for view, background in zip(stack, backgrounds):
-        view, background = view.astype(np.float32), background.astype(np.float32)
-        lit = (view > 16) & (view < 250) & (background > 16)
-        gain = float(np.clip(np.median(background[lit] / view[lit]), 0.5, 2.0)) if lit.any() else 1.0
-        # An exposure error grows with the level (and a clipped bright pixel cannot be brought
-        # back), so the threshold does too: 4 % of the background's level on top.
-        changed = (np.abs(view * gain - background) > threshold + 0.04 * background).any(axis=2).astype(np.uint8)
-        changed = cv2.morphologyEx(changed, cv2.MORPH_OPEN, speck)
-        changed = cv2.morphologyEx(changed, cv2.MORPH_CLOSE, close)
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(changed, connectivity=8)
-        keep = np.zeros(count, bool)
-        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
-        solid = keep[labels].astype(np.uint8)
-        # Holes: what of the rest does not reach the border once small gaps in the outline are
-        # bridged (near the turn's axis the object barely changes, so its ring can have gaps).
-        outside = np.pad(1 - cv2.morphologyEx(solid, cv2.MORPH_CLOSE, bridge), 1, constant_values=1)
-        cv2.floodFill(outside, None, (0, 0), 2)
-        solid[outside[1:-1, 1:-1] == 1] = 1
-        masks.append(cv2.dilate(solid, grow) > 0)
-    return masks
+    view, background = view.astype(np.float32), background.astype(np.float32)
+    lit = (view > 16) & (view < 250) & (background > 16)
+    gain = float(np.clip(np.median(background[lit] / view[lit]), 0.5, 2.0)) if lit.any() else 1.0
+    # An exposure error grows with the level (and a clipped bright pixel cannot be brought
+    # back), so the threshold does too: 4 % of the background's level on top.
+    changed = (np.abs(view * gain - background) > threshold + 0.04 * background).any(axis=2).astype(np.uint8)
+    changed = cv2.morphologyEx(changed, cv2.MORPH_OPEN, speck)
+    changed = cv2.morphologyEx(changed, cv2.MORPH_CLOSE, close)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(changed, connectivity=8)
+    keep = np.zeros(count, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= 0.001 * h * w
+    solid = keep[labels].astype(np.uint8)
+    # Holes: what of the rest does not reach the border once small gaps in the outline are
+    # bridged (near the turn's axis the object barely changes, so its ring can have gaps).
+    outside = np.pad(1 - cv2.morphologyEx(solid, cv2.MORPH_CLOSE, bridge), 1, constant_values=1)
+    cv2.floodFill(outside, None, (0, 0), 2)
+    solid[outside[1:-1, 1:-1] == 1] = 1
+    return cv2.dilate(solid, grow) > 0
 
 
 def rings(dataset: Any, tolerance_deg: float = 0.5) -> tuple[list[list[Any]], list[Any]]:
@@ -225,14 +231,71 @@ def _background_masks(dataset: Any, folder: Path, threshold: float = 12.0) -> di
                           f"model; use masks 'none' (or a scan whose cameras give alpha masks)")
     for name in blank:
         _save_mask(folder, name, np.zeros(images[0].shape[:2], np.uint8))
-    return {"rings": modelled, "views_without_model": len(blank), "object_share_median": float(np.median(share))}
+    return {"from": "rings", "rings": modelled, "views_without_model": len(blank),
+            "object_share_median": float(np.median(share))}
 
 
-def _write_masks(dataset: Any, folder: Path, masks: str) -> tuple[Path | None, dict[str, Any]]:
+def _read_photo(path: Path, width: int, height: int) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            photo = np.asarray(im.convert("RGB"))
+    except (OSError, UnidentifiedImageError) as exc:
+        raise RefineError(f"{path}: cannot read the background photo ({exc})") from None
+    if photo.shape[:2] != (height, width):
+        raise RefineError(f"{path}: the background photo is {photo.shape[1]}x{photo.shape[0]}, the scan's views are "
+                          f"{width}x{height}; take it with the scan's camera and size")
+    return photo
+
+
+def _photo_masks(dataset: Any, folder: Path, photos: list[Path], threshold: float = 12.0) -> dict[str, Any]:
+    """COLMAP masks from photos of the empty rig (object_mask against them): one photo for every
+    view, or one per arc ring in ascending arc order (the camera sees another part of the room on
+    each ring); a view with no arc angle then gets an empty mask. Returns the report's words."""
+    from PIL import Image
+
+    cam = dataset.intrinsics
+    backgrounds = [_read_photo(Path(p), cam.width, cam.height) for p in photos]
+    groups, loose = rings(dataset)
+    if len(backgrounds) == 1:
+        pairs = [(f, backgrounds[0]) for f in dataset.frames]
+        blank = []
+    elif len(backgrounds) == len(groups):
+        pairs = [(f, photo) for ring, photo in zip(groups, backgrounds) for f in ring]
+        blank = [f.file_path for f in loose]
+    else:
+        arcs = ", ".join(f"{float(r[0].arcscan.get('arc_cmd', r[0].arcscan.get('arc'))):g}" for r in groups)
+        raise RefineError(f"{dataset.folder}: {len(backgrounds)} background photos for {len(groups)} arc rings "
+                          f"(arc {arcs} deg): give one photo for every view, or one per ring in ascending arc order")
+    share = []
+    for frame, photo in pairs:
+        with Image.open(dataset.folder / frame.file_path) as im:
+            view = np.asarray(im.convert("RGB"))
+        if view.shape != photo.shape:
+            raise RefineError(f"{dataset.folder / frame.file_path}: {view.shape[1]}x{view.shape[0]}, the background "
+                              f"photos are {photo.shape[1]}x{photo.shape[0]}")
+        mask = object_mask(view, photo, threshold)
+        _save_mask(folder, frame.file_path, mask.astype(np.uint8) * 255)
+        share.append(float(mask.mean()))
+    for name in blank:
+        _save_mask(folder, name, np.zeros((cam.height, cam.width), np.uint8))
+    return {"from": "photos", "photos": len(backgrounds), "rings": len(groups), "views_without_model": len(blank),
+            "object_share_median": float(np.median(share))}
+
+
+def _write_masks(dataset: Any, folder: Path, masks: str,
+                 background: list[Path] | tuple[Path, ...] = ()) -> tuple[Path | None, dict[str, Any]]:
     """COLMAP's mask folder for `masks` (MASKS) and the report's word on them: {"masks": which was
-    used, "mask_model": the background model's counts, when it was used}."""
+    used, "mask_model": the background model's counts, when it was used}. With `background`
+    photos of the empty rig the masks are against them (masks "auto" or "background")."""
     if masks not in MASKS:
         raise RefineError(f"poses refine: masks must be one of {', '.join(MASKS)}, got {masks!r}")
+    if background:
+        if masks not in ("auto", "background"):
+            raise RefineError(f"poses refine: background photos make background masks; masks {masks!r} cannot "
+                              f"use them (give masks 'background' or 'auto')")
+        return folder, {"masks": "background", "mask_model": _photo_masks(dataset, folder, list(background))}
     if masks == "auto":
         if all("alpha_path" in f.arcscan for f in dataset.frames):
             masks = "alpha"
@@ -297,7 +360,8 @@ def _observations(image: Any) -> int:
 
 
 def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
-                intrinsics: str = "focal", masks: str = "auto") -> tuple[Any, dict[str, Any]]:
+                intrinsics: str = "focal", masks: str = "auto",
+                background: tuple[Path, ...] = ()) -> tuple[Any, dict[str, Any]]:
     """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
     triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds; with
     `intrinsics` "principal" a third adjustment frees the principal point too)."""
@@ -305,7 +369,7 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
 
     from hostd.dataset import colmap_features
 
-    mask_path, mask_info = _write_masks(dataset, work / "masks", masks)
+    mask_path, mask_info = _write_masks(dataset, work / "masks", masks, background)
     db = colmap_features(dataset, work, threads, mask_path=mask_path, match=False, camera_model="RADIAL")
     matching = _match(db, dataset, threads)
     rec = _rig_reconstruction(db, rig)
@@ -384,10 +448,11 @@ def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
     return {"fl_x": float(sd[0]), "fl_y": float(sd[0]), "cx": float(sd[1]), "cy": float(sd[2])}
 
 
-def _colmap_alone(dataset: Any, work: Path, threads: int, masks: str = "auto") -> tuple[Any, dict[str, Any]]:
+def _colmap_alone(dataset: Any, work: Path, threads: int, masks: str = "auto",
+                  background: tuple[Path, ...] = ()) -> tuple[Any, dict[str, Any]]:
     from hostd.dataset import colmap_model
 
-    mask_path, mask_info = _write_masks(dataset, work / "masks", masks)
+    mask_path, mask_info = _write_masks(dataset, work / "masks", masks, background)
     rec = colmap_model(dataset, work, threads, mask_path=mask_path, refine_focal_length=True)
     if rec is None:
         raise RefineError("COLMAP made no model from the images (too few views or matches); kinematic poses kept")
@@ -438,7 +503,7 @@ def _work_folder(scan: Path, workdir: Path | str | None) -> Any:
 
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
            bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal",
-           masks: str = "auto") -> RefineResult:
+           masks: str = "auto", background: list[Path | str] | tuple[Path | str, ...] = ()) -> RefineResult:
     """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
     a solution broke. The report has the registered views, reprojection error, change against the
     kinematics and, when the dataset has a transforms_true.json, the error against the truth
@@ -454,6 +519,13 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         raise RefineError(f"poses refine: masks must be one of {', '.join(MASKS)}, got {masks!r}")
     if not math.isfinite(prior_mm) or prior_mm <= 0:
         raise RefineError(f"poses refine: prior_mm must be a positive number, got {prior_mm!r}")
+    photos = tuple(Path(p) for p in background)
+    if photos and masks not in ("auto", "background"):
+        raise RefineError(f"poses refine: background photos make background masks; masks {masks!r} cannot use "
+                          f"them (give masks 'background' or 'auto')")
+    for photo in photos:
+        if not photo.is_file():
+            raise RefineError(f"{photo}: no such background photo")
     dataset = load_dataset(folder)
     rig = {f.file_path: f.transform_matrix for f in dataset.frames}
     n = len(rig)
@@ -469,9 +541,9 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
                               f"{bounds.min_registered}, share {bounds.min_registered_share}); kinematic poses kept")
         with _work_folder(dataset.folder, workdir) as work:
             if method == "rig+colmap":
-                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks)
+                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks, photos)
             else:
-                rec, info = _colmap_alone(dataset, work, threads, masks)
+                rec, info = _colmap_alone(dataset, work, threads, masks, photos)
             report.update(info)
             found = {im.name: im for im in rec.images.values()
                      if im.has_pose and _observations(im) >= MIN_OBSERVATIONS and im.name in rig}
@@ -579,5 +651,6 @@ def write_refined(folder: Path | str, result: RefineResult, name: str = REFINED)
     return atomic_write_json(out, doc)
 
 
-__all__ = ["INTRINSICS", "MASKS", "METHODS", "REFINED", "WORK", "RefineBounds", "RefineError", "RefineResult", "output_path", "refine", "rings", "ring_object_masks",
+__all__ = ["INTRINSICS", "MASKS", "METHODS", "REFINED", "WORK", "RefineBounds", "RefineError", "RefineResult", "object_mask", "output_path", "refine", "rings",
+           "ring_object_masks",
            "write_refined"]

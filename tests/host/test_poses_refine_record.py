@@ -64,7 +64,7 @@ def test_the_poses_stage_records_which_masks_and_the_models_summary_and_the_reco
     result = job.stage("poses").result
     assert result["masks"] == "background"
     assert result["mask_model"] == info["mask_model"]
-    assert set(result["mask_model"]) == {"rings", "views_without_model", "object_share_median"}
+    assert set(result["mask_model"]) == {"from", "rings", "views_without_model", "object_share_median"}
     record = job.to_dict()
     validate_message(f"job/{job.id}", record)  # the schema knows both keys
     for key, bad in (("masks", "sometimes"), ("mask_model", 3)):

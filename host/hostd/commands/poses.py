@@ -66,6 +66,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="where features may be: the dataset's alpha images, a background model (per arc ring, "
                              "what stays the same while the table turns is the room), or the whole image; auto "
                              "(default): alpha when every frame has one, else the background model")
+    refine.add_argument("--background", action="append", default=[], metavar="FILE",
+                        help="a photo of the empty rig, taken with the scan's camera and size: the object is where a "
+                             "view differs from it (background masks); one photo for every view, or the option again "
+                             "for each arc ring, in ascending arc order")
     refine.add_argument("--json", action="store_true", help="print the report as one JSON object")
     refine.set_defaults(func=run_refine)
 
@@ -174,7 +178,7 @@ def run_refine(args: argparse.Namespace) -> int:
     bounds = RefineBounds(min_registered_share=args.min_registered, max_reprojection_px=args.max_reprojection,
                           max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
     result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds,
-                    intrinsics=args.intrinsics, masks=args.masks)
+                    intrinsics=args.intrinsics, masks=args.masks, background=args.background)
     path = write_refined(args.folder, result, args.out)
     report = dict(result.report, written=str(path))
     if args.json:
@@ -185,8 +189,12 @@ def run_refine(args: argparse.Namespace) -> int:
     print(f"{path}: {r['method']}, {r['registered']} of {r['views']} views registered, reprojection error {reproj}")
     if "masks" in r:
         model = r.get("mask_model")
-        detail = (f" ({model['rings']} rings, {model['views_without_model']} views without a model)"
-                  if isinstance(model, dict) else f" ({model})" if model else "")
+        if isinstance(model, dict) and model.get("from") == "photos":
+            detail = f" (against {model['photos']} photo{'s' if model['photos'] > 1 else ''} of the empty rig)"
+        elif isinstance(model, dict):
+            detail = f" ({model['rings']} rings, {model['views_without_model']} views without a model)"
+        else:
+            detail = f" ({model})" if model else ""
         print(f"features on: {r['masks']} masks{detail}")
     if "alignment" in r:
         print(f"aligned onto the rig: scale {r['alignment']['scale']:.5f}")
