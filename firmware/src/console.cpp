@@ -69,6 +69,7 @@ void Console::run_line(char* line, uint32_t now_ms) {
     Serial.println("show                   the settings, passwords masked");
     Serial.println("get KEY | set KEY VALUE  wifi_ssid wifi_pass broker_host broker_port");
     Serial.println("                       mqtt_user mqtt_pass rig_id ota_pass");
+    Serial.println("                       broker_fp (the broker certificate's SHA-1: TLS)");
     Serial.println("save                   store the settings (then reboot to apply)");
     Serial.println("reboot                 restart the board");
     Serial.println("ok");

@@ -11,14 +11,19 @@
 //   TCP segments could never be peeked whole: the header is taken off the socket instead and
 //   handed to PubSubClient from here.
 // - stop() and flush() wait up to 300 ms for the peer's acks: they are given 1 ms here.
+//
+// The socket is the core's WiFiClient, or its BearSSL::WiFiClientSecure when the broker is
+// spoken to over TLS: a template, so that each socket's own methods are called (the TLS
+// client's flush(ms), stop(ms) and availableForWrite() hide WiFiClient's).
 #pragma once
 
 #include <Client.h>
 #include <ESP8266WiFi.h>
 
-class WholePacketClient : public Client {
+template <class Socket>
+class WholePacketLink : public Client {
  public:
-  WholePacketClient(WiFiClient& tcp, uint32_t connect_timeout_ms)
+  WholePacketLink(Socket& tcp, uint32_t connect_timeout_ms)
       : tcp_(tcp), connect_timeout_ms_(connect_timeout_ms) {}
 
   int connect(IPAddress ip, uint16_t port) override {
@@ -102,7 +107,7 @@ class WholePacketClient : public Client {
     left_ = 0;
     head_len_ = head_pos_ = 0;
   }
-  WiFiClient& tcp_;
+  Socket& tcp_;
   uint32_t connect_timeout_ms_;
   uint8_t head_[5];
   size_t head_len_ = 0;  // header bytes taken off the socket
@@ -110,3 +115,5 @@ class WholePacketClient : public Client {
   uint32_t left_ = 0;    // bytes of the current (whole) packet not yet handed over
   uint32_t refused_ = 0;
 };
+
+using WholePacketClient = WholePacketLink<WiFiClient>;

@@ -1,5 +1,5 @@
-// The rig firmware: rigcore wired to the board, Wi-Fi, MQTT (PubSubClient), OTA and a serial
-// console. Thin by design: every decision that a test would want to check lives in rigcore.
+// The rig firmware: rigcore wired to the board, Wi-Fi, MQTT (PubSubClient, plain or over
+// BearSSL TLS when broker_fp is set), OTA and a serial console. Thin by design: every decision that a test would want to check lives in rigcore.
 // Motion never waits for the network: step pulses come from the timer interrupt, nothing that
 // can block (reconnect, WiFi.begin, flash write, OTA) runs while an axis moves, and a message
 // goes out only when the socket takes it whole.
@@ -7,6 +7,7 @@
 #include <ArduinoOTA.h>
 #include <ESP8266WiFi.h>
 #include <PubSubClient.h>
+#include <WiFiClientSecureBearSSL.h>
 #include <core_esp8266_waveform.h>
 
 #include "adapters.h"
@@ -24,6 +25,12 @@ namespace {
 Settings g_settings;
 WiFiClient g_tcp;
 WholePacketClient g_link(g_tcp, board::kTcpTimeoutMs);
+// TLS (broker_fp set): BearSSL pins the broker's certificate by its SHA-1 fingerprint, so it
+// needs neither a CA nor the time of day. Its handshake runs inside connect(), which is only
+// tried while no axis moves, as the plain connect is.
+BearSSL::WiFiClientSecure g_tls;
+WholePacketLink<BearSSL::WiFiClientSecure> g_tls_link(g_tls, board::kTcpTimeoutMs);
+bool g_use_tls = false;
 PubSubClient g_mqtt(g_link);
 
 char g_topic_cmd[64], g_topic_ack[64], g_topic_event[64], g_topic_state[64], g_topic_status[64];
@@ -172,6 +179,14 @@ void mqtt_step(uint32_t now) {
     g_pending_len = 0;  // on_connect publishes the state as it is now
     g_rig.on_connect(millis());
   } else {
+    if (g_use_tls) {
+      char why[80];
+      int code = g_tls.getLastSSLError(why, sizeof(why));
+      if (code != 0) {
+        Serial.printf("# mqtt: TLS with %s:%u failed (%d %s); check broker_fp\n",
+                      g_settings.broker_host, g_settings.broker_port, code, why);
+      }
+    }
     g_mqtt_next_ms = millis() + g_mqtt_backoff_ms;
     g_mqtt_backoff_ms = next_backoff(g_mqtt_backoff_ms);
   }
@@ -223,7 +238,7 @@ LinkStatus link_status() {
                                                 : LinkStatus::kDown;
   s.mqtt_state = g_mqtt.state();
   s.dropped = g_dropped;
-  s.refused_writes = g_link.refused();
+  s.refused_writes = g_use_tls ? g_tls_link.refused() : g_link.refused();
   return s;
 }
 
@@ -258,13 +273,21 @@ void setup() {
   // delayed TCP ACK (~40 ms), which is most of a command's round trip. WiFiClient::setNoDelay()
   // only acts on an open connection, and connect() applies this default to each new one.
   WiFiClient::setDefaultNoDelay(true);
+  uint8_t fingerprint[20];
+  if (settings_fingerprint(g_settings, fingerprint)) {
+    g_tls.setFingerprint(fingerprint);
+    g_tls.setSSLVersion(BR_TLS12, BR_TLS12);  // BearSSL's newest; nothing older
+    g_mqtt.setClient(g_tls_link);
+    g_use_tls = true;
+  }
   g_mqtt.setBufferSize(board::kMqttBuffer);
   g_mqtt.setKeepAlive(board::kMqttKeepaliveS);
   g_mqtt.setSocketTimeout(board::kMqttSocketTimeoutS);
   g_mqtt.setServer(g_settings.broker_host, static_cast<uint16_t>(g_settings.broker_port));
   g_mqtt.setCallback(on_message);
   ota_begin();
-  Serial.printf("# arcscan rig %s ready; help lists the console commands\n", rigcore::kFirmwareVersion);
+  Serial.printf("# arcscan rig %s ready (mqtt %s); help lists the console commands\n",
+                rigcore::kFirmwareVersion, g_use_tls ? "over TLS, broker_fp pinned" : "plain");
 }
 
 void loop() {

@@ -34,11 +34,40 @@ size_t fields(Settings* s, Field* out) {
       {"mqtt_pass", s->mqtt_pass, sizeof(s->mqtt_pass), nullptr, true},
       {"rig_id", s->rig_id, sizeof(s->rig_id), nullptr, false},
       {"ota_pass", s->ota_pass, sizeof(s->ota_pass), nullptr, true},
+      {"broker_fp", s->broker_fp, sizeof(s->broker_fp), nullptr, false},
   };
   memcpy(out, f, sizeof(f));
   return sizeof(f) / sizeof(f[0]);
 }
-constexpr size_t kFields = 8;
+constexpr size_t kFields = 9;
+
+constexpr const char* kKeys =
+    "unknown key (wifi_ssid wifi_pass broker_host broker_port mqtt_user mqtt_pass rig_id "
+    "ota_pass broker_fp)";
+constexpr size_t kFingerprintBytes = 20;
+
+int hex_digit(char c) {
+  if (c >= '0' && c <= '9') return c - '0';
+  if (c >= 'a' && c <= 'f') return c - 'a' + 10;
+  if (c >= 'A' && c <= 'F') return c - 'A' + 10;
+  return -1;
+}
+
+// 20 bytes as 40 hex digits, each pair optionally followed by ':' or ' ' (the forms openssl and
+// the core's setFingerprint(const char*) print and take). False for anything else.
+bool parse_fingerprint(const char* text, uint8_t out[kFingerprintBytes]) {
+  size_t n = 0;
+  const char* p = text;
+  while (*p && n < kFingerprintBytes) {
+    int hi = hex_digit(p[0]);
+    int lo = hi < 0 ? -1 : hex_digit(p[1]);
+    if (lo < 0) return false;
+    out[n++] = static_cast<uint8_t>(hi << 4 | lo);
+    p += 2;
+    if (n < kFingerprintBytes && (*p == ':' || *p == ' ')) ++p;
+  }
+  return n == kFingerprintBytes && *p == '\0';
+}
 
 bool write_atomic(const char* path, const char* data, size_t len) {
   char tmp[40];
@@ -87,11 +116,29 @@ bool settings_set(Settings* s, const char* key, const char* value, const char** 
       *why = "rig_id must be 1-32 chars of [a-z0-9-]";
       return false;
     }
+    if (strcmp(key, "broker_fp") == 0 && value[0]) {
+      uint8_t fp[kFingerprintBytes];
+      if (!parse_fingerprint(value, fp)) {
+        *why = "broker_fp must be the SHA-1 fingerprint of the broker's certificate: 20 hex "
+               "bytes (AA:BB:... or 40 hex digits), or empty for plain MQTT";
+        return false;
+      }
+      // Stored in one form, AA:BB:..., whichever form it was given in.
+      char* out = f[i].text;
+      for (size_t b = 0; b < kFingerprintBytes; ++b) {
+        snprintf(out + 3 * b, 4, b + 1 < kFingerprintBytes ? "%02X:" : "%02X", fp[b]);
+      }
+      return true;
+    }
     strcpy(f[i].text, value);
     return true;
   }
-  *why = "unknown key (wifi_ssid wifi_pass broker_host broker_port mqtt_user mqtt_pass rig_id ota_pass)";
+  *why = kKeys;
   return false;
+}
+
+bool settings_fingerprint(const Settings& s, uint8_t out[20]) {
+  return s.broker_fp[0] && parse_fingerprint(s.broker_fp, out);
 }
 
 bool settings_load(Settings* s) {
@@ -177,7 +224,7 @@ bool settings_get(const Settings& in, const char* key, char* out, size_t cap, co
     }
     return true;
   }
-  *why = "unknown key (wifi_ssid wifi_pass broker_host broker_port mqtt_user mqtt_pass rig_id ota_pass)";
+  *why = kKeys;
   return false;
 }
 

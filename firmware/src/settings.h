@@ -3,6 +3,7 @@
 #pragma once
 
 #include <stddef.h>
+#include <stdint.h>
 
 #include "codec.h"
 #include "config.h"
@@ -16,6 +17,10 @@ struct Settings {
   char mqtt_pass[65] = "";
   char rig_id[33] = "rig1";
   char ota_pass[33] = "";  // empty: OTA off
+  // The SHA-1 fingerprint of the broker's TLS certificate, as AA:BB:...: set, the rig speaks
+  // TLS 1.2 to broker_port and connects only to a broker showing that certificate; empty:
+  // plain MQTT.
+  char broker_fp[60] = "";
 };
 
 constexpr const char* kSettingsPath = "/settings.json";
@@ -31,6 +36,8 @@ bool settings_set(Settings* s, const char* key, const char* value, const char** 
 bool settings_get(const Settings& s, const char* key, char* out, size_t cap, const char** why);
 // Prints the settings, one `key value` line each, passwords masked.
 void settings_print(const Settings& s);
+// The broker_fp setting as 20 bytes; false when it is empty (plain MQTT).
+bool settings_fingerprint(const Settings& s, uint8_t out[20]);
 
 // The rig config (calibration): stored as the same JSON object get_config returns, in the
 // EEPROM sector (outside the filesystem, so uploadfs keeps it) and in /rig-config.json, read

@@ -176,6 +176,14 @@ def test_the_operator_uses_the_job_api_and_cannot_speak_for_a_rig(as_user):
     assert _dropped(op, "arcscan/v1/hostd/ack", op, hostd, "arcscan/v1/hostd/ack")
 
 
+def test_init_prints_the_certificates_sha1_for_a_rigs_broker_fp(locked):
+    openssl = subprocess.run(["openssl", "x509", "-noout", "-fingerprint", "-sha1", "-in",
+                              locked["tls_cert"]], capture_output=True, text=True, timeout=10)
+    assert openssl.returncode == 0, openssl.stderr
+    assert locked["tls_sha1"] == openssl.stdout.strip().split("=", 1)[1]
+    assert len(locked["tls_sha1"]) == 59
+
+
 def test_tls_listener_takes_tls_and_refuses_plain_clients(locked):
     tls = Client(locked["tls_port"], "operator", locked["password"]["operator"],
                  tls_ca=locked["tls_cert"])

@@ -19,6 +19,10 @@ typedef void (*MqttCallback)(char*, uint8_t*, unsigned int);
 class PubSubClient {
  public:
   explicit PubSubClient(Client& client) : client_(&client) {}
+  PubSubClient& setClient(Client& client) {
+    client_ = &client;
+    return *this;
+  }
   ~PubSubClient() { free(buffer_); }
   PubSubClient& setServer(const char* domain, uint16_t port) {
     domain_ = domain;

@@ -7,8 +7,11 @@ starts, stops or edits a running broker, and it never prints a password.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import socket
+import ssl
+from pathlib import Path
 
 from hostd.broker import HOSTD_USER, LockedBroker, init_locked_broker
 from hostd.config import parse_host_port
@@ -21,6 +24,12 @@ def _address(listen: tuple[str, int]) -> str:
     return f"{host}:{listen[1]}"
 
 
+def sha1_fingerprint(cert: Path) -> str:
+    """The first certificate in a PEM file as the rig's ``broker_fp``: SHA-1, ``AA:BB:...``."""
+    der = ssl.PEM_cert_to_DER_cert(Path(cert).read_text())
+    return ":".join(f"{b:02X}" for b in hashlib.sha1(der).digest())
+
+
 def _summary(lb: LockedBroker, rigs: list[str], operator: str) -> dict:
     plain = _address(lb.listen)
     return {
@@ -28,6 +37,7 @@ def _summary(lb: LockedBroker, rigs: list[str], operator: str) -> dict:
         "acl": str(lb.acl), "listen": plain,
         "tls_listen": _address(lb.tls_listen) if lb.tls_listen else None,
         "tls_cert": str(lb.tls_cert) if lb.tls_cert else None,
+        "tls_sha1": sha1_fingerprint(lb.tls_cert) if lb.tls_cert else None,
         "secrets": {user: str(path) for user, path in lb.secrets.items()},
         "rigs": rigs, "operator": operator,
     }
@@ -72,6 +82,9 @@ def _init(args: argparse.Namespace) -> int:
         print(f"\nTLS clients trust {lb.tls_cert} and connect to {addr}: in hostd.toml")
         print(f'  url = "{info["tls_listen"]}"\n  tls_ca = "{lb.tls_cert}"')
         print(f"and on the CLI --broker {info['tls_listen']} --tls-ca {lb.tls_cert}")
+        print(f"rig-sim: --tls-ca {lb.tls_cert}; a rig on its serial console (it pins the "
+              f"certificate; renew it and set it again):\n"
+              f"  set broker_port {lb.tls_listen[1]}\n  set broker_fp {info['tls_sha1']}\n  save")
     return 0
 
 
