@@ -124,6 +124,58 @@ channels:
     description: Presence of hostd, retained; `offline` is its last will.
     messages:
       status: {$ref: '#/components/messages/status'}
+  # A hostd with an id (`[hostd] id`, `hostd run --hostd-id`) serves the same job API under
+  # arcscan/v1/hostd/{hostd_id}/, so several hostds share one broker; one without an id serves the
+  # channels above. A hostd refuses to start on a root a live hostd already serves (retained
+  # status online and a status request answered).
+  hostdIdCmd:
+    address: arcscan/v1/hostd/{hostd_id}/cmd
+    description: As hostdCmd, for the hostd with this id.
+    parameters:
+      hostd_id:
+        $ref: '#/components/parameters/hostd_id'
+    messages:
+      start: {$ref: '#/components/messages/hostd_cmd_start'}
+      train: {$ref: '#/components/messages/hostd_cmd_train'}
+      pause: {$ref: '#/components/messages/hostd_cmd_pause'}
+      resume: {$ref: '#/components/messages/hostd_cmd_resume'}
+      cancel: {$ref: '#/components/messages/hostd_cmd_cancel'}
+      status: {$ref: '#/components/messages/hostd_cmd_status'}
+      list: {$ref: '#/components/messages/hostd_cmd_list'}
+  hostdIdAck:
+    address: arcscan/v1/hostd/{hostd_id}/ack
+    description: As hostdAck, for the hostd with this id.
+    parameters:
+      hostd_id:
+        $ref: '#/components/parameters/hostd_id'
+    messages:
+      ack: {$ref: '#/components/messages/hostd_ack'}
+  hostdIdProgress:
+    address: arcscan/v1/hostd/{hostd_id}/progress
+    description: As hostdProgress, for the hostd with this id.
+    parameters:
+      hostd_id:
+        $ref: '#/components/parameters/hostd_id'
+    messages:
+      progress: {$ref: '#/components/messages/hostd_progress'}
+  hostdIdJob:
+    address: arcscan/v1/hostd/{hostd_id}/job/{job_id}
+    description: As hostdJob, for the hostd with this id.
+    parameters:
+      hostd_id:
+        $ref: '#/components/parameters/hostd_id'
+      job_id:
+        $ref: '#/components/parameters/job_id'
+    messages:
+      job: {$ref: '#/components/messages/hostd_job'}
+  hostdIdStatus:
+    address: arcscan/v1/hostd/{hostd_id}/status
+    description: As hostdStatus, for the hostd with this id.
+    parameters:
+      hostd_id:
+        $ref: '#/components/parameters/hostd_id'
+    messages:
+      status: {$ref: '#/components/messages/status'}
 
 operations:
   hostdRequest:
@@ -158,6 +210,40 @@ operations:
     action: send
     channel: {$ref: '#/channels/hostdStatus'}
     summary: hostd announces itself online; its will is offline.
+    bindings:
+      mqtt: {qos: 1, retain: true}
+  hostdIdRequest:
+    action: receive
+    channel: {$ref: '#/channels/hostdIdCmd'}
+    summary: The hostd with this id receives one job request.
+    bindings:
+      mqtt: {qos: 1, retain: false}
+    reply:
+      channel: {$ref: '#/channels/hostdIdAck'}
+      messages:
+        - $ref: '#/channels/hostdIdAck/messages/ack'
+  hostdIdSendAck:
+    action: send
+    channel: {$ref: '#/channels/hostdIdAck'}
+    summary: As hostdSendAck, by the hostd with this id.
+    bindings:
+      mqtt: {qos: 1, retain: false}
+  hostdIdSendProgress:
+    action: send
+    channel: {$ref: '#/channels/hostdIdProgress'}
+    summary: As hostdSendProgress, by the hostd with this id.
+    bindings:
+      mqtt: {qos: 1, retain: false}
+  hostdIdSendJob:
+    action: send
+    channel: {$ref: '#/channels/hostdIdJob'}
+    summary: As hostdSendJob, by the hostd with this id.
+    bindings:
+      mqtt: {qos: 1, retain: true}
+  hostdIdSendStatus:
+    action: send
+    channel: {$ref: '#/channels/hostdIdStatus'}
+    summary: As hostdSendStatus, by the hostd with this id.
     bindings:
       mqtt: {qos: 1, retain: true}
   publishStatus:
@@ -201,6 +287,10 @@ components:
       description: The rig's id, 1-32 chars of [a-z0-9-].
     job_id:
       description: A hostd job id (UTC time and 4 hex digits, e.g. 20261213-154205-be9f).
+    hostd_id:
+      description: >-
+        A hostd's id ([hostd] id), 1-32 chars of [a-z0-9-] as a rig id, and none of the job API's
+        topic names (cmd, ack, progress, job, status).
   messages:
     status:
       name: status

@@ -12,6 +12,10 @@ Topics (JSON payloads; protocol/asyncapi.yaml and protocol/schemas/hostd-*.json 
   arcscan/v1/hostd/progress   {"job", "stage", "phase", "state", "done", "total", "eta_s", ...}
   arcscan/v1/hostd/job/<id>   the job's latest record, stages included (retained)
   arcscan/v1/hostd/status     "online" / "offline" (retained; offline is the will)
+
+A hostd with an id (`[hostd] id`) has the same topics under arcscan/v1/hostd/<id>/, so several
+hostds share one broker; one without keeps the root above. A hostd refuses to start on a root
+that a live hostd already serves (live_hostd).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import time
 from typing import Any, Callable, Mapping
 
 
-from hostd.config import MESH_FORMATS, MESH_RESOLUTIONS, POSES_INTRINSICS
+from hostd.config import MESH_FORMATS, MESH_RESOLUTIONS, POSES_INTRINSICS, hostd_id_problem
 from hostd.errors import HostdError, shown
 from hostd.jobs import FINAL, MAY_WRITE, Job, JobError, new_job_id
 from hostd.mqttclient import new_client, tls_failure
@@ -71,8 +75,18 @@ STAGES = ("capture", "train", "evaluate", "export", "mesh")
 END_STATES = ("done", "failed", "cancelled", "paused", "stopped")
 
 
-def api_topic(name: str) -> str:
-    return f"{API_ROOT}/{name}"
+def api_root(hostd_id: str | None = None) -> str:
+    """The job API's root: API_ROOT, or API_ROOT/<id> for a hostd with an id."""
+    if not hostd_id:
+        return API_ROOT
+    problem = hostd_id_problem(hostd_id)
+    if problem:
+        raise HostdError(f"hostd id {problem}")
+    return f"{API_ROOT}/{hostd_id}"
+
+
+def api_topic(name: str, hostd_id: str | None = None) -> str:
+    return f"{api_root(hostd_id)}/{name}"
 
 
 class ApiError(HostdError):
@@ -520,8 +534,12 @@ class ApiClient:
     callbacks (`on_message` sees every message, as (topic name, decoded body))."""
 
     def __init__(self, host: str, port: int, username: str | None = None,
-                 password: str | None = None, source: str = "", tls_ca: str | None = None) -> None:
+                 password: str | None = None, source: str = "", tls_ca: str | None = None,
+                 hostd_id: str | None = None) -> None:
         self.host, self.port, self.source = host, port, source
+        # The job API of the hostd with this id (arcscan/v1/hostd/<id>/...), or the single root.
+        self.hostd_id = hostd_id or None
+        self.root = api_root(self.hostd_id)
         self._cond = threading.Condition()
         self._acks: dict[str, dict[str, Any]] = {}
         self._ids = itertools.count(1)
@@ -548,13 +566,13 @@ class ApiClient:
                 self._cond.notify_all()
             return
         for name in ("ack", "progress", "status", "job/+"):
-            c.subscribe(api_topic(name), qos=1)
+            c.subscribe(f"{self.root}/{name}", qos=1)
         with self._cond:
             self._connected = True
             self._cond.notify_all()
 
     def _on_message(self, c, userdata, msg) -> None:
-        name = msg.topic[len(API_ROOT) + 1:]
+        name = msg.topic[len(self.root) + 1:]
         if name == "status":
             text = msg.payload.decode(errors="replace")
             with self._cond:
@@ -616,16 +634,89 @@ class ApiClient:
     def request(self, op: str, timeout: float = 10.0, **fields: Any) -> dict[str, Any]:
         """Send one request; return the ack body, or raise HostdError with hostd's message."""
         rid = f"c{self._prefix}{next(self._ids)}"
-        self._client.publish(api_topic("cmd"), json.dumps({"id": rid, "op": op, **fields}), qos=1)
+        self._client.publish(f"{self.root}/cmd", json.dumps({"id": rid, "op": op, **fields}), qos=1)
         with self._cond:
             if not self._cond.wait_for(lambda: rid in self._acks, timeout):
                 hint = " (hostd is offline)" if self.hostd_status == "offline" else ""
-                raise HostdError(f"no answer from hostd on {self.host}:{self.port} in {timeout:g}s"
-                                 f"{hint}: is `hostd run` running?")
+                who = f"hostd {self.hostd_id!r} ({self.root}/)" if self.hostd_id else "hostd"
+                raise HostdError(f"no answer from {who} on {self.host}:{self.port} in {timeout:g}s"
+                                 f"{hint}: is `hostd run` running"
+                                 f"{' with that [hostd] id' if self.hostd_id else ''}?")
             ack = self._acks.pop(rid)
         if not ack.get("ok"):
             raise HostdError(f"hostd refused {op}: {ack.get('err')}: {ack.get('msg')}")
         return ack
+
+
+def live_hostd(host: str, port: int, root: str, username: str | None = None,
+               password: str | None = None, tls_ca: str | None = None, wait: float = 5.0
+               ) -> str | None:
+    """Why a hostd may not serve the job API at `root` on this broker: a live hostd already
+    does (its retained status is `online` and it answers a status request within `wait` s);
+    None when none does, or when the broker cannot be asked (hostd's own connection says why).
+    A retained `online` that nobody answers (left by a broker that lost its clients' wills) is
+    no holder."""
+    token = secrets.token_hex(4)
+    cond = threading.Condition()
+    seen: dict[str, Any] = {"subscribed": False, "status": None, "answered": False, "failed": False}
+    client = new_client(f"hostd-probe-{token}", tls_ca=tls_ca)
+    if username:
+        client.username_pw_set(username, password)
+
+    def on_connect(c, userdata, flags, reason_code, properties) -> None:
+        if reason_code.is_failure:
+            with cond:
+                seen["failed"] = True
+                cond.notify_all()
+            return
+        c.subscribe([(f"{root}/status", 1), (f"{root}/ack", 1)])
+
+    def on_subscribe(c, userdata, mid, reason_codes, properties) -> None:
+        with cond:
+            seen["subscribed"] = True
+            cond.notify_all()
+
+    def on_message(c, userdata, msg) -> None:
+        with cond:
+            if msg.topic == f"{root}/status":
+                seen["status"] = msg.payload.decode(errors="replace")
+            else:
+                try:
+                    body = json.loads(msg.payload)
+                except ValueError:
+                    return
+                if isinstance(body, dict) and body.get("id") == f"probe-{token}":
+                    seen["answered"] = True
+            cond.notify_all()
+
+    client.on_connect, client.on_subscribe, client.on_message = on_connect, on_subscribe, on_message
+    try:
+        client.connect(host, port, keepalive=10)
+    except (OSError, ssl.SSLError):
+        return None
+    client.loop_start()
+    try:
+        with cond:
+            if not cond.wait_for(lambda: seen["subscribed"] or seen["failed"], wait):
+                return None
+            if seen["failed"]:
+                return None
+            # The broker sends a retained message right behind the SUBACK; give it a moment.
+            cond.wait_for(lambda: seen["status"] is not None, 0.5)
+            if seen["status"] != "online":
+                return None
+        client.publish(f"{root}/cmd", json.dumps({"id": f"probe-{token}", "op": "status"}), qos=1)
+        with cond:
+            if not cond.wait_for(lambda: seen["answered"], wait):
+                _log.info("%s/status says online but nothing answered a status request in %gs; "
+                          "taking the job API root", root, wait)
+                return None
+        return (f"another hostd already serves the job API at {root}/ on the broker {host}:{port} "
+                f"(its status is online and it answered a status request); give this one its own "
+                f"[hostd] id (hostd run --hostd-id ID) or stop that one first")
+    finally:
+        client.disconnect()
+        client.loop_stop()
 
 
 # ---------------------------------------------------------------- waiting with bars

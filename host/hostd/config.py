@@ -32,6 +32,19 @@ MESH_RESOLUTIONS = (8, 1024)
 POSES_INTRINSICS = ("focal", "principal")
 CONFIG_FILE = "hostd.toml"
 _RIG_ID_RE = re.compile(r"[a-z0-9-]{1,32}")
+# The job API's topic names under its root: no hostd id may be one, or a client of the root
+# without an id would read another hostd's topics as its own (`job/+` would match `job/cmd`).
+API_TOPIC_NAMES = ("cmd", "ack", "progress", "job", "status")
+
+
+def hostd_id_problem(value: object) -> str | None:
+    """What is wrong with a hostd id (the rig id's rule: 1-32 chars of [a-z0-9-], and not one of
+    the job API's topic names); None for a good one."""
+    if not isinstance(value, str) or not _RIG_ID_RE.fullmatch(value):
+        return f"{value!r} must be 1-32 chars of [a-z0-9-]"
+    if value in API_TOPIC_NAMES:
+        return f"{value!r} is one of the job API's topic names ({', '.join(API_TOPIC_NAMES)})"
+    return None
 
 
 class ConfigError(HostdError):
@@ -166,6 +179,14 @@ class SimConfig:
 
 
 @dataclass
+class HostdConfig:
+    """``[hostd] id``: where this hostd's job API lives, ``arcscan/v1/hostd/<id>/...``, so that
+    several hostds share one broker; empty: the single root ``arcscan/v1/hostd/...``."""
+
+    id: str = ""
+
+
+@dataclass
 class ScanConfig:
     arc_step: float = 30.0
     table_step: float = 30.0
@@ -256,6 +277,7 @@ def is_loopback(host: str) -> bool:
 class Config:
     data_dir: Path = field(default_factory=default_data_dir)
     broker: BrokerConfig = field(default_factory=BrokerConfig)
+    hostd: HostdConfig = field(default_factory=HostdConfig)
     rig: RigConfig = field(default_factory=RigConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     scan: ScanConfig = field(default_factory=ScanConfig)
@@ -343,6 +365,10 @@ def check(config: Config) -> Config:
     """Refuse values that would fail later, naming the key."""
     if not _RIG_ID_RE.fullmatch(config.rig.id):
         raise ConfigError(f"rig.id {config.rig.id!r} must be 1-32 chars of [a-z0-9-]")
+    if config.hostd.id:
+        problem = hostd_id_problem(config.hostd.id)
+        if problem:
+            raise ConfigError(f"hostd.id {problem}")
     if config.rig.kind not in ("sim", "mqtt"):
         raise ConfigError(f"rig.kind {config.rig.kind!r} must be 'sim' or 'mqtt'")
     if config.camera.kind not in ("sim", "usb"):
@@ -484,15 +510,21 @@ class Endpoint:
     password: str | None
     source: str  # what told us: "--broker", "running hostd", "config", "default"
     tls_ca: str | None = None  # a TLS listener's CA file (--tls-ca, else broker.tls_ca)
+    hostd_id: str | None = None  # the job API's hostd id (--hostd, else a running hostd's, else hostd.id)
 
 
 def resolve_endpoint(broker: str | None = None, data_dir: Path | str | None = None,
                      config_path: Path | str | None = None, username: str | None = None,
                      password_file: str | None = None, rig_id: str | None = None,
-                     tls_ca: str | None = None) -> Endpoint:
+                     tls_ca: str | None = None, hostd_id: str | None = None) -> Endpoint:
     """``--broker`` wins; else the address a running hostd wrote to its data dir; else the
     config's broker; else localhost:1883. Credentials: flags, then the config, then
-    ``$ARCSCAN_MQTT_USERNAME`` / ``$ARCSCAN_MQTT_PASSWORD``."""
+    ``$ARCSCAN_MQTT_USERNAME`` / ``$ARCSCAN_MQTT_PASSWORD``. The job API's hostd id: ``--hostd``,
+    else the running hostd's (when its broker is the one used), else the config's ``hostd.id``."""
+    if hostd_id is not None:
+        problem = hostd_id_problem(hostd_id)
+        if problem:
+            raise ConfigError(f"--hostd {problem}")
     config = load(config_path, data_dir)
     runtime = read_runtime(config.data_dir) or {}
     if broker:
@@ -517,4 +549,8 @@ def resolve_endpoint(broker: str | None = None, data_dir: Path | str | None = No
     else:
         password = config.broker.password() or os.environ.get("ARCSCAN_MQTT_PASSWORD")
     rid = rig_id or runtime.get("rig_id") or config.rig.id
-    return Endpoint(host, port, rid, user, password, source, tls_ca or config.broker.tls_ca)
+    if hostd_id is None:
+        hostd_id = (runtime.get("hostd_id") if source.startswith("running hostd") else None) \
+            or config.hostd.id or None
+    return Endpoint(host, port, rid, user, password, source, tls_ca or config.broker.tls_ca,
+                    hostd_id)

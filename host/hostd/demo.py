@@ -26,7 +26,7 @@ import hostd
 from hostd.atomic import atomic_write_bytes
 from hostd.commands.dataset import _size
 from hostd.api import ApiClient, wait_for_job
-from hostd.config import read_runtime
+from hostd.config import hostd_id_problem, read_runtime
 from hostd.dataset import contact_sheet, encode_png, load_dataset
 from hostd.errors import HostdError
 
@@ -60,14 +60,16 @@ def write_pipeline_config(data_dir: Path, args: argparse.Namespace) -> Path:
     return atomic_write_bytes(data_dir / "hostd.toml", ("\n".join(lines) + "\n").encode())
 
 
-def start_hostd(data_dir: Path, time_scale: float, size: str, timeout: float = 60.0
-                ) -> tuple[subprocess.Popen, ApiClient]:
-    """`hostd run` on `data_dir` (embedded broker, rig-sim, sim camera), once its API answers."""
+def start_hostd(data_dir: Path, time_scale: float, size: str, timeout: float = 60.0,
+                hostd_id: str | None = None) -> tuple[subprocess.Popen, ApiClient]:
+    """`hostd run` on `data_dir` (embedded broker, rig-sim, sim camera), once its API answers;
+    `hostd_id` puts its job API under arcscan/v1/hostd/<id>/ (the client finds it in hostd.json)."""
     data_dir.mkdir(parents=True, exist_ok=True)
     log_path = data_dir / "hostd.log"
     with open(log_path, "ab") as out:
         proc = subprocess.Popen([sys.executable, "-m", "hostd.service", "run", "--data-dir",
-                                 str(data_dir), "--time-scale", f"{time_scale:g}", "--size", size],
+                                 str(data_dir), "--time-scale", f"{time_scale:g}", "--size", size,
+                                 *(["--hostd-id", hostd_id] if hostd_id else [])],
                                 stdout=out, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -77,7 +79,8 @@ def start_hostd(data_dir: Path, time_scale: float, size: str, timeout: float = 6
         info = read_runtime(data_dir)
         if info and info.get("pid") == proc.pid:
             host, port = str(info["broker"]).rsplit(":", 1)
-            api = ApiClient(host, int(port), source=str(data_dir)).connect()
+            api = ApiClient(host, int(port), source=str(data_dir),
+                            hostd_id=info.get("hostd_id")).connect()
             try:
                 api.request("status", timeout=5)
                 return proc, api
@@ -97,7 +100,7 @@ def run_job(out: Path, args: argparse.Namespace) -> tuple[dict, Path]:
     write_pipeline_config(data_dir, args)
     print(f"demo: starting hostd (embedded broker, rig-sim at time scale {args.time_scale:g}, "
           f"sim camera {args.size}) in {data_dir}", flush=True)
-    proc, api = start_hostd(data_dir, args.time_scale, args.size)
+    proc, api = start_hostd(data_dir, args.time_scale, args.size, hostd_id=args.hostd_id)
     try:
         train: object = False if args.no_train else True
         ack = api.request("start", views=args.views, holdout=args.holdout, name=name, train=train,
@@ -264,6 +267,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--time-scale", type=float, default=50.0)
     parser.add_argument("--size", default="640x480", help="sim camera WxH (default 640x480)")
     parser.add_argument("--no-train", action="store_true", help="scan only")
+    parser.add_argument("--hostd-id", default=None, metavar="ID",
+                        help="the demo hostd's id: its job API under arcscan/v1/hostd/ID/")
     parser.add_argument("--train-minutes", type=float, default=3.0, help="training budget (default 3)")
     parser.add_argument("--downscale", type=int, default=4, help="training image downscale (default 4)")
     parser.add_argument("--preview-size", type=_size, default=(160, 120),
@@ -288,6 +293,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--orbit must be at least 2")
     if args.train_minutes <= 0:
         parser.error("--train-minutes must be positive")
+    if args.hostd_id is not None and hostd_id_problem(args.hostd_id):
+        parser.error(f"--hostd-id {hostd_id_problem(args.hostd_id)}")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     out = args.out.resolve()
     t0 = time.monotonic()

@@ -26,8 +26,8 @@ from typing import Any, Sequence
 import paho.mqtt.client as mqtt
 
 from hostd import config as cfgmod
-from hostd.api import (API_ROOT, CHANGING_OPS, REMEMBERED_ACKS, ApiError, JobApi, api_topic,
-                       decode_request, request_id)
+from hostd.api import (CHANGING_OPS, REMEMBERED_ACKS, ApiError, JobApi, api_root,
+                       decode_request, live_hostd, request_id)
 from hostd.atomic import atomic_write_text, remove_stale_temps
 from hostd.broker import EmbeddedBroker, port_accepts
 from hostd.cameras import make_camera
@@ -93,6 +93,8 @@ class Service:
     def __init__(self, config: Config) -> None:
         self.config = config
         self.data_dir = config.data_dir
+        # The job API's root: arcscan/v1/hostd, or arcscan/v1/hostd/<id> with [hostd] id.
+        self.api_root = api_root(config.hostd.id or None)
         self.broker: EmbeddedBroker | None = None
         self.rig_sim: RigSim | None = None
         self.rig: RigClient | None = None
@@ -118,6 +120,15 @@ class Service:
 
     def start(self) -> "Service":
         cfg = self.config
+        if not cfg.broker.embedded:
+            # Before anything starts (rig-sim on the shared broker, radiance's model list): two
+            # hostds on one job API root would both take every request and overwrite each
+            # other's retained records. The embedded broker is this hostd's own.
+            host, port = cfg.broker.host_port()
+            holder = live_hostd(host, port, self.api_root, cfg.broker.username,
+                                cfg.broker.password(), cfg.broker.tls_ca)
+            if holder:
+                raise HostdError(holder)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         cfg.scans_dir.mkdir(parents=True, exist_ok=True)
         self._reap_stale_children()
@@ -189,8 +200,9 @@ class Service:
             thread = threading.Thread(target=self._work, args=(stages,), name=name, daemon=True)
             thread.start()
             self._workers.append(thread)
-        log.info("hostd %s ready: broker %s:%s, rig %s (%s), camera %s, data %s", __version__,
-                 host, port, cfg.rig.id, cfg.rig.kind, cfg.camera.kind, self.data_dir)
+        log.info("hostd %s ready: broker %s:%s, job API %s/, rig %s (%s), camera %s, data %s",
+                 __version__, host, port, self.api_root, cfg.rig.id, cfg.rig.kind, cfg.camera.kind,
+                 self.data_dir)
         return self
 
     def _geometry(self):
@@ -202,7 +214,8 @@ class Service:
     def _write_runtime(self) -> None:
         cfgmod.write_runtime(self.data_dir, {
             "pid": os.getpid(), "broker": f"{self.broker_host}:{self.broker_port}",
-            "embedded": self.config.broker.embedded, "rig_id": self.config.rig.id, "api": API_ROOT,
+            "embedded": self.config.broker.embedded, "rig_id": self.config.rig.id, "api": self.api_root,
+            "hostd_id": self.config.hostd.id or None,
             "version": __version__, "children": [p for p in (self._broker_pid(), self._sim_pid()) if p],
             "started": self._started_at, "http": self.web.url if self.web else None,
         })
@@ -312,7 +325,7 @@ class Service:
         # keep the rest from being cleaned up.
         if self.api:
             api = self.api
-            _step("saying offline", lambda: api.publish(api_topic("status"), b"offline", qos=1,
+            _step("saying offline", lambda: api.publish(self._topic("status"), b"offline", qos=1,
                                                        retain=True).wait_for_publish(2))
             _step("disconnecting the API", api.disconnect)
             _step("stopping the API client", api.loop_stop)
@@ -381,12 +394,15 @@ class Service:
 
     # ------------------------------------------------------------ API
 
+    def _topic(self, name: str) -> str:
+        return f"{self.api_root}/{name}"
+
     def _start_api(self, host: str, port: int, username: str | None, password: str | None,
                    tls_ca: str | None = None) -> None:
         client = new_client(f"hostd-api-{secrets.token_hex(3)}", tls_ca=tls_ca)
         if username:
             client.username_pw_set(username, password)
-        client.will_set(api_topic("status"), b"offline", qos=1, retain=True)
+        client.will_set(self._topic("status"), b"offline", qos=1, retain=True)
         client.reconnect_delay_set(min_delay=0.05, max_delay=1)
 
         answered = threading.Event()
@@ -398,8 +414,8 @@ class Service:
                 refused.append(str(reason_code))
                 answered.set()
                 return
-            c.subscribe(api_topic("cmd"), qos=1)
-            c.publish(api_topic("status"), b"online", qos=1, retain=True)
+            c.subscribe(self._topic("cmd"), qos=1)
+            c.publish(self._topic("status"), b"online", qos=1, retain=True)
             answered.set()
 
         client.on_connect = on_connect
@@ -449,7 +465,7 @@ class Service:
 
     def _send_ack(self, payload: str) -> None:
         assert self.api is not None
-        self.api.publish(api_topic("ack"), payload, qos=1)
+        self.api.publish(self._topic("ack"), payload, qos=1)
 
     def handle(self, request: Any) -> dict[str, Any]:
         """Validate and carry out one API request; raises ApiError and then changes nothing."""
@@ -483,14 +499,14 @@ class Service:
 
     def _publish_job(self, job: Job) -> None:
         if self.api is not None:
-            self.api.publish(api_topic(f"job/{job.id}"), json.dumps(self._job_record(job)),
+            self.api.publish(self._topic(f"job/{job.id}"), json.dumps(self._job_record(job)),
                              qos=1, retain=True)
 
     def _publish_progress(self, info: dict[str, Any]) -> None:
         info = {k: v for k, v in info.items() if v is not None}
         self._last_progress[info["job"]] = info
         if self.api is not None:
-            self.api.publish(api_topic("progress"), json.dumps(info), qos=1)
+            self.api.publish(self._topic("progress"), json.dumps(info), qos=1)
         if self.web is not None:
             self.web.on_progress(info)
         if info.get("state") == "running" and info.get("phase") in ("capture", "train"):
@@ -554,6 +570,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--broker", help="host:port of a broker to use instead of the embedded one")
     run.add_argument("--rig", choices=("sim", "mqtt"), help="start rig-sim, or use a rig on the broker")
     run.add_argument("--rig-id", help="the rig's id (topic arcscan/v1/<rig-id>/...)")
+    run.add_argument("--hostd-id", help="this hostd's id: its job API under arcscan/v1/hostd/<id>/ "
+                     "(several hostds on one broker); [hostd] id")
     run.add_argument("--time-scale", type=float, help="rig-sim time scale (faster than real)")
     run.add_argument("--camera", choices=("sim", "usb"))
     run.add_argument("--size", help="camera WxH, e.g. 640x480")
@@ -575,6 +593,8 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         out.setdefault("rig", {})["kind"] = args.rig
     if getattr(args, "rig_id", None):
         out.setdefault("rig", {})["id"] = args.rig_id
+    if getattr(args, "hostd_id", None):
+        out.setdefault("hostd", {})["id"] = args.hostd_id
     if getattr(args, "time_scale", None):
         out.setdefault("rig", {})["time_scale"] = args.time_scale
     if getattr(args, "camera", None):

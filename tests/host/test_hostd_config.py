@@ -184,3 +184,35 @@ def test_pipeline_mesh_settings_are_read_and_bad_ones_name_the_key(tmp_path):
         path.write_text(f"[pipeline]\n{text}\n")
         with pytest.raises(ConfigError, match=words.replace(".", r"\.")):
             load(path, tmp_path / "data")
+
+
+@pytest.mark.parametrize("value, words", [
+    ('"Lab_A"', "hostd.id 'Lab_A' must be 1-32 chars of [a-z0-9-]"),
+    ('"' + "a" * 33 + '"', "must be 1-32 chars"),
+    ('"job"', "hostd.id 'job' is one of the job API's topic names"),
+    ('"status"', "topic names (cmd, ack, progress, job, status)"),
+    ("7", "hostd.id: must be a string, got 7"),
+])
+def test_a_bad_hostd_id_names_the_key(tmp_path, value, words):
+    path = tmp_path / "hostd.toml"
+    path.write_text(f"[hostd]\nid = {value}\n")
+    with pytest.raises(ConfigError) as err:
+        load(path, tmp_path)
+    assert words in str(err.value)
+
+
+def test_the_hostd_id_is_read_and_the_cli_takes_it_from_flag_running_hostd_then_config(tmp_path, monkeypatch):
+    monkeypatch.delenv("ARCSCAN_MQTT_PASSWORD", raising=False)
+    assert load(None, tmp_path).hostd.id == ""  # none: the single root, as before
+    (tmp_path / "hostd.toml").write_text('[hostd]\nid = "lab-2"\n')
+    assert load(None, tmp_path).hostd.id == "lab-2"
+    write_runtime(tmp_path, {"pid": 1, "broker": "127.0.0.1:41234", "rig_id": "sim", "hostd_id": "run-1"})
+    assert resolve_endpoint(data_dir=tmp_path).hostd_id == "run-1"
+    assert resolve_endpoint(data_dir=tmp_path, hostd_id="b").hostd_id == "b"
+    # Another broker than the running hostd's: its id is not that hostd's; the config's is.
+    assert resolve_endpoint("127.0.0.1:1883", tmp_path).hostd_id == "lab-2"
+    with pytest.raises(ConfigError, match=r"--hostd 'B!' must be 1-32 chars of \[a-z0-9-\]"):
+        resolve_endpoint(data_dir=tmp_path, hostd_id="B!")
+    write_runtime(tmp_path, {"pid": 1, "broker": "127.0.0.1:41234", "rig_id": "sim"})
+    (tmp_path / "hostd.toml").unlink()
+    assert resolve_endpoint(data_dir=tmp_path).hostd_id is None

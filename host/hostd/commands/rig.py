@@ -25,11 +25,16 @@ def add_connection_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tls-ca", help="CA (or self-signed) certificate of the broker's TLS listener: speak TLS")
     g.add_argument("--data-dir", help="data dir of the local hostd (default: XDG data dir)")
     g.add_argument("--config", help="hostd TOML config to read the broker from")
+    # Also before the command (`arcscan --hostd ID scan list`): no default here, or it would
+    # overwrite the one given there.
+    g.add_argument("--hostd", metavar="ID", default=argparse.SUPPRESS,
+                   help="the job API of the hostd with this id (arcscan/v1/hostd/ID/); default: the "
+                        "running hostd's, else the config's [hostd] id, else the single root")
 
 
 def endpoint(args: argparse.Namespace, rig_id: str | None = None):
     return resolve_endpoint(args.broker, args.data_dir, args.config, args.username,
-                            args.password_file, rig_id, args.tls_ca)
+                            args.password_file, rig_id, args.tls_ca, getattr(args, "hostd", None))
 
 
 def _client(args: argparse.Namespace):

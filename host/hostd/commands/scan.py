@@ -1,7 +1,7 @@
 """`arcscan scan ...`: start (capture, then train, evaluate, export, mesh), train again, watch, list,
 pause, resume and cancel jobs of a running hostd.
 
-Talks to hostd's job API over MQTT (arcscan/v1/hostd/...) exactly as a script would; it never
+Talks to hostd's job API over MQTT (arcscan/v1/hostd/[ID/]...) exactly as a script would; it never
 opens the job store or the rig itself.
 """
 
@@ -23,7 +23,8 @@ REQUEST_TIMEOUT_S = 90.0  # start and train: longer than hostd waits for radianc
 
 def _api(args: argparse.Namespace) -> ApiClient:
     ep = endpoint(args)
-    return ApiClient(ep.host, ep.port, ep.username, ep.password, ep.source, ep.tls_ca)  # `with` connects
+    return ApiClient(ep.host, ep.port, ep.username, ep.password, ep.source, ep.tls_ca,
+                     ep.hostd_id)  # `with` connects
 
 
 def _range(text: str) -> list[float]:
