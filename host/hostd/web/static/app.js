@@ -58,6 +58,7 @@ function showJob(job) {
     row.dataset.job = job.job;
     for (let i = 0; i < 7; i++) row.append(document.createElement("td"));
     row.children[1].className = "state";
+    row.children[3].className = "stages";
     row.children[6].className = "folder";
     $("jobs").tBodies[0].prepend(row);
     jobRows.set(job.job, row);
@@ -66,7 +67,9 @@ function showJob(job) {
     .map((s) => `${s.name} ${s.state}`).join(", ");
   const folder = job.run_dir ? `${job.scan_dir}\n${job.run_dir}` : job.scan_dir;
   const eta = job.state === "running" && typeof job.eta_s === "number" ? `, about ${fmtSeconds(job.eta_s)} left` : "";
-  const cells = [job.job, job.state, `${job.done ?? 0}/${job.total ?? 0}${eta}`, stages];
+  // A job stopped by an error says which and what to do (a camera: check the cable, resume).
+  const why = job.error && !["done", "cancelled"].includes(job.state) ? `\n${job.error}` : "";
+  const cells = [job.job, job.state, `${job.done ?? 0}/${job.total ?? 0}${eta}`, stages + why];
   // Only what changed: a button being clicked must not be replaced under the pointer.
   cells.forEach((text, i) => { if (row.children[i].textContent !== text) row.children[i].textContent = text; });
   for (const [i, text] of [[5, figures(job)], [6, folder]]) {
