@@ -69,6 +69,7 @@ class RigCalibration:
     rig: str | None = None  # the rig id the scan was taken on (the calibration file records it)
     # The geometry the rig was built to, that its errors are against (the simulator holds it).
     base: dict[str, Any] | None = None
+    source: dict[str, Any] | None = None  # the calibration the scan was taken with (path, sha256), if any
 
     @property
     def errors(self) -> RigErrors:
@@ -79,13 +80,11 @@ class RigCalibration:
 
     @property
     def geometry(self) -> RigGeometry:
-        """The configured geometry with the fit applied. The backlash is the whole lost motion
-        (the model replays the scan without the believed geometry's own), so it replaces it; a
-        pose applies it with the direction its axis came from (`camera_to_world`'s approach)."""
+        """The configured geometry with the fit applied. The servo response and the backlash are
+        the whole of them (the model replays the scan without the believed geometry's own), so
+        they replace the believed ones; the arc zero and pivot are deltas on the believed. A pose
+        applies the backlash with the direction its axis came from (`camera_to_world`'s approach)."""
         g, v = self.believed, self.values
-        if g.servo_gain or g.servo_curve_deg:
-            raise CalibrationError("rig calibrate: the scan's geometry already has a servo response; "
-                                   "fit from a scan taken with servo_gain = servo_curve_deg = 0")
         x, y, z = g.arc_centre_mm
         return replace(g, arc_zero_deg=g.arc_zero_deg + v["arc_zero_deg"],
                        arc_centre_mm=(x + v["arc_centre_x_mm"], y + v["arc_centre_y_mm"], z),
@@ -108,6 +107,24 @@ def unturned_principal_point(rotvec: Any, camera: Any) -> tuple[float, float]:
     axis = _rot(np.asarray(rotvec, dtype=np.float64)) @ np.array([0.0, 0.0, -1.0])
     x, y, z = axis[0], -axis[1], -axis[2]  # OpenCV axes: x right, y down, z forward
     return float(camera.cx - camera.fl_x * x / z), float(camera.cy - camera.fl_y * y / z)
+
+
+# What a calibration replaces as a whole (the rest of PARAMETERS are deltas on the scan's geometry).
+WHOLE = ("servo_gain", "servo_curve_deg", "arc_backlash_deg", "servo_backlash_deg")
+
+
+def _unresponsive(believed: RigGeometry) -> RigGeometry:
+    """`believed` without its servo response and backlash: what the fit's errors are applied to."""
+    return replace(believed, servo_gain=0.0, servo_curve_deg=0.0, arc_backlash_deg=0.0, servo_backlash_deg=0.0,
+                   calibration=None)
+
+
+def previous_calibration(believed: RigGeometry) -> dict[str, float]:
+    """What a scan's geometry already has of the fitted parameters (a scan taken with a calibrated
+    geometry): its servo response and backlash; empty for an uncalibrated geometry. The arc zero
+    and pivot of a calibration are already in the geometry, so they start at 0."""
+    prev = {name: float(getattr(believed, name)) for name in WHOLE}
+    return prev if any(prev.values()) else {}
 
 
 def _model(believed: RigGeometry, p: np.ndarray, angles: list[tuple[float, float]]) -> np.ndarray:
@@ -161,9 +178,16 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
 
     `frames` are a dataset's FrameRecords (all of them: backlash depends on every move), `targets`
     the refined poses of the registered ones. Rotation residuals count `rot_weight_mm` mm a radian
-    (default: each kind scaled by its own spread after a first pass)."""
+    (default: each kind scaled by its own spread after a first pass).
+
+    A scan taken with a calibrated geometry (a servo response or backlash in `believed`) is fitted
+    on top of it: the arc zero and pivot as what is left of their error, the servo response and
+    backlash as a whole, starting from the calibration's; the report's `recalibration` gives the
+    previous values and what the fit changed."""
     from scipy.optimize import least_squares
 
+    previous = previous_calibration(believed)
+    model_geometry = _unresponsive(believed)
     frames = _capture_order(frames)
     angles = [(float(f.arcscan["arc"]), float(f.arcscan["table"])) for f in frames]
     used = [i for i, f in enumerate(frames) if f.file_path in targets]
@@ -193,7 +217,7 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
         p = full.copy()
         p[free] = x[:n_free]
         s, rot, shift = _gauge(x[n_free:n_free + _GAUGE])
-        model = _model(believed, p, angles)[used]
+        model = _model(model_geometry, p, angles)[used]
         centres = s * model[:, :3, 3] @ rot.T + shift
         d_pos = 1000.0 * (centres - target[:, :3, 3])
         mount = _rot(x[n_free + _GAUGE:])
@@ -204,6 +228,12 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
     lower, upper = np.append(lower, [-np.inf] * _MOUNT), np.append(upper, [np.inf] * _MOUNT)
     x0 = np.zeros(n_free + _GAUGE + _MOUNT)
     x0[[k for k, n in enumerate(free_names) if n in _BACKLASH]] = 0.1  # off the bound, so it can move
+    for k, name in enumerate(free_names):  # a recalibration starts where the calibration left the rig
+        if previous.get(name):
+            x0[k] = previous[name]
+    for name in WHOLE:  # an axis that never reverses keeps the backlash it had
+        if name not in free_names:
+            full[[p[0] for p in PARAMETERS].index(name)] = previous.get(name, 0.0)
     weight = 100.0 if rot_weight_mm is None else float(rot_weight_mm)
     fit = least_squares(fun, x0, bounds=(lower, upper), x_scale="jac", method="trf")
     m = len(used) * 3
@@ -229,7 +259,7 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
         raise CalibrationError(f"rig calibrate: degenerate coverage: the views cannot tell {name} apart from the "
                                f"other parameters (condition {sv[0] / sv[-1]:.3g}); scan more arc and table angles")
     cov = np.linalg.inv(jn.T @ jn) / np.outer(scale_cols, scale_cols) * chi2
-    values = {p[0]: 0.0 for p in PARAMETERS}
+    values = {p[0]: float(full[k]) for k, p in enumerate(PARAMETERS)}
     sigma = {p[0]: 0.0 for p in PARAMETERS}
     for k, name in enumerate(free_names):
         values[name] = float(fit.x[k])
@@ -247,6 +277,13 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
         "camera_mount_rotvec": [float(v) for v in fit.x[n_free + _GAUGE:]],
         "camera_mount_sigma": [float(math.sqrt(max(cov[k, k], 0.0))) for k in range(n_free + _GAUGE, len(fit.x))],
     }
+    if previous:
+        report["recalibration"] = {
+            "previous": previous,
+            # What the fit changed: the arc zero and pivot's remaining error, the servo's and the
+            # backlash's change against the calibration's.
+            "change": {name: values[name] - previous.get(name, 0.0) for name in free_names},
+        }
     log.info("rig calibrate: %d views, residual %.3f mm / %.3f deg", len(used),
              report["residual"]["centre_mm_median"], report["residual"]["rotation_deg_median"])
     return RigCalibration(believed, values, sigma, held, report)
@@ -327,12 +364,15 @@ def calibration_table(cal: RigCalibration, scan: str, poses: str) -> dict[str, A
         "rig": cal.rig, "scan": scan, "poses": poses, "views": cal.report["views"], "views_used": cal.report["used"],
         "residual_centre_mm": cal.report["residual"]["centre_mm_median"],
         "residual_rotation_deg": cal.report["residual"]["rotation_deg_median"],
-        "note": "fitted: deltas against the scan's geometry, except the backlash (the whole lost motion, applied "
-                "with each move's direction); base_geometry: what the rig was built to",
+        "note": "fitted: deltas against the scan's geometry, except the servo response and the backlash (the whole "
+                "of them; the backlash is applied with each move's direction); base_geometry: what the rig was "
+                "built to",
         "fitted": {k: v for k, v in cal.values.items() if k not in cal.held},
         "sigma": {k: v for k, v in cal.sigma.items() if k not in cal.held},
         "held": dict(cal.held),
         "base_geometry": cal.base or cal.believed.to_dict(),
+        **({"recalibration": {**cal.report["recalibration"], **({"calibration": cal.source} if cal.source else {})}}
+           if "recalibration" in cal.report else {}),
     }
 
 
@@ -380,6 +420,8 @@ def calibrate_scan(folder: Path | str, poses: str | None = None, rig: str | None
                if f.arcscan.get("refine", {}).get("registered", True)}
     cal = fit_rig(dataset.frames, targets, believed)
     cal.rig, cal.base = rig or recorded, base if isinstance(base, dict) else None
+    if isinstance(source, dict):
+        cal.source = {k: source[k] for k in ("path", "sha256") if k in source}
     return cal, path
 
 

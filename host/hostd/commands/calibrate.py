@@ -98,11 +98,17 @@ def run_rig_calibrate(args: argparse.Namespace) -> int:
     r = cal.report
     print(f"{path}: rig geometry fitted to {r['used']} of {r['views']} views ({poses.name}); residual "
           f"{r['residual']['centre_mm_median']:.3f} mm / {r['residual']['rotation_deg_median']:.3f} deg (median)")
-    print(f"{'parameter':<22}{'fitted':>12}{'+-':>10}  unit")
+    recal = r.get("recalibration")
+    if recal:
+        source = (cal.source or {}).get("path", "its geometry's servo response and backlash")
+        print(f"on top of the scan's calibration ({source}): the arc zero and pivot fitted as the error left, the "
+              f"servo and backlash as a whole; change: what this fit changed")
+    print(f"{'parameter':<22}{'fitted':>12}{'+-':>10}" + (f"{'change':>12}" if recal else "") + "  unit")
     for name, unit, _ in PARAMETERS:
         if name in cal.held:
             continue
-        print(f"{name:<22}{cal.values[name]:>+12.4f}{cal.sigma[name]:>10.4f}  {unit}")
+        change = f"{recal['change'][name]:>+12.4f}" if recal else ""
+        print(f"{name:<22}{cal.values[name]:>+12.4f}{cal.sigma[name]:>10.4f}{change}  {unit}")
     for name, why in cal.held.items():
         print(f"{name:<22}{'held':>12}{'':>10}  {why}")
     print(f"camera ({lens.source}): {lens.note}")
