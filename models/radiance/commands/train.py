@@ -20,6 +20,11 @@ from radiance.training import PROGRESS_MODES, TrainConfig, train
 EXIT_STOPPED = 75
 
 
+class _StoppedBeforeAStep(BaseException):
+    """SIGTERM while the run was still starting (a BaseException: no `except Exception` on the
+    way takes it)."""
+
+
 def parse_value(text: str) -> Any:
     """`--set key=value` values: JSON when they parse as JSON (numbers, true, lists), else strings."""
     try:
@@ -103,10 +108,30 @@ def run(args: argparse.Namespace) -> int:
         make_config(cfg.model, cfg.model_options)  # unknown model/options fail before data loads
     # SIGTERM (a service pausing or shutting down) ends the run at the next step, after a
     # checkpoint, so `--resume` loses nothing; SIGKILL loses what came after the last checkpoint.
+    # Before the loop first asks (data loading, the model built, the first step: seconds on a
+    # busy host) nothing was trained since the last checkpoint: it ends at once.
     stopped = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stopped.set())
+    stepping = threading.Event()
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        stopped.set()
+        if not stepping.is_set():
+            raise _StoppedBeforeAStep
+
+    def stop() -> bool:
+        stepping.set()
+        return stopped.is_set()
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        result = train(cfg, args.out, resume=args.resume, progress=args.progress, stop=stopped.is_set)
+        result = train(cfg, args.out, resume=args.resume, progress=args.progress, stop=stop)
+    except _StoppedBeforeAStep:
+        if args.progress == "json":
+            print(json.dumps({"event": "stopped", "step": None, "before_first_step": True}), flush=True)
+        else:
+            print(f"stopped before its first step: nothing to checkpoint; run it again (with --resume "
+                  f"if {args.out} holds a checkpoint)")
+        return EXIT_STOPPED
     finally:
         signal.signal(signal.SIGTERM, previous)
     if stopped.is_set():
