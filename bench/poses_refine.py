@@ -4,7 +4,7 @@ before and after, as a table.
 
 Usage: .venv/bin/python bench/poses_refine.py [--views 96] [--size 640x480] [--object gear]
        [--errors hobby] [--methods rig,colmap,rig+colmap] [--threads 2] [--out DIR] [--json FILE]
-       [--scan DIR] [--backdrop] [--masks alpha,background,none]
+       [--scan DIR] [--backdrop] [--masks alpha,background,none] [--intrinsics focal,principal,rig]
 Synthesises the scan into DIR (default a temporary folder; a partial synth of the same options
 is resumed, a complete one refused: give it as --scan) with `arcscan synth --true-geometry`, or
 takes `--scan DIR` (e.g. one the sim camera took through hostd), then runs hostd.poses_refine.refine on it per method and per mask source.
@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from hostd.cli import main as arcscan
-from hostd.poses_refine import MASKS, METHODS, REFINED, RefineError, refine, write_refined
+from hostd.calibration import REFINED_PRINCIPAL
+from hostd.poses_refine import INTRINSICS, MASKS, METHODS, REFINED, RefineError, refine, write_refined
 
 ROOM_LEVEL = 238  # the simulated room is 245 (0.96); the table at most ~227, the object is in alpha
 
@@ -131,8 +132,9 @@ def mask_quality(truth: Path, masks: Path) -> dict:
             "let_in": float(np.median(a[:, 2])), "let_in_worst": float(a[:, 2].max())}
 
 
-def _row(method: str, seconds: float, report: dict | None, why: str | None, masks: str = "alpha") -> dict:
-    row = {"method": method, "masks": masks, "seconds": seconds}
+def _row(method: str, seconds: float, report: dict | None, why: str | None, masks: str = "alpha",
+         intrinsics: str = "focal") -> dict:
+    row = {"method": method, "masks": masks, "intrinsics": intrinsics, "seconds": seconds}
     if report is None:
         row["refused"] = why
         return row
@@ -146,6 +148,10 @@ def _row(method: str, seconds: float, report: dict | None, why: str | None, mask
             for frame in ("raw", "aligned"):
                 for what in ("centre_mm", "rotation_deg"):
                     row[f"{where}.{key}.{frame}.{what}"] = e[frame][what]["median"]
+            row[f"{where}.{key}.aligned.rotation_deg_less_turn"] = e["aligned"]["rotation_deg_less_turn"]["median"]
+            row[f"{where}.{key}.aligned.camera_turn_deg"] = e["aligned"]["camera_turn_deg"]
+    if "intrinsics" in report:
+        row["intrinsics_after"] = report["intrinsics"]["after"]
     return row
 
 
@@ -163,11 +169,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backdrop", action="store_true", help="put the scan in front of a textured room (a copy)")
     ap.add_argument("--masks", default="alpha", help="mask sources, comma-separated: alpha, background, none")
     ap.add_argument("--write", action="store_true", help="write the scan's refined files (for rig calibrate)")
+    ap.add_argument("--intrinsics", default="focal",
+                    help="rig+colmap's camera fits, comma-separated: focal, principal, rig (focal, then the principal "
+                         "point from the rig: poses refine --principal-from-rig)")
     args = ap.parse_args(argv)
     methods = args.methods.split(",")
     for m in methods:
         if m not in METHODS:
             ap.error(f"--methods: {m!r} is not one of {', '.join(METHODS)}")
+    fits = args.intrinsics.split(",")
+    for f in fits:
+        if f not in (*INTRINSICS, "rig"):
+            ap.error(f"--intrinsics: {f!r} is not one of {', '.join(INTRINSICS)}, rig")
     mask_sets = args.masks.split(",")
     for m in mask_sets:
         if m not in MASKS or m == "auto":
@@ -192,48 +205,56 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scan: {folder}{' in front of a textured room' if args.backdrop else ''}, "
               f"in {time.perf_counter() - t0:.1f} s; {args.threads} threads", file=sys.stderr)
         rows, quality = [], None
-        for method in methods:
-            for masks in (mask_sets if method != "rig" else mask_sets[:1]):
-                work = Path(tmp) / f"work-{method}-{masks}"
-                t = time.perf_counter()
-                try:
-                    result = refine(scans[masks], method, threads=args.threads, workdir=work, masks=masks)
-                    report, why = result.report, None
-                    if args.write and method != "rig" and scans[masks] == folder:
-                        write_refined(folder, result, REFINED if method == "rig+colmap" else "transforms_refined_colmap.json")
-                except RefineError as exc:
-                    report, why = None, str(exc)
-                rows.append(_row(method, time.perf_counter() - t, report, why, masks if method != "rig" else "-"))
-                print(f"{method} ({masks}): {'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s",
-                      file=sys.stderr)
-                if args.json:  # as it goes: a long run cut short keeps its rows
-                    Path(args.json).write_text(json.dumps(rows, indent=2))
-                if masks == "background" and quality is None and (work / "masks").is_dir():
-                    quality = mask_quality(folder, work / "masks")
-                shutil.rmtree(work, ignore_errors=True)
+        runs = [(m, k, f) for m in methods for k in (mask_sets if m != "rig" else mask_sets[:1])
+                for f in (fits if m == "rig+colmap" else fits[:1])]
+        for method, masks, fit in runs:
+            work = Path(tmp) / f"work-{method}-{masks}-{fit}"
+            t = time.perf_counter()
+            try:
+                result = refine(scans[masks], method, threads=args.threads, workdir=work, masks=masks,
+                                intrinsics=fit if method == "rig+colmap" and fit != "rig" else "focal",
+                                principal_from_rig=fit == "rig")
+                report, why = result.report, None
+                if args.write and method != "rig" and scans[masks] == folder:
+                    name = ("transforms_refined_colmap.json" if method == "colmap"
+                            else REFINED_PRINCIPAL if fit == "principal"
+                            else "transforms_refined_rig.json" if fit == "rig" else REFINED)
+                    write_refined(folder, result, name)
+            except RefineError as exc:
+                report, why = None, str(exc)
+            label = fit if method == "rig+colmap" else "-"
+            rows.append(_row(method, time.perf_counter() - t, report, why, masks if method != "rig" else "-", label))
+            print(f"{method} ({masks}, {label}): {'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s",
+                  file=sys.stderr)
+            if args.json:  # as it goes: a long run cut short keeps its rows
+                Path(args.json).write_text(json.dumps(rows, indent=2))
+            if masks == "background" and quality is None and (work / "masks").is_dir():
+                quality = mask_quality(folder, work / "masks")
+            shutil.rmtree(work, ignore_errors=True)
     if quality:
         print(f"\nbackground-model masks against the true alpha, {quality['views']} views (median, worst): IoU "
               f"{quality['iou']:.3f} ({quality['iou_worst']:.3f}), object covered {quality['covered']:.3f} "
               f"({quality['covered_worst']:.3f}), rest let in {quality['let_in']:.3f} ({quality['let_in_worst']:.3f})")
         rows.append({"mask_quality": quality})
-    head = f"{'method':<12}{'masks':<12}{'reg.':>9}{'reproj px':>11}{'s':>7}"
+    head = f"{'method':<12}{'masks':<12}{'fit':<11}{'reg.':>9}{'reproj px':>11}{'s':>7}"
     cols = [("raw", "centre_mm", "raw mm"), ("raw", "rotation_deg", "raw deg"),
             ("aligned", "centre_mm", "al. mm"), ("aligned", "rotation_deg", "al. deg")]
     for where, label in (("truth", "error against the truth, median, all views"),
                          ("truth_registered", "error against the truth, median, registered views")):
         print(f"\n{label} (before -> after)")
-        print(head + "".join(f"{c[2]:>16}" for c in cols))
+        print(head + "".join(f"{c[2]:>16}" for c in cols) + f"{'less turn':>11}{'turn deg':>10}")
         for r in rows:
             if "method" not in r:
                 continue
             if "refused" in r:
-                print(f"{r['method']:<12}{r['masks']:<12}refused in {r['seconds']:.1f} s: {r['refused']}")
+                print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}refused in {r['seconds']:.1f} s: {r['refused']}")
                 continue
             rp = "-" if r["reprojection_px"] is None else f"{r['reprojection_px']:.3f}"
             cells = "".join(f"{r[f'{where}.before.{f}.{w}']:>7.2f} ->{r[f'{where}.after.{f}.{w}']:>6.2f}"
                             for f, w, _ in cols)
-            print(f"{r['method']:<12}{r['masks']:<12}{r['registered']:>4}/{r['views']:<4}{rp:>11}"
-                  f"{r['seconds']:>7.1f}{cells}")
+            turn = float(np.linalg.norm(r[f"{where}.after.aligned.camera_turn_deg"]))
+            print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}{r['registered']:>4}/{r['views']:<4}{rp:>11}"
+                  f"{r['seconds']:>7.1f}{cells}{r[f'{where}.after.aligned.rotation_deg_less_turn']:>11.3f}{turn:>10.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

@@ -428,6 +428,48 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     return rec, info
 
 
+def _principal_from_rig(dataset: Any, poses: dict[str, np.ndarray], registered: list[str],
+                        fitted: dict[str, float]) -> dict[str, Any]:
+    """Take the camera's shared turn out of the refined poses and into the principal point.
+
+    A principal point off by a few pixels and a turn of every camera by as much are nearly the
+    same to the images (on an object in mid-frame, a 6 px shift differs from the turn by under
+    0.1 px at the object's edge), so with the principal point held the adjustment turns every
+    camera instead (0.35 deg on the hobby rig's 6, -4 px), and freed, it lands 2 px off. The rig
+    tells them apart: its model (hostd.calibration.fit_rig: the arc zero, pivot, servo and
+    backlash fitted to these poses, with a similarity) has the camera looking along the arc's
+    radius, so the turn the fit finds on top of the model is taken as the principal point's.
+    `poses` (registered views) and `fitted` (the principal point) are changed in place; returns
+    the report's words. A camera really turned on its mount is then taken for a principal point
+    (the images cannot tell, and a field trained on either sees the same rays). Where the rig fit
+    is refused (no capture order, too few views, degenerate coverage) nothing changes and the
+    report says why."""
+    from dataclasses import replace
+
+    from hostd.calibration import CalibrationError, _rot, fit_rig, unturned_principal_point
+    from hostd.geometry import GeometryError, RigGeometry
+
+    try:
+        believed = RigGeometry.from_dict(dataset.meta["geometry"])
+        cal = fit_rig(dataset.frames, {k: poses[k] for k in registered}, believed)
+    except KeyError:
+        return {"used": False, "why": "the dataset records no rig geometry (arcscan.geometry)"}
+    except (CalibrationError, GeometryError) as exc:
+        return {"used": False, "why": str(exc)}
+    turn = np.asarray(cal.report["camera_mount_rotvec"], dtype=np.float64)
+    camera = replace(dataset.intrinsics, **fitted)
+    cx, cy = unturned_principal_point(turn, camera)
+    back = _rot(turn).T
+    for k in registered:
+        poses[k] = poses[k].copy()
+        poses[k][:3, :3] = poses[k][:3, :3] @ back
+    before = {"cx": float(camera.cx), "cy": float(camera.cy)}
+    fitted.update(cx=cx, cy=cy)
+    return {"used": True, "turn_deg": [float(v) for v in np.degrees(turn)],
+            "turn_sigma_deg": [float(v) for v in np.degrees(cal.report["camera_mount_sigma"])],
+            "principal_before": before, "rig_residual": cal.report["residual"]}
+
+
 def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
     """1-sigma of the focal length and principal point (px) from the last adjustment's covariance,
     scaled by the residuals' own spread (COLMAP's covariance takes a 1 px error a point); empty
@@ -503,11 +545,16 @@ def _work_folder(scan: Path, workdir: Path | str | None) -> Any:
 
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
            bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal",
-           masks: str = "auto", background: list[Path | str] | tuple[Path | str, ...] = ()) -> RefineResult:
+           masks: str = "auto", background: list[Path | str] | tuple[Path | str, ...] = (),
+           principal_from_rig: bool = False) -> RefineResult:
     """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
     a solution broke. The report has the registered views, reprojection error, change against the
     kinematics and, when the dataset has a transforms_true.json, the error against the truth
-    before and after (hostd.commands.poses.pose_error)."""
+    before and after (hostd.commands.poses.pose_error).
+
+    `principal_from_rig` (rig+colmap): after the adjustment, fit the rig's model to the refined
+    poses (as rig calibrate does, hostd.calibration.fit_rig) and move the one turn every camera
+    shares against it into the principal point (`_principal_from_rig`)."""
     from hostd.commands.poses import pose_error, umeyama
     from hostd.dataset import TRUE_TRANSFORMS, load_dataset, load_truth
 
@@ -582,6 +629,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
             poses[k] = c2w
         residual = [1000.0 * float(np.linalg.norm(poses[k][:3, 3] - rig[k][:3, 3])) for k in registered]
         report["alignment"] = {"scale": s, "residual_mm": _stats(residual)}
+        if principal_from_rig and method == "rig+colmap":
+            report["principal_from_rig"] = _principal_from_rig(dataset, poses, registered, fitted)
         if not report["alignment"]["residual_mm"]["median"] <= bounds.max_alignment_mm:
             raise RefineError(f"{dataset.folder}: the refined camera centres are {np.median(residual):.1f} mm (median) "
                               f"from the rig's after the best similarity, above the bound {bounds.max_alignment_mm} mm: "

@@ -66,6 +66,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="where features may be: the dataset's alpha images, a background model (per arc ring, "
                              "what stays the same while the table turns is the room), or the whole image; auto "
                              "(default): alpha when every frame has one, else the background model")
+    refine.add_argument("--principal-from-rig", action="store_true",
+                        help="rig+colmap: take the turn every refined camera shares against the rig's model (fitted "
+                             "as rig calibrate does) out of the poses and into the principal point, which the images "
+                             "barely tell from it; a camera turned on its mount is then taken for a principal point")
     refine.add_argument("--background", action="append", default=[], metavar="FILE",
                         help="a photo of the empty rig, taken with the scan's camera and size: the object is where a "
                              "view differs from it (background masks); one photo for every view, or the option again "
@@ -126,8 +130,28 @@ def pose_error(poses: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> di
         for row, m, d in zip(per_frame, mm, deg):
             row[f"{key}_centre_mm"], row[f"{key}_rotation_deg"] = m, d
     out["aligned"]["scale"] = scale
+    # The aligned rotations split: one turn of every camera in its own axes (what a principal
+    # point off by a few pixels, or a camera turned on its mount, gives; images barely tell the
+    # two apart) and what is left of each frame's error after it.
+    turn, left = camera_turn(np.einsum("ij,njk->nik", rot, p[:, :3, :3]), t[:, :3, :3])
+    out["aligned"]["camera_turn_deg"] = [float(v) for v in np.degrees(turn)]
+    out["aligned"]["rotation_deg_less_turn"] = _stats(left)
+    for row, d in zip(per_frame, left):
+        row["aligned_rotation_deg_less_turn"] = d
     out["per_frame"] = per_frame
     return out
+
+
+def camera_turn(rotations: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """The one rotation Q (a rotation vector in the cameras' own axes: x right, y up, z back) that
+    best turns camera-to-world `rotations` (N, 3, 3) onto `truth` as R_i Q^T (the chordal mean of
+    the errors R_true_i^T R_i), and each frame's rotation error (deg) once it is taken out."""
+    from scipy.spatial.transform import Rotation
+
+    errors = np.einsum("nji,njk->nik", truth, rotations)  # R_true^T R, in the camera's axes
+    q = Rotation.from_matrix(errors).mean()
+    left = [_rotation_deg(r @ q.as_matrix().T, tr) for r, tr in zip(rotations, truth)]
+    return q.as_rotvec(), left
 
 
 def _poses_of(path: Path) -> dict[str, np.ndarray]:
@@ -153,7 +177,12 @@ def run_error(args: argparse.Namespace) -> int:
         for what, unit in (("centre_mm", "camera centre, mm"), ("rotation_deg", "rotation, deg")):
             s = report[key][what]
             print(f"{key + ' ' + unit:<30}{s['median']:>10.3f}{s['p90']:>10.3f}{s['max']:>10.3f}")
-    print(f"alignment scale {report['aligned']['scale']:.5f}")
+    a = report["aligned"]
+    s = a["rotation_deg_less_turn"]
+    print(f"{'aligned rotation less the turn':<30}{s['median']:>10.3f}{s['p90']:>10.3f}{s['max']:>10.3f}")
+    turn = a["camera_turn_deg"]
+    print(f"alignment scale {a['scale']:.5f}; every camera turned by {np.linalg.norm(turn):.3f} deg in its own axes "
+          f"(x {turn[0]:+.3f}, y {turn[1]:+.3f}, z {turn[2]:+.3f}: a principal point or mount off)")
     return 0
 
 
@@ -178,7 +207,8 @@ def run_refine(args: argparse.Namespace) -> int:
     bounds = RefineBounds(min_registered_share=args.min_registered, max_reprojection_px=args.max_reprojection,
                           max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
     result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds,
-                    intrinsics=args.intrinsics, masks=args.masks, background=args.background)
+                    intrinsics=args.intrinsics, masks=args.masks, background=args.background,
+                    principal_from_rig=args.principal_from_rig)
     path = write_refined(args.folder, result, args.out)
     report = dict(result.report, written=str(path))
     if args.json:
@@ -199,7 +229,16 @@ def run_refine(args: argparse.Namespace) -> int:
     if "alignment" in r:
         print(f"aligned onto the rig: scale {r['alignment']['scale']:.5f}")
     if "intrinsics" in r:
-        print(f"focal length {r['intrinsics']['before']['fl_x']:.2f} -> {r['intrinsics']['after']['fl_x']:.2f} px")
+        i = r["intrinsics"]
+        if "fl_x" in i["after"]:
+            print(f"focal length {i['before']['fl_x']:.2f} -> {i['after']['fl_x']:.2f} px")
+        if "cx" in i["after"]:
+            print(f"principal point {i['before']['cx']:.2f}, {i['before']['cy']:.2f} -> {i['after']['cx']:.2f}, "
+                  f"{i['after']['cy']:.2f} px")
+    turn = r.get("principal_from_rig")
+    if turn:
+        print(f"principal point from the rig: cameras turned back by {np.linalg.norm(turn['turn_deg']):.3f} deg"
+              if turn["used"] else f"principal point from the rig: not done ({turn['why']})")
     print(f"{'change against the kinematics':<36}{'median':>10}{'p90':>10}{'max':>10}")
     for what, unit in (("centre_mm", "camera centre, mm"), ("rotation_deg", "rotation, deg")):
         s = r["change"][what]
