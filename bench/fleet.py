@@ -5,9 +5,17 @@ latency per rig against a single rig alone, measured in the same run, and any cr
     .venv/bin/python bench/fleet.py --rigs 50 --seconds 20
     .venv/bin/python bench/fleet.py --rigs 3 --seconds 5 --json      # the e2e test's run
 
-Why rig-level drivers and not 50 hostds: hostd drives one rig, and its job API lives on fixed
-topics (arcscan/v1/hostd/...), so two hostds on one broker would both take every request.
-Rig topics are per rig id; that is what a fleet on one broker shares, and what this measures.
+    .venv/bin/python bench/fleet.py --clients hostd --hostds 10 --seconds 20   # real hostds
+
+The rig-level phases ('process', 'one') drive the rigs' own topics from bench clients: the
+load a fleet puts on one broker, without hostd's Python around it. The 'hostd' phases run real
+`hostd run` services on the shared broker, one per rig-sim, each with its own id (its job API
+under arcscan/v1/hostd/<id>/, the rig-sim its child), all scanning through the job API: first
+one hostd alone, then the fleet. There the rigs' ack latency is measured by a spy on
+arcscan/v1/+/cmd and +/ack (a command's first arrival to its first ack, both as the spy
+receives them: under load its thread may read a command and its ack in one go, so that figure
+is a lower bound), the job API's by the bench's client (request to ack, a whole round trip
+through a hostd).
 A spy on arcscan/v1/+/ack and +/event counts any message on one rig's topics that answers
 another rig's command (cross-talk); a driver counts any ack or event it did not ask for.
 """
@@ -20,6 +28,7 @@ import math
 import os
 import queue
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -29,7 +38,9 @@ import time
 from pathlib import Path
 
 from hostd import protocol as p
+from hostd.api import ApiClient
 from hostd.broker import EmbeddedBroker
+from hostd.config import read_runtime
 from hostd.mqttclient import new_client
 from hostd.rig.sim import RigSim
 
@@ -149,6 +160,8 @@ class Spy:
 
     def _on_message(self, c, u, msg) -> None:
         rig = msg.topic.split("/")[2]
+        if rig.startswith(HOSTD_RIG):
+            return  # a hostd's rig: its ids are hostd's (RigSpy checks those)
         cid = json.loads(msg.payload).get("id")
         with self.lock:
             self.seen += 1
@@ -195,6 +208,221 @@ def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path,
             sim.stop()
 
 
+# ---------------------------------------------------------------- real hostds, one per rig
+
+HOSTD_RIG = "hrig-"  # rig ids of the hostd phases' rig-sims
+
+
+class RigSpy:
+    """The hostd phases' rig traffic: each command's first arrival on arcscan/v1/<rig>/cmd and
+    its first ack, as this client receives them; an ack whose id was never sent on that rig's
+    cmd topic is cross-talk (or a stray)."""
+
+    def __init__(self, broker: EmbeddedBroker) -> None:
+        self.lock = threading.Lock()
+        self.sent: dict[tuple[str, str], float] = {}
+        self.acked: set[tuple[str, str]] = set()
+        self.latencies: dict[str, list[float]] = {}
+        self.moves: dict[str, int] = {}
+        self.stray: dict[str, int] = {}
+        self.client = new_client("fleet-rigspy")
+        self.client.on_message = self._on_message
+        done = threading.Event()
+        # QoS 0 for both: a QoS 1 delivery of the commands would wait on this client's in-flight
+        # window (20 by default) while the acks (QoS 0) pass, so an ack could come before its command.
+        self.client.on_connect = lambda c, u, f, rc, pr: c.subscribe(
+            [(f"arcscan/v1/+/{n}", 0) for n in ("cmd", "ack")])
+        self.client.on_subscribe = lambda c, u, mid, rcs, pr: done.set()
+        self.client.connect(broker.host, broker.port, keepalive=10)
+        self.client.loop_start()
+        done.wait(10)
+
+    def _on_message(self, c, u, msg) -> None:
+        t = time.perf_counter()
+        _, _, rig, name = msg.topic.split("/", 3)
+        if not rig.startswith(HOSTD_RIG):
+            return
+        try:
+            body = json.loads(msg.payload)
+        except ValueError:
+            return
+        key = (rig, str(body.get("id")))
+        with self.lock:
+            if name == "cmd":
+                self.sent.setdefault(key, t)  # a resend keeps the first send's time
+                if body.get("op") == "move" and key not in self.acked:
+                    self.moves[rig] = self.moves.get(rig, 0) + 1
+            elif key in self.acked:
+                pass  # the ack of a resend
+            elif key in self.sent:
+                self.acked.add(key)
+                self.latencies.setdefault(rig, []).append((t - self.sent[key]) * 1000)
+            else:
+                self.stray[rig] = self.stray.get(rig, 0) + 1
+
+    def take(self, rigs: list[str]) -> list[dict]:
+        """Each rig's results since the last take, in drive()'s shape."""
+        with self.lock:
+            out = [{"rig": r, "latencies_ms": self.latencies.pop(r, []), "poses": self.moves.pop(r, 0),
+                    "stray": self.stray.pop(r, 0)} for r in rigs]
+        return out
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+def _hostd_children(pid: int) -> list[int]:
+    out = []
+    for task in Path("/proc").glob("[0-9]*"):
+        try:
+            if int(Path(task, "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(task.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def _is_radiance(pid: int) -> bool:
+    try:
+        return b"radiance" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+
+
+def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work: Path,
+                    binary: str = "", label: str = "") -> tuple[list[dict], dict]:
+    """`count` real hostds on the broker, each `hostd run --hostd-id` with its rig-sim, all
+    scanning through their job APIs (start, then status every 0.25 s until done, again) for
+    args.seconds; the rigs' results (from the spy), and the job API's and the CPU's figures."""
+    tag = "solo" if count == 1 else "fleet"
+    names = [f"{tag}{label}-{i:03d}" for i in range(count)]
+    hostd = str(Path(sys.executable).parent / "hostd")
+    procs, dirs = [], []
+    t_start = time.monotonic()
+    for name in names:
+        data = work / f"hostd-{name}"
+        data.mkdir(parents=True)
+        (data / "hostd.toml").write_text("[pipeline]\ntrain = false\n"
+                                         + (f'[rig]\nsim_binary = "{binary}"\n' if binary else ""))
+        log = (data / "hostd.log").open("ab")
+        procs.append(subprocess.Popen(
+            [hostd, "run", "--data-dir", str(data), "--broker", broker.address, "--rig", "sim",
+             "--rig-id", f"{HOSTD_RIG}{name}", "--hostd-id", name, "--time-scale", f"{args.time_scale:g}",
+             "--size", args.hostd_size, "--http", "off"], stdout=log, stderr=subprocess.STDOUT,
+            start_new_session=True))
+        log.close()
+        dirs.append(data)
+    apis: list[ApiClient] = []
+    try:
+        deadline = time.monotonic() + 300
+        for proc, data, name in zip(procs, dirs, names):
+            while True:
+                if proc.poll() is not None:
+                    tail = (data / "hostd.log").read_text(errors="replace").splitlines()[-3:]
+                    raise SystemExit(f"fleet: hostd {name} exited {proc.returncode}: {' | '.join(tail)}")
+                info = read_runtime(data)
+                if info and info.get("pid") == proc.pid and time.monotonic() < deadline:
+                    try:
+                        api = ApiClient(broker.host, broker.port, hostd_id=name).connect()
+                        api.request("status", timeout=10)
+                        apis.append(api)
+                        break
+                    except Exception:
+                        pass
+                if time.monotonic() > deadline:
+                    raise SystemExit(f"fleet: hostd {name} did not answer in 300 s")
+                time.sleep(0.2)
+        started_s = time.monotonic() - t_start
+        # Each hostd lists radiance's models once at start (a child importing torch): let those
+        # end, so the scanning is measured alone.
+        while any(_is_radiance(c) for proc in procs for c in _hostd_children(proc.pid)):
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        pids = [proc.pid for proc in procs]
+        sims = [c for pid in pids for c in _hostd_children(pid) if _cmdline(c).startswith("rig-sim")
+                or "/rig-sim" in _cmdline(c)]
+        idle = _cpu_shares(pids, args.idle)  # each hostd waiting for a request
+        spy.take([f"{HOSTD_RIG}{n}" for n in names])  # what came before the scanning is not counted
+        cpu0 = [cpu_seconds(pid) for pid in pids]
+        sim0 = {pid: cpu_seconds(pid) for pid in sims}
+        t0 = time.monotonic()
+        api_ms: list[list[float]] = [[] for _ in range(count)]
+        jobs = [0] * count
+        frames = [0] * count
+        errors: list[str] = []
+        lock = threading.Lock()
+
+        def scan(i: int) -> None:
+            api, end, n = apis[i], time.monotonic() + args.seconds, 0
+            try:
+                while time.monotonic() < end:
+                    n += 1
+                    t = time.perf_counter()
+                    job = api.request("start", timeout=30, views=args.hostd_views, name=f"j{n}")["job"]
+                    took = [(time.perf_counter() - t) * 1000]
+                    while True:
+                        time.sleep(0.25)
+                        t = time.perf_counter()
+                        rec = api.request("status", timeout=30, job=job)["job"]
+                        took.append((time.perf_counter() - t) * 1000)
+                        if rec["state"] in ("done", "failed", "cancelled", "paused", "stopped"):
+                            break
+                    if rec["state"] != "done":
+                        raise SystemExit(f"job {job} of hostd {names[i]} ended {rec['state']}: {rec.get('error')}")
+                    with lock:
+                        api_ms[i].extend(took)
+                        jobs[i] += 1
+                        frames[i] += rec["done"]
+            except BaseException as exc:
+                errors.append(f"{names[i]}: {exc}")
+
+        threads = [threading.Thread(target=scan, args=(i,), daemon=True) for i in range(count)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        wall = time.monotonic() - t0
+        if errors:
+            raise SystemExit(f"fleet: {errors[0]}")
+        busy = [(cpu_seconds(pid) - c) / wall for pid, c in zip(pids, cpu0)]
+        sim_busy = [(cpu_seconds(pid) - c) / wall for pid, c in sim0.items() if Path(f"/proc/{pid}").exists()]
+        results = spy.take([f"{HOSTD_RIG}{n}" for n in names])
+        every = [x for one in api_ms for x in one]
+        if not every:
+            raise SystemExit("fleet: no job of any hostd ended within --seconds; give it more")
+        extra = {"api_median_ms": round(statistics.median(every), 3),
+                 "api_p99_ms": round(percentile(every, 0.99), 3),
+                 "api_p99_ms_worst": round(max(percentile(one, 0.99) for one in api_ms if one), 3),
+                 "api_requests": len(every), "jobs": sum(jobs), "frames": sum(frames),
+                 "started_s": round(started_s, 1),
+                 "cpu": {"hostd_idle": round(statistics.median(idle), 4),
+                         "hostd": round(statistics.median(busy), 4), "hostds_total": round(sum(busy), 4),
+                         "sim_scanning": round(statistics.median(sim_busy), 4) if sim_busy else 0.0,
+                         "sims_total": round(sum(sim_busy), 4)}}
+        return results, extra
+    finally:
+        for api in apis:
+            api.close()
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in procs:
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode(errors="replace")
+    except OSError:
+        return ""
+
+
 def _cpu_shares(pids: list[int], seconds: float) -> list[float]:
     """Each process's share of one CPU over the next `seconds`."""
     before, t0 = [cpu_seconds(pid) for pid in pids], time.monotonic()
@@ -224,13 +452,17 @@ def summary(results: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rigs", type=int, default=50)
+    ap.add_argument("--rigs", type=int, default=50, help="rig-sims of the rig-level fleet phases")
     ap.add_argument("--seconds", type=float, default=20.0, help="scanning time per phase")
     ap.add_argument("--time-scale", type=float, default=50.0)
     ap.add_argument("--pings", type=int, default=3, help="pings after each move")
     ap.add_argument("--clients", default="process,one",
                     help="how the fleet is driven, one phase each: 'process' (a client process "
-                         "per rig) and/or 'one' (one process, a thread and a paho client per rig)")
+                         "per rig), 'one' (one process, a thread and a paho client per rig) and/or "
+                         "'hostd' (a real hostd per rig, --hostds of them, after one hostd alone)")
+    ap.add_argument("--hostds", type=int, default=10, help="hostds of the 'hostd' fleet phase")
+    ap.add_argument("--hostd-views", type=int, default=6, help="views of each job a hostd scans")
+    ap.add_argument("--hostd-size", default="32x24", help="the hostds' sim camera WxH")
     ap.add_argument("--rig-sim", action="append", default=[], metavar="LABEL=PATH",
                     help="a rig-sim binary to run the phases with, named LABEL in the table "
                          "(repeatable, e.g. to compare a build before a change; default: the built one)")
@@ -243,80 +475,135 @@ def main(argv: list[str] | None = None) -> int:
     if args.driver:
         print(json.dumps(drive_all(args.broker, args.driver.split(","), args.seconds, args.pings)))
         return 0
-    if args.rigs < 1:
-        ap.error("--rigs must be at least 1")
+    if args.rigs < 1 or args.hostds < 1 or args.hostd_views < 1:
+        ap.error("--rigs, --hostds and --hostd-views must be at least 1")
     kinds = [k.strip() for k in args.clients.split(",") if k.strip()]
-    if not kinds or set(kinds) - {"process", "one"}:
-        ap.error(f"--clients {args.clients!r}: 'process', 'one' or both, comma-separated")
-    args.clients = [k == "one" for k in kinds]
+    if not kinds or set(kinds) - {"process", "one", "hostd"}:
+        ap.error(f"--clients {args.clients!r}: 'process', 'one' and/or 'hostd', comma-separated")
+    with_hostds = "hostd" in kinds
+    args.clients = [k == "one" for k in kinds if k != "hostd"]
     sims = []
     for item in args.rig_sim:
         label, sep, path = item.partition("=")
         if not sep or not label or not Path(path).is_file():
             ap.error(f"--rig-sim {item!r}: give LABEL=PATH of a rig-sim binary")
-        sims.append((label, path))
+        sims.append((label, str(Path(path).resolve())))
     args.rig_sim = sims or [("", "")]
     work = Path(tempfile.mkdtemp(prefix="arcscan-fleet-"))
     work.chmod(0o755)  # run by root, mosquitto drops to its own user, which must get in
     broker = EmbeddedBroker(folder=work / "broker").start()
     spy = Spy(broker)
+    rig_spy = RigSpy(broker) if with_hostds else None
+    # Each phase: its figures, and the index of the single-rig phase it is compared with.
+    phases: list[dict] = []
     try:
-        phases = []
         fleet_ids = [f"fleet-{i:03d}" for i in range(args.rigs)]
-        runs = [(label, binary, ids, one) for label, binary in args.rig_sim
-                for ids, one in [(["solo"], False)] + [(fleet_ids, one) for one in args.clients]]
-        for label, binary, ids, one in runs:
-            cpu0, t0 = cpu_seconds(broker.proc.pid), time.monotonic()
-            results, cpu = run_phase(broker, ids, args, work, one_client=one, binary=binary)
-            phase = summary(results)
-            phase["cpu"] = cpu
-            # Is the broker the bottleneck? Its share of one CPU while the phase ran.
-            phase["broker_cpu"] = round((cpu_seconds(broker.proc.pid) - cpu0)
-                                        / (time.monotonic() - t0), 3)
-            phase["clients"] = "one process" if one else "a process per rig"
-            phase["rig_sim"] = label
-            phases.append(phase)
-        # The first rig-sim's phases are the result; any other's are printed beside them.
-        per_sim = 1 + len(args.clients)
-        single, fleets = phases[0], phases[1:per_sim]
+        for n_sim, (label, binary) in enumerate(args.rig_sim):
+            runs = []
+            if args.clients:
+                runs += [("rig", ["solo"], False)] + [("rig", fleet_ids, one) for one in args.clients]
+            if with_hostds:
+                runs += [("hostd", 1, None), ("hostd", args.hostds, None)]
+            base = len(phases)
+            for n, (kind, ids, one) in enumerate(runs):
+                if kind == "hostd" and ids == 1:
+                    base = len(phases)
+                cpu0, t0 = cpu_seconds(broker.proc.pid), time.monotonic()
+                if kind == "rig":
+                    results, cpu = run_phase(broker, ids, args, work, one_client=one, binary=binary)
+                    phase = summary(results)
+                    phase["cpu"] = cpu
+                    phase["clients"] = "one process" if one else "a process per rig"
+                else:
+                    results, extra = run_hostd_phase(broker, rig_spy, ids, args, work, binary,
+                                                     label=f"{n_sim}" if len(args.rig_sim) > 1 else "")
+                    phase = summary(results)
+                    phase.update(extra)
+                    phase["clients"] = "a hostd per rig"
+                # Is the broker the bottleneck? Its share of one CPU while the phase ran.
+                phase["broker_cpu"] = round((cpu_seconds(broker.proc.pid) - cpu0)
+                                            / (time.monotonic() - t0), 3)
+                phase["rig_sim"] = label
+                phase["kind"] = kind
+                phase["base"] = base
+                phase["load"] = round(os.getloadavg()[0], 2)
+                phases.append(phase)
     finally:
         spy.close()
+        if rig_spy:
+            rig_spy.close()
         broker.close()
         shutil.rmtree(work, ignore_errors=True)
-    fleet = fleets[0]
-    result = {"single": single, "fleet": fleet, "fleets": fleets, "crossed": spy.crossed,
-              "spied": spy.seen, "p99_ratio": round(fleet["p99_ms"] / single["p99_ms"], 2),
-              "p99_ratios": [round(f["p99_ms"] / single["p99_ms"], 2) for f in fleets],
-              "phases": phases,
+    for ph in phases:
+        ph["p99_ratio"] = round(ph["p99_ms"] / phases[ph["base"]]["p99_ms"], 2)
+    # The first rig-sim's phases are the result; any other's are printed beside them.
+    first = [ph for ph in phases if ph["rig_sim"] == args.rig_sim[0][0]]
+    rig_level = [ph for ph in first if ph["kind"] == "rig"]
+    hostd_level = [ph for ph in first if ph["kind"] == "hostd"]
+    result = {"crossed": spy.crossed, "spied": spy.seen, "phases": phases,
               "time_scale": args.time_scale, "seconds": args.seconds, "cpus": os.cpu_count(),
               "load": [round(x, 2) for x in os.getloadavg()]}
+    if rig_level:
+        single, fleets = rig_level[0], rig_level[1:]
+        result.update(single=single, fleet=fleets[0], fleets=fleets,
+                      p99_ratio=fleets[0]["p99_ratio"], p99_ratios=[f["p99_ratio"] for f in fleets])
+    if hostd_level:
+        result["hostd"] = {"single": hostd_level[0], "fleet": hostd_level[1],
+                           "p99_ratio": hostd_level[1]["p99_ratio"],
+                           "api_p99_ratio": round(hostd_level[1]["api_p99_ms"]
+                                                  / hostd_level[0]["api_p99_ms"], 2)}
     if args.json:
         print(json.dumps(result))
         return 0
-    rows = [(("" if not ph["rig_sim"] else f"{ph['rig_sim']}: ")
-             + ("single rig alone" if ph["rigs"] == 1 and n % per_sim == 0 else f"fleet, {ph['clients']}"), ph)
-            for n, ph in enumerate(phases)]
-    print(f"fleet: {args.rigs} rig-sims on one mosquitto, {args.seconds:g} s of scanning each "
-          f"phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs, load at the end "
-          f"{result['load'][0]}")
+
+    def name(ph: dict) -> str:
+        alone = ph["base"] == phases.index(ph)
+        what = ("single hostd alone" if ph["kind"] == "hostd" else "single rig alone") if alone \
+            else f"fleet, {ph['clients']}"
+        return ("" if not ph["rig_sim"] else f"{ph['rig_sim']}: ") + what
+
+    driven = ([f"{args.rigs} driven by bench clients"] if args.clients else []) + (
+        [f"{args.hostds} by a hostd each"] if with_hostds else [])
+    print(f"fleet: rig-sims on one mosquitto ({', '.join(driven)}), {args.seconds:g} s of "
+          f"scanning each phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs, load at "
+          f"the end {result['load'][0]}")
     print("| run | rigs | acks | poses | ack median ms | ack p99 ms | worst rig's p99 ms | stray "
-          "| broker CPU |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, s in rows:
-        print(f"| {name} | {s['rigs']} | {s['acks']} | {s['poses']} | {s['median_ms']} | "
-              f"{s['p99_ms']} | {s['rig_p99_ms_worst']} | {s['stray']} | "
-              f"{s['broker_cpu'] * 100:.0f} % |")
-    ratios = ", ".join(f"{round(f['p99_ms'] / phases[n - n % per_sim]['p99_ms'], 2)}x ({name})"
-                       for n, (name, f) in enumerate(rows) if n % per_sim)
+          "| broker CPU | load |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for ph in phases:
+        print(f"| {name(ph)} | {ph['rigs']} | {ph['acks']} | {ph['poses']} | {ph['median_ms']} | "
+              f"{ph['p99_ms']} | {ph['rig_p99_ms_worst']} | {ph['stray']} | "
+              f"{ph['broker_cpu'] * 100:.0f} % | {ph['load']} |")
+    ratios = ", ".join(f"{ph['p99_ratio']}x ({name(ph)})" for ph in phases if ph["base"] != phases.index(ph))
+    api = ", ".join(f"{round(ph['api_p99_ms'] / phases[ph['base']]['api_p99_ms'], 2)}x ({name(ph)})"
+                    for ph in phases if ph["kind"] == "hostd" and ph["base"] != phases.index(ph))
     print(f"p99 fleet / single: {ratios} (target 2x); cross-talk: {spy.crossed} of {spy.seen} "
           "acks and events")
-    print("CPU, share of one core (median per process; totals over the phase's processes):")
-    print("| run | rig-sim idle | rig-sim scanning | client process | all rig-sims | all clients |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for name, s in rows:
-        c = s["cpu"]
-        print(f"| {name} | {c['sim_idle'] * 100:.1f} % | {c['sim_scanning'] * 100:.1f} % | "
-              f"{c['client'] * 100:.1f} % | {c['sims_total'] * 100:.0f} % | {c['clients_total'] * 100:.0f} % |")
+    if any(ph["kind"] == "hostd" for ph in phases):
+        print("The hostd phases: each hostd scans jobs through its own job API; the rigs' acks as a "
+              "spy on cmd/ack receives them, the job API's as the bench's client does:")
+        print("| run | hostds | started in s | jobs | frames | job API requests | API median ms | "
+              "API p99 ms | worst hostd's p99 ms | hostd CPU idle | scanning | all hostds | all rig-sims |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        for ph in phases:
+            if ph["kind"] != "hostd":
+                continue
+            c = ph["cpu"]
+            print(f"| {name(ph)} | {ph['rigs']} | {ph['started_s']} | {ph['jobs']} | {ph['frames']} | "
+                  f"{ph['api_requests']} | {ph['api_median_ms']} | {ph['api_p99_ms']} | "
+                  f"{ph['api_p99_ms_worst']} | "
+                  f"{c['hostd_idle'] * 100:.1f} % | {c['hostd'] * 100:.1f} % | {c['hostds_total'] * 100:.0f} % | {c['sims_total'] * 100:.0f} % |")
+        print(f"job API p99 fleet / single hostd: {api}")
+    if any(ph["kind"] == "rig" for ph in phases):
+        print("CPU, share of one core (median per process; totals over the phase's processes):")
+        print("| run | rig-sim idle | rig-sim scanning | client process | all rig-sims | all clients |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for ph in phases:
+            if ph["kind"] != "rig":
+                continue
+            c = ph["cpu"]
+            print(f"| {name(ph)} | {c['sim_idle'] * 100:.1f} % | {c['sim_scanning'] * 100:.1f} % | "
+                  f"{c['client'] * 100:.1f} % | {c['sims_total'] * 100:.0f} % | {c['clients_total'] * 100:.0f} % |")
     return 0
 
 
