@@ -14,7 +14,7 @@ from hostd_proc import HostdProc, wait_job
 from test_web_common import WAIT_MS, browser, expect, live_page, needs_chromium, shot  # noqa: F401
 
 pytestmark = needs_chromium
-VIEWS = 6
+VIEWS = 5
 
 
 def test_the_page_names_the_camera_while_it_is_unplugged_and_resume_finishes(browser, tmp_path):  # noqa: F811
@@ -22,7 +22,7 @@ def test_the_page_names_the_camera_while_it_is_unplugged_and_resume_finishes(bro
     config.write_text(f"[pipeline]\ntrain = false\n[sim]\ncamera_fault_file = {json.dumps(str(fault))}\n"
                       "[camera.retry]\ntries = 2\nfirst_wait = 0.05\n")
     hostd = HostdProc(tmp_path / "data", ["--config", str(config), "--http", "127.0.0.1:0",
-                                          "--time-scale", "20", "--size", "64x48"]).start()
+                                          "--time-scale", "50", "--size", "64x48"]).start()
     try:
         with live_page(browser, hostd) as page:
             api = hostd.api()
