@@ -108,6 +108,10 @@ class RigConfig:
     sim_binary: str = ""  # empty: build/firmware/sim/rig-sim in the repo, then PATH
     time_scale: float = 1.0
     sim_config: str = ""
+    # rig-sim's own login on a locked broker (`broker init`'s user for this rig, never hostd's:
+    # the ACL lets only the rig write its topics); its TLS is broker.tls_ca.
+    sim_username: str = ""
+    sim_password_file: str = ""
     ack_timeout: float = 1.0  # seconds before a command is resent with the same id
     retries: int = 5
     move_timeout: float = 120.0  # seconds (real time) for a move to report `arrived`
@@ -371,6 +375,11 @@ def check(config: Config) -> Config:
             raise ConfigError(f"hostd.id {problem}")
     if config.rig.kind not in ("sim", "mqtt"):
         raise ConfigError(f"rig.kind {config.rig.kind!r} must be 'sim' or 'mqtt'")
+    if (config.rig.sim_username or config.rig.sim_password_file) and config.rig.kind != "sim":
+        raise ConfigError("rig.sim_username and rig.sim_password_file are the login of the rig-sim "
+                          f"hostd starts: they need rig.kind 'sim', not {config.rig.kind!r}")
+    if config.rig.sim_password_file and not config.rig.sim_username:
+        raise ConfigError("rig.sim_password_file needs rig.sim_username")
     if config.camera.kind not in ("sim", "usb"):
         raise ConfigError(f"camera.kind {config.camera.kind!r} must be 'sim' or 'usb'")
     from hostd.simworld.catalogue import OBJECT_NAMES

@@ -149,7 +149,10 @@ class Service:
         if cfg.rig.kind == "sim":
             self.rig_sim = RigSim(f"{host}:{port}", cfg.rig.id, cfg.rig.time_scale,
                                   cfg.rig.sim_binary, cfg.rig.sim_config,
-                                  log_path=self.data_dir / "rig-sim.log").start()
+                                  log_path=self.data_dir / "rig-sim.log",
+                                  username=cfg.rig.sim_username,
+                                  password_file=cfg.rig.sim_password_file,
+                                  tls_ca=cfg.broker.tls_ca or "").start()
         # Recorded as soon as the children exist, so a hostd killed from here on can be
         # cleaned up after, and the CLI finds the broker.
         self._started_at = time.time()

@@ -183,3 +183,49 @@ def test_the_broker_host_name_is_checked(tmp_path):
             broker.stop()
     finally:
         shutil.rmtree(top, ignore_errors=True)
+
+
+def test_hostd_starts_its_sim_rig_with_the_rigs_login_over_tls(locked, tmp_path):  # noqa: F811
+    """hostd's own rig-sim (rig.kind "sim") on the locked broker's TLS listener: it logs in as the
+    rig (rig.sim_username / rig.sim_password_file) and speaks TLS with broker.tls_ca."""
+    from hostd.api import ApiClient
+    from hostd.config import read_runtime
+
+    from hostd_proc import HostdProc, wait_job
+
+    ca = locked["tls_cert"]
+    config = tmp_path / "hostd.toml"
+    config.write_text(f'[broker]\nurl = "127.0.0.1:{locked["tls_port"]}"\nusername = "hostd"\n'
+                      f'password_file = "{locked["secrets"]["hostd"]}"\ntls_ca = "{ca}"\n'
+                      f'[rig]\nkind = "sim"\nid = "rig1"\ntime_scale = 50.0\nsim_username = "rig1"\n'
+                      f'sim_password_file = "{locked["secrets"]["rig1"]}"\n[pipeline]\ntrain = false\n')
+    data = tmp_path / "data"
+    hostd = HostdProc(data, ["--config", str(config), "--size", "64x48"])
+    hostd.api = lambda: ApiClient("127.0.0.1", locked["tls_port"], "operator",  # over TLS
+                                  locked["password"]["operator"], tls_ca=ca).connect()
+    hostd.start()
+    try:
+        with hostd.api() as api:
+            job = api.request("start", views=3, name="locked")["job"]
+            rec = wait_job(api, job, timeout=60)
+            assert rec["state"] == "done" and rec["done"] == 3, rec
+        cmdline = Path(f"/proc/{read_runtime(data)['children'][0]}/cmdline").read_bytes().split(b"\0")
+        assert cmdline[cmdline.index(b"--username") + 1] == b"rig1"
+        assert cmdline[cmdline.index(b"--tls-ca") + 1] == ca.encode()
+        assert locked["password"]["rig1"].encode() not in b" ".join(cmdline)  # the file's name only
+    finally:
+        hostd.stop()
+
+
+def test_the_sim_rigs_login_keys_are_checked(tmp_path):
+    from hostd.config import ConfigError, load
+
+    def check(text: str) -> str:
+        path = tmp_path / "hostd.toml"
+        path.write_text(text)
+        with pytest.raises(ConfigError) as err:
+            load(path)
+        return str(err.value)
+
+    assert "need rig.kind 'sim', not 'mqtt'" in check('[rig]\nkind = "mqtt"\nsim_username = "rig1"\n')
+    assert check('[rig]\nsim_password_file = "/x.pw"\n') == "rig.sim_password_file needs rig.sim_username"
