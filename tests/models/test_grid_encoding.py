@@ -116,3 +116,21 @@ def test_an_empty_batch_and_an_upstream_gradient_at_an_odd_offset() -> None:
     enc.table.grad = None
     _reference(enc, x).backward(g)
     assert float((got - enc.table.grad).abs().max()) <= 1e-6 * float(enc.table.grad.abs().max())
+
+
+def test_the_complex_sum_over_corners_is_the_real_one_bit_for_bit() -> None:
+    """Two features a row gathered as one complex element and weighted as complex times real:
+    the features are those of the same rows gathered as floats and weighted along their last
+    axis, to the bit (with and without gradient, which take the two entry points)."""
+    from radiance.field_components.grid_encoding import _interpolate_corners
+
+    enc = _encoding(2)
+    x = _points(enc)
+    idx, w = enc.corner_rows(x)
+    m, n_levels = idx.shape[1], len(enc.levels)
+    rows = enc.table.detach().index_select(0, idx.reshape(-1)).view(8, m, 2)
+    real = (rows * w.unsqueeze(-1)).sum(0).view(x.shape[0], n_levels * 2)
+    with torch.no_grad():
+        assert torch.equal(_interpolate_corners(enc.table, idx, w, n_levels), real)
+        assert torch.equal(enc(x), real)
+    assert torch.equal(enc(x).detach(), real)  # through _InterpolateGather

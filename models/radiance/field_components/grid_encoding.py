@@ -172,9 +172,12 @@ def _interpolate_corners(table: Tensor, idx: Tensor, w: Tensor, n_levels: int) -
     m = idx.shape[1]
     pairs = _pairs(table)
     if pairs is not None:
-        feats = torch.view_as_real(pairs.index_select(0, idx.reshape(-1))).view(8, m, f)
-    else:
-        feats = table.index_select(0, idx.reshape(-1)).view(8, m, f)
+        # (8, M) complex times (8, M) real, summed over the corners: each float of the pair is
+        # multiplied and added as in the real layout below (the same bits), without the real
+        # layout's broadcast along a last axis of 2, which costs ~40 % more.
+        feats = pairs.index_select(0, idx.reshape(-1)).view(8, m)
+        return torch.view_as_real((feats * w).sum(0)).view(m // n_levels, n_levels * f)
+    feats = table.index_select(0, idx.reshape(-1)).view(8, m, f)
     return (feats * w.unsqueeze(-1)).sum(0).view(m // n_levels, n_levels * f)
 
 
