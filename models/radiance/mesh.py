@@ -97,7 +97,8 @@ class MeshOptions:
     training cameras meet flat_depth; flat_band (voxels): how far from the plane a vertex may lie
     and be moved onto it; flat_area: the least fraction of the surface a face needs.
     smooth: Taubin smoothing iterations (0 = none). faces: decimate to about this many triangles.
-    chunk: points per field evaluation; bounds the memory a grid of any size needs.
+    chunk: points per field evaluation; bounds the memory a grid of any size needs (the fast
+    field's hash grid holds ~2.5 kB of temporaries per point: 1<<16 points ~160 MiB).
     """
 
     resolution: int = 256
@@ -117,7 +118,7 @@ class MeshOptions:
     flat_area: float = DEFAULT_FLAT_AREA
     smooth: int = 0
     faces: int | None = None
-    chunk: int = 1 << 18
+    chunk: int = 1 << 16
 
 
 
@@ -252,9 +253,10 @@ def _point_field(model: Any, run_dir: Path) -> Any:
 def log_density_grid(density: Callable[[Tensor], Tensor], grid: Grid, chunk: int,
                      skip: Callable[[Tensor], Tensor] | None = None) -> tuple[np.ndarray, float, float]:
     """float32 (nx, ny, nz) log density at the grid points inside the box, _LOG_FLOOR on the layer
-    outside it. Evaluated in z-slabs of at most `chunk` points; `skip(points) -> bool` marks
-    points known empty (an occupancy grid), which are not evaluated at all. Also returns the
-    highest and the lowest density met (skipped points: 0)."""
+    outside it. Evaluated in z-slabs of about `chunk` points (at least one layer), at most `chunk`
+    points a field evaluation; `skip(points) -> bool` marks points known empty (an occupancy
+    grid), which are not evaluated at all. Also returns the highest and the lowest density met
+    (skipped points: 0)."""
     nx, ny, nz = grid.shape
     out = np.full((nx, ny, nz), _LOG_FLOOR, dtype=np.float32)
     inner = np.zeros((nx, ny), dtype=bool)
@@ -273,7 +275,10 @@ def log_density_grid(density: Callable[[Tensor], Tensor], grid: Grid, chunk: int
                 low = _LOG_FLOOR
             live[idx[empty]] = False
         if live.any():
-            got = torch.log(density(torch.from_numpy(pts[live]).float()).float().clamp(min=1e-30)).numpy()
+            # A slab of a fine grid holds more points than one evaluation may take.
+            todo = torch.from_numpy(pts[live]).float()
+            got = np.concatenate([torch.log(density(todo[s:s + chunk]).float().clamp(min=1e-30)).numpy()
+                                  for s in range(0, len(todo), chunk)])
             flat = np.full(len(pts), _LOG_FLOOR, dtype=np.float32)
             flat[live] = got
             out[:, :, k0:k1] = flat.reshape(nx, ny, k1 - k0)

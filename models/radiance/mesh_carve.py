@@ -39,8 +39,10 @@ class Cameras:
 
 
 def _grid_tensor(log_sigma: np.ndarray) -> Tensor:
-    """(1, 1, nz, ny, nx) for grid_sample, whose coordinates are (x, y, z) -> (W, H, D)."""
-    return torch.from_numpy(np.ascontiguousarray(log_sigma.transpose(2, 1, 0)))[None, None]
+    """(1, 1, nx, ny, nz) for grid_sample: the array itself, not a copy (a transposed copy of a
+    512^3 grid is half a gigabyte, made again for every view). grid_sample's coordinates index
+    (W, H, D), so points go to it as (z, y, x)."""
+    return torch.from_numpy(np.ascontiguousarray(log_sigma))[None, None]
 
 
 def median_depths(log_sigma: np.ndarray, origin: np.ndarray, voxel: np.ndarray, cameras: Cameras, view: int,
@@ -93,7 +95,7 @@ def depth_maps(log_sigma: np.ndarray, origin: np.ndarray, voxel: np.ndarray, cam
         while len(live):
             t = base[live, None] + offsets[None, :]  # (L, S) sample midpoints
             p = ro[live, None, :] + t[..., None] * rd[live, None, :]
-            g = ((p - lo) * scale - 1.0).float().reshape(1, 1, 1, -1, 3)
+            g = ((p - lo) * scale - 1.0).flip(-1).float().reshape(1, 1, 1, -1, 3)  # (z, y, x): _grid_tensor
             sig = torch.exp(F.grid_sample(grid, g, mode="bilinear", padding_mode="border", align_corners=True))
             sig = sig.reshape(len(live), segment).double()
             sig = torch.where(t < stop[live, None], sig, torch.zeros_like(sig))

@@ -70,6 +70,28 @@ def test_a_ball_comes_out_watertight_at_its_radius_with_the_fields_colour():
     assert np.all(np.abs(m.colours.astype(int) - np.round(np.array(RED) * 255)) <= 1)
 
 
+def test_no_field_evaluation_takes_more_than_chunk_points_and_the_grid_is_the_same():
+    # A slab of a fine grid (here 50 x 50 points a layer) holds more points than one evaluation
+    # may take: the field's temporaries, not the grid, would set the peak memory.
+    from radiance.mesh import Grid, log_density_grid
+
+    field, sizes = BallField(), []
+
+    def density(points: Tensor) -> Tensor:
+        sizes.append(len(points))
+        return field.density(points)
+
+    grid = Grid.around(np.array([-0.6, -0.6, -0.6]), np.array([0.6, 0.6, 0.6]), 48)
+    small, top, low = log_density_grid(density, grid, chunk=1000)
+    assert max(sizes) <= 1000 and len(sizes) > grid.shape[2]
+    sizes.clear()
+    whole, top_w, low_w = log_density_grid(density, grid, chunk=1 << 20)
+    assert max(sizes) > 1000
+    # Equal but for the last bit of float32 vector maths, which may round differently per batch.
+    np.testing.assert_allclose(small, whole, rtol=1e-6)
+    assert top == pytest.approx(top_w, rel=1e-6) and low == pytest.approx(low_w, rel=1e-6)
+
+
 def test_the_recorded_object_box_cuts_at_the_table_plane_exactly():
     # As a scan records it: the object's box, its bottom on the turntable's top plane (z = 0).
     m = _mesh(BallField(), recorded=(np.array([-0.5, -0.5, 0.0]), np.array([0.5, 0.5, 0.5])), margin=0.1)

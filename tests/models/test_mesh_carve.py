@@ -71,6 +71,25 @@ def test_median_depth_through_a_grid_is_where_the_integral_reaches_the_optical_d
         assert np.isinf(depth[0, 0])  # a corner ray passes the ball by
 
 
+def test_median_depth_reads_each_axis_of_a_grid_that_is_not_a_cube():
+    # A ball moved along one axis at a time, seen head-on from that axis, in a box whose sides
+    # differ: the depth moves by the shift only when x, y and z are read as x, y and z.
+    grid = Grid.around(np.array([-0.9, -1.0, -0.8]), np.array([1.0, 0.8, 0.9]), 80)
+    assert len(set(grid.shape)) == 3
+    nx, ny, nz = grid.shape
+    pts = torch.from_numpy(grid.points(0, nz)).float()
+    for axis, shift in enumerate((0.2, -0.15, 0.1)):
+        centre = torch.zeros(3)
+        centre[axis] = shift
+        log_sigma = torch.log(BallField().density(pts - centre).clamp(min=1e-30)).numpy().reshape(nx, ny, nz)
+        eye = np.zeros(3)
+        eye[axis] = 3.0
+        cams = Cameras(_look_at(eye)[None], np.array([[60.0, 60.0, 32.0, 24.0]], np.float32), 64, 48)
+        depth = median_depths(log_sigma, grid.origin, grid.voxel, cams, 0, 0.15)
+        middle = depth[23:25, 31:33]
+        assert np.all(np.abs(middle - (3.0 - shift - _carved_radius(0.15))) < 0.2 * grid.cell), (axis, middle)
+
+
 def test_carve_distance_is_signed_along_the_ray_and_never_blends_across_an_edge():
     cams = ring_cameras(width=4, height=4, focal=4.0)
     depth = torch.full((4, 4), 2.5)
