@@ -349,6 +349,7 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
         sim0 = {pid: cpu_seconds(pid) for pid in sims}
         t0 = time.monotonic()
         api_ms: list[list[float]] = [[] for _ in range(count)]
+        start_ms: list[float] = []  # the start requests alone (each writes a job to SQLite)
         jobs = [0] * count
         frames = [0] * count
         errors: list[str] = []
@@ -373,6 +374,7 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
                         raise SystemExit(f"job {job} of hostd {names[i]} ended {rec['state']}: {rec.get('error')}")
                     with lock:
                         api_ms[i].extend(took)
+                        start_ms.append(took[0])
                         jobs[i] += 1
                         frames[i] += rec["done"]
             except BaseException as exc:
@@ -395,6 +397,8 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
         extra = {"api_median_ms": round(statistics.median(every), 3),
                  "api_p99_ms": round(percentile(every, 0.99), 3),
                  "api_p99_ms_worst": round(max(percentile(one, 0.99) for one in api_ms if one), 3),
+                 "api_start_median_ms": round(statistics.median(start_ms), 3),
+                 "api_start_p99_ms": round(percentile(start_ms, 0.99), 3),
                  "api_requests": len(every), "jobs": sum(jobs), "frames": sum(frames),
                  "started_s": round(started_s, 1),
                  "cpu": {"hostd_idle": round(statistics.median(idle), 4),
@@ -593,7 +597,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{ph['api_requests']} | {ph['api_median_ms']} | {ph['api_p99_ms']} | "
                   f"{ph['api_p99_ms_worst']} | "
                   f"{c['hostd_idle'] * 100:.1f} % | {c['hostd'] * 100:.1f} % | {c['hostds_total'] * 100:.0f} % | {c['sims_total'] * 100:.0f} % |")
-        print(f"job API p99 fleet / single hostd: {api}")
+        print(f"job API p99 fleet / single hostd: {api}; the start requests alone: " + ", ".join(
+            f"median {ph['api_start_median_ms']} ms, p99 {ph['api_start_p99_ms']} ms ({name(ph)})"
+            for ph in phases if ph["kind"] == "hostd"))
     if any(ph["kind"] == "rig" for ph in phases):
         print("CPU, share of one core (median per process; totals over the phase's processes):")
         print("| run | rig-sim idle | rig-sim scanning | client process | all rig-sims | all clients |")
