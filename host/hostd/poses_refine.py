@@ -361,7 +361,7 @@ def _observations(image: Any) -> int:
 
 def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
                 intrinsics: str = "focal", masks: str = "auto",
-                background: tuple[Path, ...] = ()) -> tuple[Any, dict[str, Any]]:
+                background: tuple[Path, ...] = (), principal_from_rig: bool = False) -> tuple[Any, dict[str, Any]]:
     """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
     triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds; with
     `intrinsics` "principal" a third adjustment frees the principal point too)."""
@@ -385,37 +385,14 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     first = {"points": rec.num_points3D(), "reprojection_px": float(rec.compute_mean_reprojection_error())}
     sigma: dict[str, float] = {}
     for round_ in range(2 if intrinsics == "focal" else 3):
-        options = pycolmap.BundleAdjustmentOptions()
-        options.refine_focal_length = round_ > 0  # poses first: a focal length fitted to wrong poses is wrong
-        # Held by default: fitted on a 48-view hobby scan, the principal point came out 5 px off
-        # (cy 113, true 118); "principal" frees it last, on the settled poses (on 96 views at
+        # The focal length from the second round: a focal length fitted to wrong poses is wrong.
+        # The principal point is held by default: fitted on a 48-view hobby scan it came out 5 px
+        # off (cy 113, true 118); "principal" frees it last, on the settled poses (on 96 views at
         # 640x480: 328.3, 235.5 for a true 326, 236). The distortion stays held: freed, k2 came out
         # -9.6 for a true 0.02, with no features far enough out on an object in mid-frame.
-        options.refine_principal_point = round_ == 2
-        options.refine_extra_params = False
-        options.print_summary = False
-        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-        options.ceres.solver_options.max_num_iterations = 300
-        options.ceres.solver_options.num_threads = threads
-        config = pycolmap.BundleAdjustmentConfig()
-        priors = []
-        for image_id, image in rec.images.items():
-            if _observations(image) < MIN_OBSERVATIONS:
-                continue
-            config.add_image(image_id)
-            prior = pycolmap.PosePrior()
-            prior.corr_data_id = image.data_id
-            prior.position = rig[image.name][:3, 3]
-            prior.position_covariance = np.eye(3) * (prior_mm / 1000.0) ** 2
-            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
-            priors.append(prior)
-        if len(priors) < 3:
+        adjuster = _adjust(rec, rig, threads, prior_mm, focal=round_ > 0, principal=round_ == 2)
+        if adjuster is None:
             break
-        adjuster = pycolmap.create_pose_prior_ceres_bundle_adjuster(
-            options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, rec)
-        summary = adjuster.solve()
-        if not summary.is_solution_usable():
-            raise RefineError(f"bundle adjustment failed ({summary.termination_type}); kinematic poses kept")
         if round_ == 2:
             sigma = _intrinsics_sigma(rec, adjuster)
         if round_ == 0:
@@ -425,7 +402,75 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     info = {"matching": matching, **mask_info, "first_triangulation": first}
     if sigma:
         info["intrinsics_sigma"] = sigma
+    if principal_from_rig:
+        info["principal_from_rig"] = _turn_into_principal(dataset, rec, rig, threads, prior_mm)
     return rec, info
+
+
+def _adjust(rec: Any, rig: dict[str, np.ndarray], threads: int, prior_mm: float, focal: bool,
+            principal: bool) -> Any:
+    """One bundle adjustment of the registered views' poses and the points (and the focal length,
+    principal point when asked) with the rig's camera centres as priors; the adjuster, or None
+    with fewer than 3 views to adjust."""
+    import pycolmap
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = focal
+    options.refine_principal_point = principal
+    options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.solver_options.max_num_iterations = 300
+    options.ceres.solver_options.num_threads = threads
+    config = pycolmap.BundleAdjustmentConfig()
+    priors = []
+    for image_id, image in rec.images.items():
+        if _observations(image) < MIN_OBSERVATIONS:
+            continue
+        config.add_image(image_id)
+        prior = pycolmap.PosePrior()
+        prior.corr_data_id = image.data_id
+        prior.position = rig[image.name][:3, 3]
+        prior.position_covariance = np.eye(3) * (prior_mm / 1000.0) ** 2
+        prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+        priors.append(prior)
+    if len(priors) < 3:
+        return None
+    adjuster = pycolmap.create_pose_prior_ceres_bundle_adjuster(
+        options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, rec)
+    summary = adjuster.solve()
+    if not summary.is_solution_usable():
+        raise RefineError(f"bundle adjustment failed ({summary.termination_type}); kinematic poses kept")
+    return adjuster
+
+
+def _turn_into_principal(dataset: Any, rec: Any, rig: dict[str, np.ndarray], threads: int,
+                         prior_mm: float) -> dict[str, Any]:
+    """--principal-from-rig inside the adjustment: the shared turn of the adjusted cameras against
+    the rig's model (`_principal_from_rig`) moved into the camera's principal point and out of
+    every registered view's pose, then one more adjustment (poses, points, focal length) with
+    the principal point held there, so the poses settle with the camera they will be used with."""
+    import pycolmap
+
+    camera = next(iter(rec.cameras.values()))
+    images = {im.name: im for im in rec.images.values() if im.has_pose and _observations(im) >= MIN_OBSERVATIONS}
+    poses = {}
+    for name, image in images.items():
+        m = np.asarray(image.cam_from_world().matrix())
+        poses[name] = _c2w(m[:, :3], m[:, 3])
+    f, cx, cy = (float(v) for v in camera.params[:3])
+    fitted = {"fl_x": f, "fl_y": f, "cx": cx, "cy": cy}
+    info = _principal_from_rig(dataset, poses, sorted(poses), fitted)
+    if not info["used"]:
+        return info
+    params = np.array(camera.params, dtype=np.float64)
+    params[1], params[2] = fitted["cx"], fitted["cy"]
+    camera.params = params
+    for name, image in images.items():
+        rot, t = _w2c(poses[name])
+        rec.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), t)
+    _adjust(rec, rig, threads, prior_mm, focal=True, principal=False)
+    return info
 
 
 def _principal_from_rig(dataset: Any, poses: dict[str, np.ndarray], registered: list[str],
@@ -553,8 +598,9 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
     before and after (hostd.commands.poses.pose_error).
 
     `principal_from_rig` (rig+colmap): after the adjustment, fit the rig's model to the refined
-    poses (as rig calibrate does, hostd.calibration.fit_rig) and move the one turn every camera
-    shares against it into the principal point (`_principal_from_rig`)."""
+    poses (as rig calibrate does, hostd.calibration.fit_rig), move the one turn every camera
+    shares against it into the principal point (`_principal_from_rig`) and adjust once more with
+    the principal point held there (`_turn_into_principal`)."""
     from hostd.commands.poses import pose_error, umeyama
     from hostd.dataset import TRUE_TRANSFORMS, load_dataset, load_truth
 
@@ -588,7 +634,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
                               f"{bounds.min_registered}, share {bounds.min_registered_share}); kinematic poses kept")
         with _work_folder(dataset.folder, workdir) as work:
             if method == "rig+colmap":
-                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks, photos)
+                rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks, photos,
+                                        principal_from_rig)
             else:
                 rec, info = _colmap_alone(dataset, work, threads, masks, photos)
             report.update(info)
@@ -615,7 +662,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
             if abs(focal - dataset.intrinsics.fl_x) > 1e-9:
                 scale_f = focal / ((dataset.intrinsics.fl_x + dataset.intrinsics.fl_y) / 2.0)
                 fitted = {"fl_x": dataset.intrinsics.fl_x * scale_f, "fl_y": dataset.intrinsics.fl_y * scale_f}
-            if intrinsics == "principal" and method == "rig+colmap":  # RADIAL: f, cx, cy, k1, k2
+            moved = info.get("principal_from_rig", {}).get("used", False)
+            if (intrinsics == "principal" or moved) and method == "rig+colmap":  # RADIAL: f, cx, cy, k1, k2
                 fitted.update(cx=float(camera.params[1]), cy=float(camera.params[2]))
         # Back onto the rig: the similarity that best puts the solved centres on the kinematic ones.
         src = np.stack([solved[k][:3, 3] for k in registered])
@@ -629,8 +677,6 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
             poses[k] = c2w
         residual = [1000.0 * float(np.linalg.norm(poses[k][:3, 3] - rig[k][:3, 3])) for k in registered]
         report["alignment"] = {"scale": s, "residual_mm": _stats(residual)}
-        if principal_from_rig and method == "rig+colmap":
-            report["principal_from_rig"] = _principal_from_rig(dataset, poses, registered, fitted)
         if not report["alignment"]["residual_mm"]["median"] <= bounds.max_alignment_mm:
             raise RefineError(f"{dataset.folder}: the refined camera centres are {np.median(residual):.1f} mm (median) "
                               f"from the rig's after the best similarity, above the bound {bounds.max_alignment_mm} mm: "
