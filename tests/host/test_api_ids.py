@@ -13,7 +13,7 @@ import pytest
 
 from hostd import protocol as p
 from hostd.api import API_ROOT, ApiClient, api_root, api_topic, live_hostd
-from hostd.config import API_TOPIC_NAMES
+from hostd.config import API_TOPIC_NAMES, load
 from hostd.errors import HostdError
 
 
@@ -113,3 +113,16 @@ def test_a_root_is_held_only_by_a_hostd_that_says_online_and_answers(mosquitto_b
     finally:
         live.close()
     assert live_hostd("127.0.0.1", 1, root, wait=1) is None  # no broker: hostd's own connect says why
+
+
+def test_the_demo_and_hostd_run_refuse_a_bad_hostd_id(capsys, tmp_path):
+    from hostd import demo, service
+
+    with pytest.raises(SystemExit):
+        demo.main(["--hostd-id", "Lab A"])
+    assert "--hostd-id 'Lab A' must be 1-32 chars of [a-z0-9-]" in capsys.readouterr().err
+    args = service.build_parser().parse_args(["run", "--hostd-id", "job"])
+    with pytest.raises(HostdError, match="hostd.id 'job' is one of the job API's topic names"):
+        load(None, tmp_path, service.overrides_from_args(args))
+    args = service.build_parser().parse_args(["run", "--hostd-id", "lab-2"])
+    assert load(None, tmp_path, service.overrides_from_args(args)).hostd.id == "lab-2"
