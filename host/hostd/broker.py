@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hostd import process, protocol
-from hostd.api import API_ROOT
+from hostd.api import API_ROOT, TOPICS as API_TOPICS, api_root
+from hostd.config import hostd_id_problem
 from hostd.errors import HostdError
 
 log = logging.getLogger(__name__)
@@ -245,9 +246,31 @@ class EmbeddedBroker:
 
 HOSTD_USER = "hostd"
 OPERATOR_USER = "operator"
+# The user of the hostd with id ID (`broker init --hostd ID`): its job API is arcscan/v1/hostd/ID/.
+HOSTD_ID_USER = "hostd-{}"
 # What each rig may do: read only its own commands, write only its own reports.
 RIG_READS = ("cmd",)
 RIG_WRITES = ("status", "ack", "event", "state")
+
+
+def hostd_user(hostd_id: str | None) -> str:
+    """The broker user of the hostd with this id (None: the hostd of the single root)."""
+    return HOSTD_ID_USER.format(hostd_id) if hostd_id else HOSTD_USER
+
+
+def parse_hostd(spec: str) -> tuple[str, list[str] | None]:
+    """`--hostd ID` (it may drive every rig) or `--hostd ID:RIG[,RIG...]` (only those)."""
+    hostd_id, sep, rigs = spec.partition(":")
+    problem = hostd_id_problem(hostd_id)
+    if problem:
+        raise HostdError(f"--hostd {spec!r}: the id {problem}")
+    if not sep:
+        return hostd_id, None
+    listed = [r.strip() for r in rigs.split(",") if r.strip()]
+    if not listed:
+        raise HostdError(f"--hostd {spec!r}: no rig after the colon (ID:RIG[,RIG...], or ID "
+                         f"alone for every rig)")
+    return hostd_id, listed
 
 
 @dataclass
@@ -264,36 +287,65 @@ class LockedBroker:
     tls_cert: Path | None = None
     tls_key: Path | None = None
     run_as: str | None = None
+    # hostd id -> the rigs its user may drive; {None: every rig} for the single root's hostd.
+    hostds: dict[str | None, list[str]] = field(default_factory=dict)
+
+
+def _drives(rigs: list[str]) -> list[str]:
+    """ACL lines of a user that commands `rigs` and reads their reports (the hostd role)."""
+    out = []
+    for rig in rigs:
+        out.append(f"topic write {protocol.topic(rig, 'cmd')}")
+        out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_WRITES]
+    return out
 
 
 def acl_text(rig_ids: list[str], operator: str = OPERATOR_USER,
-             operator_drives_rigs: bool = False) -> str:
-    """mosquitto ACL lines: each rig its own topics, hostd every rig's commands and the job API,
-    the operator the job API (and, if asked, the rigs' commands too). Nothing else is allowed."""
+             operator_drives_rigs: bool = False,
+             hostds: dict[str, list[str] | None] | None = None) -> str:
+    """mosquitto ACL lines: each rig its own topics, hostd its rigs' commands and its job API
+    root, the operator every root's requests (and, if asked, the rigs' commands too). Nothing
+    else is allowed.
+
+    No `hostds`: one hostd (user `hostd`) serves the single root arcscan/v1/hostd/ and drives
+    every rig. With `hostds` (id -> rigs, None: every rig), user hostd-ID may write and read only
+    arcscan/v1/hostd/ID/# and drive only its rigs; there is no single-root hostd then.
+    """
     out = ["# Written by `arcscan broker init`: anything not granted here is refused.", ""]
     for rig in rig_ids:
         out.append(f"user {rig}")
         out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_READS]
         out += [f"topic write {protocol.topic(rig, n)}" for n in RIG_WRITES]
         out.append("")
-    out += [f"user {HOSTD_USER}", f"topic readwrite {API_ROOT}/#"]
-    for rig in rig_ids:
-        out.append(f"topic write {protocol.topic(rig, 'cmd')}")
-        out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_WRITES]
-    out += ["", f"user {operator}", f"topic write {API_ROOT}/cmd", f"topic read {API_ROOT}/#"]
+    if not hostds:
+        # The single root's topics one by one: `arcscan/v1/hostd/#` would also be every hostd
+        # id's root (no id is one of these names, so none overlaps an id's).
+        out += [f"user {HOSTD_USER}",
+                *[f"topic readwrite {API_ROOT}/{name}" for name in API_TOPICS],
+                *_drives(rig_ids), ""]
+        roots = [API_ROOT]
+    else:
+        for hostd_id, rigs in hostds.items():
+            out += [f"user {hostd_user(hostd_id)}", f"topic readwrite {api_root(hostd_id)}/#",
+                    *_drives(rig_ids if rigs is None else rigs), ""]
+        roots = [api_root(hostd_id) for hostd_id in hostds]
+    out += [f"user {operator}", *[f"topic write {root}/cmd" for root in roots],
+            f"topic read {API_ROOT}/#"]
     for rig in rig_ids:
         if operator_drives_rigs:
-            out.append(f"topic write {protocol.topic(rig, 'cmd')}")
-            out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_WRITES]
+            out += _drives([rig])
         else:
             out += [f"topic read {protocol.topic(rig, n)}" for n in ("status", "state")]
     return "\n".join(out) + "\n"
 
 
-def check_users(rig_ids: list[str], operator: str) -> None:
-    """Rig ids are topic levels and user names at once: refuse what would break either."""
+def check_users(rig_ids: list[str], operator: str,
+                hostds: dict[str, list[str] | None] | None = None) -> None:
+    """Rig ids are topic levels and user names at once: refuse what would break either, and a
+    hostd mapped to a rig that is not one of them."""
     if not rig_ids:
         raise HostdError("broker init needs at least one --rig ID")
+    hostd_users = {hostd_user(h): h for h in hostds or {}}
     seen: set[str] = set()
     for rig in rig_ids:
         try:
@@ -303,13 +355,34 @@ def check_users(rig_ids: list[str], operator: str) -> None:
         if rig in (HOSTD_USER, operator):
             raise HostdError(f"--rig {rig!r}: that name is taken by the {rig} user "
                              f"(and arcscan/v1/hostd/ is the job API)")
+        if rig in hostd_users:
+            raise HostdError(f"--rig {rig!r}: that name is taken by the user of --hostd "
+                             f"{hostd_users[rig]}")
         if rig in seen:
             raise HostdError(f"--rig {rig!r} is given twice")
         seen.add(rig)
     if not operator or not all(c.isalnum() or c in "-_" for c in operator) or \
-            operator == HOSTD_USER:
+            operator == HOSTD_USER or operator in hostd_users:
         raise HostdError(f"--operator {operator!r}: a user name of letters, digits, - and _, "
-                         f"not {HOSTD_USER!r}")
+                         f"not {HOSTD_USER!r} or a hostd-ID user")
+    for hostd_id, rigs in (hostds or {}).items():
+        for rig in rigs or []:
+            if rig not in seen:
+                raise HostdError(f"--hostd {hostd_id}:{rig}: {rig!r} is not one of the --rig ids "
+                                 f"({', '.join(rig_ids)})")
+        if rigs is not None and len(set(rigs)) != len(rigs):
+            raise HostdError(f"--hostd {hostd_id}: a rig is listed twice ({','.join(rigs)})")
+
+
+def hostd_map(specs: list[str]) -> dict[str, list[str] | None]:
+    """The `--hostd` values as id -> rigs (None: every rig); an id given twice is refused."""
+    out: dict[str, list[str] | None] = {}
+    for spec in specs:
+        hostd_id, rigs = parse_hostd(spec)
+        if hostd_id in out:
+            raise HostdError(f"--hostd {hostd_id!r} is given twice (ID:RIG,RIG for several rigs)")
+        out[hostd_id] = rigs
+    return out
 
 
 def hash_passwords(passwd: Path, users: dict[str, str]) -> None:
@@ -373,11 +446,15 @@ def init_locked_broker(folder: Path | str, rig_ids: list[str], *,
                        tls_cert: Path | str | None = None, tls_key: Path | str | None = None,
                        self_signed: list[str] | None = None, operator: str = OPERATOR_USER,
                        operator_drives_rigs: bool = False, run_as: str | None = None,
-                       force: bool = False) -> LockedBroker:
+                       force: bool = False,
+                       hostds: dict[str, list[str] | None] | None = None) -> LockedBroker:
     """Write a mosquitto config with anonymous access off, a hashed password file, per-role
-    ACLs and (optionally) a TLS listener into `folder`, and one password file per user."""
+    ACLs and (optionally) a TLS listener into `folder`, and one password file per user.
+
+    `hostds` (hostd id -> the rigs it drives, None: every rig): a user hostd-ID per id, each
+    confined to its own job API root; without it one user `hostd` serves the single root."""
     folder = Path(folder).expanduser().resolve()
-    check_users(rig_ids, operator)
+    check_users(rig_ids, operator, hostds)
     if tls_listen and not (self_signed or (tls_cert and tls_key)):
         raise HostdError("--tls-listen needs --tls-cert and --tls-key, or --self-signed NAME")
     if (tls_cert or tls_key or self_signed) and not tls_listen:
@@ -404,9 +481,11 @@ def init_locked_broker(folder: Path | str, rig_ids: list[str], *,
     (folder / "data").mkdir(mode=0o700, exist_ok=True)
     out = LockedBroker(folder, folder / "mosquitto.conf", folder / "passwd", folder / "acl",
                        listen, tls_listen, run_as=run_as)
+    out.hostds = {h: (list(rig_ids) if rigs is None else list(rigs))
+                  for h, rigs in hostds.items()} if hostds else {None: list(rig_ids)}
 
     passwords = {name: secrets.token_urlsafe(24)
-                 for name in [HOSTD_USER, operator, *rig_ids]}
+                 for name in [*(hostd_user(h) for h in out.hostds), operator, *rig_ids]}
     for name, pw in passwords.items():
         path = folder / "secrets" / f"{name}.pw"
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -416,7 +495,7 @@ def init_locked_broker(folder: Path | str, rig_ids: list[str], *,
     hash_passwords(out.passwd, passwords)
     fd = os.open(out.acl, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
-        f.write(acl_text(rig_ids, operator, operator_drives_rigs))
+        f.write(acl_text(rig_ids, operator, operator_drives_rigs, hostds))
 
     if self_signed:
         (folder / "tls").mkdir(mode=0o700, exist_ok=True)

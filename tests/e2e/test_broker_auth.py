@@ -99,8 +99,10 @@ class Client:
                 f"{payload!r} never arrived on {topic}; got {self.messages}"
 
     def close(self) -> None:
-        self.c.loop_stop()
+        # DISCONNECT first: the network thread sends it and ends at once, instead of the
+        # loop_stop() waiting out its select timeout (a second per client).
         self.c.disconnect()
+        self.c.loop_stop()
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ import socket
 import ssl
 from pathlib import Path
 
-from hostd.broker import HOSTD_USER, LockedBroker, init_locked_broker
+from hostd.broker import LockedBroker, hostd_map, hostd_user, init_locked_broker
 from hostd.config import parse_host_port
 
 
@@ -40,6 +40,8 @@ def _summary(lb: LockedBroker, rigs: list[str], operator: str) -> dict:
         "tls_sha1": sha1_fingerprint(lb.tls_cert) if lb.tls_cert else None,
         "secrets": {user: str(path) for user, path in lb.secrets.items()},
         "rigs": rigs, "operator": operator,
+        # One entry per hostd user: its [hostd] id (null: the single root) and the rigs it drives.
+        "hostds": [{"id": h, "user": hostd_user(h), "rigs": r} for h, r in lb.hostds.items()],
     }
 
 
@@ -49,11 +51,14 @@ def _init(args: argparse.Namespace) -> int:
         if args.tls_listen else None
     self_signed = [n.strip() for n in args.self_signed.split(",") if n.strip()] \
         if args.self_signed else None
+    # `arcscan --hostd ID broker init ...` names a hostd as well as `broker init --hostd ID`.
+    specs = ([args.hostd] if getattr(args, "hostd", None) else []) + (args.hostd_ids or [])
     lb = init_locked_broker(args.dir, args.rig, listen=listen, tls_listen=tls_listen,
                             tls_cert=args.tls_cert, tls_key=args.tls_key,
                             self_signed=self_signed, operator=args.operator,
                             operator_drives_rigs=args.operator_drives_rigs,
-                            run_as=args.run_as, force=args.force)
+                            run_as=args.run_as, force=args.force,
+                            hostds=hostd_map(specs) or None)
     info = _summary(lb, args.rig, args.operator)
     if args.json:
         print(json.dumps(info))
@@ -65,9 +70,18 @@ def _init(args: argparse.Namespace) -> int:
     print(f"anonymous access is off; listener {info['listen']}"
           + (f", TLS listener {info['tls_listen']}" if lb.tls_listen else ""))
     print(f"\nstart it:\n  mosquitto -c {lb.config}")
-    print("\nhostd.toml (copy the password file, mode 0600, owned by hostd's user):")
-    print(f'  [broker]\n  url = "{info["listen"]}"\n  username = "{HOSTD_USER}"\n'
-          f'  password_file = "{lb.secrets[HOSTD_USER]}"')
+    for h, rigs in lb.hostds.items():
+        user = hostd_user(h)
+        where = f"hostd {h!r}" if h else "hostd"
+        print(f"\n{where}: its hostd.toml (copy the password file, mode 0600, owned by hostd's "
+              f"user); it may " + (f"serve only arcscan/v1/hostd/{h}/ and " if h else "")
+              + f"drive {', '.join(rigs)}:")
+        if h:
+            print(f'  [hostd]\n  id = "{h}"')
+        print(f'  [broker]\n  url = "{info["listen"]}"\n  username = "{user}"\n'
+              f'  password_file = "{lb.secrets[user]}"')
+        print(f'  [rig]\n  id = "{rigs[0]}"'
+              + (f"                   # or one of {', '.join(rigs[1:])}" if len(rigs) > 1 else ""))
     print("\neach rig (user = its id; it may read only its cmd and write only its "
           "status/ack/event/state):")
     for rig in args.rig:
@@ -76,8 +90,9 @@ def _init(args: argparse.Namespace) -> int:
               f"--wifi-ssid SSID --wifi-pass-file FILE")
     print(f"\nthe operator's CLI (job API only"
           + (", and the rigs' commands" if args.operator_drives_rigs else "") + "):")
-    print(f"  arcscan scan list --broker {info['listen']} --username {args.operator} "
-          f"--password-file {lb.secrets[args.operator]}")
+    for h in lb.hostds:
+        print(f"  arcscan {f'--hostd {h} ' if h else ''}scan list --broker {info['listen']} "
+              f"--username {args.operator} --password-file {lb.secrets[args.operator]}")
     if lb.tls_listen:
         print(f"\nTLS clients trust {lb.tls_cert} and connect to {addr}: in hostd.toml")
         print(f'  url = "{info["tls_listen"]}"\n  tls_ca = "{lb.tls_cert}"')
@@ -93,13 +108,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = broker.add_subparsers(dest="broker_command", metavar="BROKERCMD", required=True)
     p = sub.add_parser(
         "init", help="write a mosquitto config with users, ACLs and optional TLS",
-        description="Anonymous access off; users hostd, an operator and one per rig, each with "
-                    "a random password in DIR/secrets/USER.pw; ACLs: a rig reads only its own "
-                    "cmd and writes only its own status/ack/event/state, hostd drives the rigs "
-                    "and serves the job API, the operator uses the job API.")
+        description="Anonymous access off; users hostd (or hostd-ID per --hostd), an operator "
+                    "and one per rig, each with a random password in DIR/secrets/USER.pw; ACLs: "
+                    "a rig reads only its own cmd and writes only its own status/ack/event/state, "
+                    "hostd drives the rigs and serves the job API (hostd-ID only its own root "
+                    "arcscan/v1/hostd/ID/ and its rigs), the operator uses every job API.")
     p.add_argument("dir", help="folder for mosquitto.conf, passwd, acl, secrets/, data/")
     p.add_argument("--rig", action="append", required=True, metavar="ID",
                    help="a rig's id (1-32 chars of [a-z0-9-]); repeat for each rig")
+    p.add_argument("--hostd", action="append", dest="hostd_ids", metavar="ID[:RIG[,RIG]]",
+                   help="a hostd with this [hostd] id: user hostd-ID, which may publish only under "
+                        "arcscan/v1/hostd/ID/ and drive the rigs named after the colon (none "
+                        "named: every --rig); repeat for each hostd. Without it one user hostd "
+                        "serves arcscan/v1/hostd/ and drives every rig")
     p.add_argument("--listen", default="0.0.0.0:1883", metavar="HOST:PORT",
                    help="the plain listener (default 0.0.0.0:1883)")
     p.add_argument("--tls-listen", metavar="HOST:PORT", help="a TLS listener as well")
