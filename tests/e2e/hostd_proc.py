@@ -156,30 +156,37 @@ def alive(pid: int) -> bool:
 class HostdWatch:
     """Every message on arcscan/v1/hostd/# (retained ones included), each checked against its
     JSON Schema (protocol/schemas/hostd-*.json); `violations` lists the ones that failed.
-    `cmd=False` leaves requests unchecked (tests that send malformed ones on purpose)."""
+    `cmd=False` leaves requests unchecked (tests that send malformed ones on purpose).
+    `hostd_id`: the job API of the hostd with that id only (arcscan/v1/hostd/<id>/#); without it
+    the whole tree, as the single root's hostd sees it. `username`/`password`: a locked broker's
+    login (one that may read that root)."""
 
-    def __init__(self, address: str, cmd: bool = True) -> None:
+    def __init__(self, address: str, cmd: bool = True, hostd_id: str | None = None,
+                 username: str | None = None, password: str | None = None) -> None:
         import threading
 
         import paho.mqtt.client as mqtt
 
-        from hostd.api import API_ROOT, validate_message
+        from hostd.api import api_root, validate_message
 
-        self._validate, self._root, self.check_cmd = validate_message, API_ROOT, cmd
+        root = api_root(hostd_id)  # the single root without an id
+        self._validate, self._root, self.check_cmd = validate_message, root, cmd
         self.messages: list[tuple[str, object]] = []
         self.violations: list[str] = []
         self._cond = threading.Condition()
         host, port = address.rsplit(":", 1)
         self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
+        if username:
+            self.client.username_pw_set(username, password)
         subscribed = threading.Event()
-        self.client.on_connect = lambda c, u, f, rc, p: c.subscribe(f"{API_ROOT}/#", qos=1)
+        self.client.on_connect = lambda c, u, f, rc, p: c.subscribe(f"{root}/#", qos=1)
         self.client.on_subscribe = lambda c, u, mid, rcs, p: subscribed.set()
         self.client.on_message = self._on_message
         self.client.reconnect_delay_set(min_delay=0.1, max_delay=1)
         self.client.connect(host, int(port), keepalive=10)
         self.client.loop_start()
         if not subscribed.wait(5):
-            raise TimeoutError(f"HostdWatch could not subscribe on {address}")
+            raise TimeoutError(f"HostdWatch could not subscribe to {root}/# on {address}")
 
     def _on_message(self, client, userdata, msg) -> None:
         name = msg.topic[len(self._root) + 1:]
