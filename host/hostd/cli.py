@@ -30,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug details")
     parser.add_argument("--hostd", metavar="ID", default=None,
                         help="the job API of the hostd with this id (arcscan/v1/hostd/ID/), for "
-                             "several hostds on one broker (also after the command)")
+                             "several hostds on one broker (also after a scan, job or preview command; "
+                             "not for the rig commands)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(subparsers)

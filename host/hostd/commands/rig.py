@@ -16,8 +16,10 @@ from hostd.config import resolve_endpoint
 from hostd.errors import HostdError
 
 
-def add_connection_args(parser: argparse.ArgumentParser) -> None:
-    """--broker, credentials and --data-dir, shared by the rig and scan commands."""
+def add_connection_args(parser: argparse.ArgumentParser, job_api: bool = True) -> None:
+    """--broker, credentials and --data-dir, shared by the rig and scan commands; --hostd too
+    where the command talks to a job API (`job_api`), not on the rig commands, which talk to a
+    rig (--rig-id) whichever hostd drives it."""
     g = parser.add_argument_group("connection (default: the broker of the local hostd)")
     g.add_argument("--broker", help="host:port of the MQTT broker")
     g.add_argument("--username", help="MQTT user name (or $ARCSCAN_MQTT_USERNAME)")
@@ -25,6 +27,8 @@ def add_connection_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tls-ca", help="CA (or self-signed) certificate of the broker's TLS listener: speak TLS")
     g.add_argument("--data-dir", help="data dir of the local hostd (default: XDG data dir)")
     g.add_argument("--config", help="hostd TOML config to read the broker from")
+    if not job_api:
+        return
     # Also before the command (`arcscan --hostd ID scan list`): no default here, or it would
     # overwrite the one given there.
     g.add_argument("--hostd", metavar="ID", default=argparse.SUPPRESS,
@@ -43,6 +47,10 @@ def _client(args: argparse.Namespace):
     if not getattr(args, "verbose", False):
         # The link's connect/online notes belong in hostd's log, not in a one-shot command.
         logging.getLogger("hostd.rig").setLevel(logging.WARNING)
+    if getattr(args, "hostd", None) is not None:
+        # Only `arcscan --hostd ID rig ...` gets here: the rig commands take no --hostd.
+        raise HostdError(f"--hostd {args.hostd}: the rig commands talk to a rig, not to a hostd's "
+                         f"job API; name the rig with --rig-id")
     ep = endpoint(args, getattr(args, "rig_id", None))
     client = RigClient(ep.host, ep.port, ep.rig_id, username=ep.username, password=ep.password,
                        ack_timeout=args.ack_timeout, retries=3, tls_ca=ep.tls_ca)
@@ -195,7 +203,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         p.add_argument("--timeout", type=float, default=5.0, help="seconds to reach broker and rig")
         p.add_argument("--ack-timeout", type=float, default=1.0)
         p.add_argument("--move-timeout", type=float, default=120.0)
-        add_connection_args(p)
+        add_connection_args(p, job_api=False)
         p.set_defaults(func=func)
         return p
 
