@@ -138,18 +138,20 @@ def test_a_hostd_with_id_a_serves_its_job_api_with_the_printed_credentials(locke
     try:
         with hostd.api() as api:
             job = api.request("start", views=2, name="locked")["job"]
+            # The operator's CLI with the printed login, while the scan runs.
+            cli = subprocess.Popen([ARCSCAN, "--hostd", "a", "scan", "list", "--broker", addr,
+                                    "--username", "operator", "--password-file",
+                                    locked_ids["secrets"]["operator"], "--json"],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             rec = wait_job(api, job, timeout=60)
         assert rec["state"] == "done" and rec["done"] == 2, rec
         assert len(list((hostd.data_dir / "scans" / "locked" / "images").glob("*.png"))) == 2
         watch.wait_for(lambda name, body: name == f"job/{job}" and body["state"] == "done")
         assert ("status", "online") in watch.messages
         assert watch.violations == []
-        cli = subprocess.run([ARCSCAN, "--hostd", "a", "scan", "list", "--broker", addr,
-                              "--username", "operator", "--password-file",
-                              locked_ids["secrets"]["operator"], "--json"],
-                             capture_output=True, text=True, timeout=30)
-        assert cli.returncode == 0, cli.stderr
-        assert [j["job"] for j in json.loads(cli.stdout)] == [job]
+        out, err = cli.communicate(timeout=30)
+        assert cli.returncode == 0, err
+        assert [j["job"] for j in json.loads(out)] == [job]
     finally:
         watch.close()
         assert hostd.stop() == 0, hostd.log_tail()
