@@ -7,10 +7,15 @@ Usage: .venv/bin/python bench/poses_refine.py [--views 96] [--size 640x480] [--o
        [--scan DIR] [--backdrop] [--masks alpha,background,none] [--intrinsics focal,principal,rig]
 Synthesises the scan into DIR (default a temporary folder; a partial synth of the same options
 is resumed, a complete one refused: give it as --scan) with `arcscan synth --true-geometry`, or
-takes `--scan DIR` (e.g. one the sim camera took through hostd), then runs hostd.poses_refine.refine on it per method and per mask source.
-It writes no refined file into the scan unless `--write` (each accepted rig+colmap or colmap
-result of the scan itself as transforms_refined.json / transforms_refined_colmap.json, what
-`arcscan rig calibrate` reads). A refused method is a row saying why.
+takes `--scan DIR` (e.g. one the sim camera took through hostd), then runs hostd.poses_refine.refine on it
+per method, mask source and (rig+colmap) camera fit: `--intrinsics focal` (the default),
+`principal`, `rig` (the focal length, then the principal point from the rig:
+`--principal-from-rig`). It writes no refined file into the scan unless `--write` (each accepted
+result of the scan itself as transforms_refined.json, transforms_refined_principal.json,
+transforms_refined_rig.json or transforms_refined_colmap.json, what `arcscan rig calibrate`
+reads). A refused method is a row saying why. Besides the median errors, each row gives the
+aligned rotation error less the turn every camera shares in its own axes (`less turn`) and that
+turn (`turn deg`; hostd.commands.poses.camera_turn).
 
 `--backdrop` puts the scan in front of a textured room, as a real camera would see it: a copy of
 the scan where the white room (not the object, not the table, which turn together) is replaced

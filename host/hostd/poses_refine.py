@@ -403,7 +403,7 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     if sigma:
         info["intrinsics_sigma"] = sigma
     if principal_from_rig:
-        info["principal_from_rig"] = _turn_into_principal(dataset, rec, rig, threads, prior_mm)
+        info["principal_from_rig"] = _turn_into_principal(dataset, rec)
     return rec, info
 
 
@@ -444,12 +444,12 @@ def _adjust(rec: Any, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
     return adjuster
 
 
-def _turn_into_principal(dataset: Any, rec: Any, rig: dict[str, np.ndarray], threads: int,
-                         prior_mm: float) -> dict[str, Any]:
-    """--principal-from-rig inside the adjustment: the shared turn of the adjusted cameras against
-    the rig's model (`_principal_from_rig`) moved into the camera's principal point and out of
-    every registered view's pose, then one more adjustment (poses, points, focal length) with
-    the principal point held there, so the poses settle with the camera they will be used with."""
+def _turn_into_principal(dataset: Any, rec: Any) -> dict[str, Any]:
+    """--principal-from-rig on the adjusted model: the shared turn of the cameras against the rig's
+    model (`_principal_from_rig`) moved into the camera's principal point and out of every
+    registered view's pose. No adjustment follows: one more with the principal point held there
+    gave 0.042 and 0.060 deg, 0.483 and 0.61 mm in two runs on tg96, no better than without it
+    (0.043-0.061 deg, and centres from 0.436 to 0.675 mm from run to run)."""
     import pycolmap
 
     camera = next(iter(rec.cameras.values()))
@@ -469,7 +469,6 @@ def _turn_into_principal(dataset: Any, rec: Any, rig: dict[str, np.ndarray], thr
     for name, image in images.items():
         rot, t = _w2c(poses[name])
         rec.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), t)
-    _adjust(rec, rig, threads, prior_mm, focal=True, principal=False)
     return info
 
 
@@ -598,9 +597,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
     before and after (hostd.commands.poses.pose_error).
 
     `principal_from_rig` (rig+colmap): after the adjustment, fit the rig's model to the refined
-    poses (as rig calibrate does, hostd.calibration.fit_rig), move the one turn every camera
-    shares against it into the principal point (`_principal_from_rig`) and adjust once more with
-    the principal point held there (`_turn_into_principal`)."""
+    poses (as rig calibrate does, hostd.calibration.fit_rig) and move the one turn every camera
+    shares against it into the principal point (`_principal_from_rig`, `_turn_into_principal`)."""
     from hostd.commands.poses import pose_error, umeyama
     from hostd.dataset import TRUE_TRANSFORMS, load_dataset, load_truth
 
