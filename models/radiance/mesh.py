@@ -458,14 +458,29 @@ def fill_cavities(levels: np.ndarray) -> int:
     as inner shells: surface that is not there, and volume that is missing."""
     from scipy import ndimage
 
-    outside = levels <= 0
+    # Labelled within the inside's bounding box grown by one layer, not the whole grid (whose
+    # int32 labels alone are half a gigabyte at 512^3). That box's outer layer holds no inside
+    # point, so it is one connected region joined to the outside, and any way out from a point
+    # within it crosses that layer: a region the outside cannot reach there is a pocket
+    # everywhere. The grid's outermost layer is never inside (close_box), so the box fits.
+    columns = np.zeros(levels.shape[:2], dtype=bool)
+    layers = np.zeros(levels.shape[2], dtype=bool)
+    for k in range(levels.shape[2]):
+        inside = levels[:, :, k] > 0
+        columns |= inside
+        layers[k] = inside.any()
+    if not layers.any():
+        return 0
+    box = tuple(slice(int(i[0]) - 1, int(i[-1]) + 2) for i in
+                (np.flatnonzero(columns.any(1)), np.flatnonzero(columns.any(0)), np.flatnonzero(layers)))
+    near = levels[box]  # a view: filled in place
+    outside = near <= 0
     labels, _ = ndimage.label(outside)
-    # The grid's outermost layer lies outside the box by construction: one connected region.
     pocket = outside & (labels != labels[0, 0, 0])
     del labels, outside
     count = int(pocket.sum())
     if count:
-        levels[pocket] = np.float32(0.5)
+        near[pocket] = np.float32(0.5)
     return count
 
 

@@ -156,6 +156,35 @@ def test_low_density_pockets_inside_an_opaque_object_are_filled():
     assert filled.is_watertight and hollow.is_watertight
 
 
+def test_cavities_are_found_within_the_insides_box_as_over_the_whole_grid():
+    from scipy import ndimage
+
+    from radiance.mesh import fill_cavities
+
+    rng = np.random.default_rng(3)
+    for trial in range(6):
+        # Random solid blobs off-centre in a grid whose outer layer is outside (as close_box
+        # leaves it): closed shells with pockets, open cups, pockets touching the blobs' box.
+        levels = -np.ones((40, 30, 24), np.float32)
+        x, y, z = np.meshgrid(*(np.arange(n) for n in levels.shape), indexing="ij")
+        for _ in range(3):
+            c, r = rng.uniform([8, 6, 5], [26, 22, 18]), rng.uniform(3, 8)
+            shell = np.abs(np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) - r) < 1.2
+            if trial % 2:
+                shell &= z < c[2] + r * 0.7  # an opening at the top: no pocket
+            levels[shell] = 1.0
+        levels[[0, -1]] = levels[:, [0, -1]] = levels[:, :, [0, -1]] = -1.0
+        outside = levels <= 0
+        labels, _ = ndimage.label(outside)
+        expected = levels.copy()
+        expected[outside & (labels != labels[0, 0, 0])] = 0.5
+        got = levels.copy()
+        count = fill_cavities(got)
+        np.testing.assert_array_equal(got, expected)
+        assert count == int((expected != levels).sum())
+    assert fill_cavities(-np.ones((5, 5, 5), np.float32)) == 0
+
+
 def test_fog_below_the_threshold_is_not_the_object():
     m = _mesh(BallField(outside=20.0))
     assert abs(np.linalg.norm(m.vertices, axis=1).mean() - 0.5) < 0.2 * m.info["voxel"]
