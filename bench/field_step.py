@@ -12,7 +12,10 @@ points after the polish steps: the two agree to float rounding, which Adam ampli
 whose gradient is nearly zero, so the tables themselves drift apart (as far as they do from a copy
 whose table was nudged by one ulp).
 
-Usage: .venv/bin/python bench/field_step.py RUN [--steps 60] [--threads 1] [--warmup 10]
+--threads 1,2 times every step at each thread count in turn (the export fits the march on one
+thread, export.MARCH_THREADS, and polishes on the caller's).
+
+Usage: .venv/bin/python bench/field_step.py RUN [--steps 60] [--threads 1[,2]] [--warmup 10]
 RUN: a trained fast-field run exported once (RUN/previews/raymarcher.pt, `python -m radiance export RUN`).
 """
 
@@ -88,11 +91,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run", type=Path)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--warmup", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", default="1", help="torch thread counts, comma-separated (default 1)")
     args = ap.parse_args(argv)
     if args.steps < 1 or args.warmup < 0:
         raise SystemExit(f"bench/field_step.py: need --steps >= 1 and --warmup >= 0, got {args.steps}, {args.warmup}")
-    torch.set_num_threads(args.threads)
+    try:
+        thread_counts = [int(t) for t in args.threads.split(",")]
+    except ValueError:
+        thread_counts = [0]
+    if not thread_counts or min(thread_counts) < 1:
+        raise SystemExit(f"bench/field_step.py: --threads wants positive counts like 1,2, got {args.threads!r}")
+    torch.set_num_threads(thread_counts[0])
     try:
         model, dataset, _ = load_run(args.run)
         for p in model.parameters():
@@ -150,8 +159,9 @@ def main(argv: list[str] | None = None) -> int:
 
     gen = torch.Generator().manual_seed(1)
     rows, mse = [], {}
-    for label, step, pool, batch in (("colour polish", polish_step, points.shape[0], fit.colour_batch),
-                                     ("march fit", fit_step, k, fit.batch)):
+    for threads, (label, step, pool, batch) in ((t, job) for t in thread_counts for job in (
+            ("colour polish", polish_step, points.shape[0], fit.colour_batch), ("march fit", fit_step, k, fit.batch))):
+        torch.set_num_threads(threads)
         times: dict[str, list[tuple[float, float]]] = {"old": [], "new": []}
         for i in range(args.warmup + args.steps):
             idx = torch.randint(0, pool, (min(batch, pool),), generator=gen)
@@ -161,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
                     times[name].append(t)
         med = {n: (statistics.median(c for c, _ in v) * 1e3, statistics.median(w for _, w in v) * 1e3)
                for n, v in times.items()}
-        rows.append((f"{label} step ({min(batch, pool)} rays)", med["old"], med["new"]))
+        rows.append((f"{label} step ({min(batch, pool)} rays, {threads} thread{'s' if threads > 1 else ''})",
+                     med["old"], med["new"]))
         if step is polish_step:
             with torch.no_grad():
                 for name, colour in (("old", old), ("new", new)):

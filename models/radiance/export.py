@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -227,6 +228,68 @@ def export_previews(spec: PreviewSpec, out_dir: Path, renderers: tuple[str, ...]
             for r in renderers}
 
 
+# -- work beside the fit ---------------------------------------------------------------------
+
+class _Beside(threading.Thread):
+    """fn(*args) in a thread of its own, with the caller's torch thread count and denormal floats
+    flushed (as the fit computes), so it works out exactly what the caller would have; result()
+    waits for it and returns its value or raises its exception."""
+
+    def __init__(self, fn: Any, *args: Any) -> None:
+        super().__init__(name=f"export-{getattr(fn, '__name__', 'work')}", daemon=True)
+        self._fn, self._args, self._threads = fn, args, torch.get_num_threads()
+        self._value: Any = None
+        self._error: BaseException | None = None
+
+    def run(self) -> None:
+        # A new thread has neither: torch's thread count and the flush are per thread.
+        torch.set_num_threads(self._threads)
+        torch.set_flush_denormal(True)
+        try:
+            self._value = self._fn(*self._args)
+        except BaseException as exc:  # handed to the caller by result()
+            self._error = exc
+
+    def result(self) -> Any:
+        self.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+TEACHER_CHUNK = 8192
+# The march's fit steps on one thread (export_run's march_threads). Its step (1024 rays through
+# ten LSTM steps and the colour copy) took 47.7 ms of CPU on one thread and 71.5 on two (gear,
+# bench/field_step.py, medians of 30 under load), and 64 ms of wall on two idle.
+MARCH_THREADS = 1
+
+
+def teacher_in_parts(field: PointField, scene: SceneBox, origins: Tensor, directions: Tensor, samples: int,
+                     background: Tensor, split: bool = False, parts: int | None = None,
+                     chunk: int = TEACHER_CHUNK) -> Any:
+    """distill.teacher_targets of the rays in `parts` runs of whole chunks (of `chunk` rays, the
+    fit's) at once, one thread each, joined: the same Teacher bit for bit (each chunk of rays is
+    rendered on its own either way). One run of the field's own renderer keeps under one core
+    busy (its rounds of small ops: 14 s of CPU for the gear's million rays on 2 threads, 18 s of
+    wall idle), so two runs side by side can fill the second core. `parts`: default 2 where
+    torch has two threads or more, else 1 (one run, in this thread)."""
+    from radiance.distill import Teacher, teacher_targets
+
+    n = origins.shape[0]
+    parts = (2 if torch.get_num_threads() >= 2 else 1) if parts is None else parts
+    if parts < 1:
+        raise RadianceError(f"teacher parts must be at least 1, got {parts}")
+    per = -(-max(n, 1) // parts)
+    per = -(-per // chunk) * chunk
+    if parts == 1 or per >= n:
+        return teacher_targets(field, scene, origins, directions, samples, background, chunk, split)
+    runs = [_Beside(teacher_targets, field, scene, origins[a:a + per], directions[a:a + per], samples, background,
+                    chunk, split) for a in range(0, n, per)]
+    for r in runs:
+        r.start()
+    return Teacher.cat([r.result() for r in runs])
+
+
 # -- run directories ---------------------------------------------------------------------------
 
 BASELINE_CANDIDATES = (32, 64, 96, 128, 192, 256)
@@ -315,10 +378,16 @@ def export_run(
     renderers: tuple[str, ...] = RENDERERS,
     timings_out: dict[str, float] | None = None,
     exporter: str = "trace",
+    side_by_side: bool = True,
+    march_threads: int | None = MARCH_THREADS,
 ) -> dict[str, Path]:
     """Fit the previews on RUN's trained field if needed (RUN/previews/raymarcher.pt), then write
     RUN/onnx/{volume,raymarcher,avr}.onnx. `timings_out`, if given, receives the seconds of each
-    phase (teacher_s, volume_s, march_s, polish_s when it fits; baseline_s, graphs_s, total_s)."""
+    phase (teacher_s, volume_s, march_s, polish_s when it fits; baseline_s, graphs_s, total_s).
+    `side_by_side`: the fit's teacher in two runs at once (teacher_in_parts) and the baseline
+    beside the march's fit (baseline_s is then the wait for it after the fit); False: one after
+    the other, as the same results took before. `march_threads`: torch's thread count for the
+    march's fit from its first progress report to its last (None: the caller's)."""
     from radiance.data.rays import RayBatcher
     from radiance.distill import (
         FitConfig, as_point_field, fit_config_dict, fit_raymarcher, load_raymarcher,
@@ -339,23 +408,64 @@ def export_run(
     marcher_path = layout.raymarcher_fit
     t_export = time.monotonic()
     timings: dict[str, float] = {}
+    beside: list[_Beside] = []  # the baseline's thread, when it runs beside the fit
     if marcher_path.is_file() and not refit:
         marcher, stats = load_raymarcher(marcher_path, point_field)
         log.info("using the fitted Raymarcher in %s", marcher_path)
     else:
         batch = RayBatcher(dataset).distinct(fit.pool, torch.Generator().manual_seed(fit.seed))
+        marcher_config = marcher_config or RaymarcherConfig()
         t = time.monotonic()
-        marcher, parts = fit_raymarcher(point_field, dataset.scene, batch.origins, batch.directions, batch.rgb, bg,
-                                        marcher_config or RaymarcherConfig(), fit)
+        # The fit's teacher, rendered here in two runs side by side (teacher_in_parts): the rays
+        # the fit would render, the pool's first teacher_rays (a pool larger than fit.pool the fit
+        # draws from first; it renders that itself).
+        seen = None
+        m = batch.origins.shape[0]
+        if side_by_side and m <= fit.pool:
+            k = m if fit.teacher_rays <= 0 else min(m, fit.teacher_rays)
+            seen = teacher_in_parts(point_field, dataset.scene, batch.origins[:k], batch.directions[:k],
+                                    fit.teacher_samples, bg, split=marcher_config.blend_head)
+        teacher_s = round(time.monotonic() - t, 1)
+        # From the march's first progress report to its last, torch computes on march_threads:
+        # its steps are rounds of small ops, which a second thread only slows (a parallel region
+        # wakes the other thread and waits for it). The baseline reads only the frozen field: it
+        # runs beside the march from that report on, with the same thread count.
+        threads = torch.get_num_threads()
+        marching = {"started": False}
+
+        def during_march(step: int, total: int, losses: dict[str, float]) -> None:
+            if not marching["started"]:
+                marching["started"] = True
+                if march_threads:
+                    torch.set_num_threads(march_threads)
+                if side_by_side and not volume_samples:
+                    beside.append(_Beside(choose_baseline_samples, model, point_field, dataset))
+                    beside[0].start()
+            if step >= total and torch.get_num_threads() != threads:
+                for b in beside:  # it finishes on the thread count it started on
+                    b.join()
+                torch.set_num_threads(threads)
+
+        try:
+            marcher, parts = fit_raymarcher(point_field, dataset.scene, batch.origins, batch.directions, batch.rgb,
+                                            bg, marcher_config, fit, progress=during_march, seen=seen)
+        finally:
+            torch.set_num_threads(threads)
         timings = parts.pop("timings", {})
+        if seen is not None:
+            timings["teacher_s"] = teacher_s
         stats = {"fit_s": round(time.monotonic() - t, 1), "final_losses": parts, "fit": fit_config_dict(fit),
                  "timings": timings, "field": "frozen",
                  "colour": "fine-tuned copy" if marcher.colour is not None else "shared field"}
         save_raymarcher(marcher_path, marcher, stats)
     marcher.eval()
     t = time.monotonic()
-    baseline = {"samples": volume_samples, "rule": "given on the command line"} if volume_samples else \
-        choose_baseline_samples(model, point_field, dataset)
+    if volume_samples:
+        baseline = {"samples": volume_samples, "rule": "given on the command line"}
+    elif beside:
+        baseline = beside[0].result()
+    else:
+        baseline = choose_baseline_samples(model, point_field, dataset)
     timings = {**timings, "baseline_s": round(time.monotonic() - t, 1)}
     eval_path = run_dir / "eval.json"
     eval_psnr = json.loads(eval_path.read_text()).get("psnr") if eval_path.is_file() else None

@@ -255,3 +255,161 @@ def test_a_raymarcher_whose_rays_blend_three_colours_exports_a_graph_that_matche
     got = sess.run(None, {"origins": o.numpy(), "directions": d.numpy()})
     np.testing.assert_allclose(got[0], want[0].numpy(), rtol=0, atol=TOL)
     np.testing.assert_allclose(got[1] / SCENE.far, want[1].numpy() / SCENE.far, rtol=0, atol=TOL)
+
+
+# -- the export's work side by side ------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_fast_run(tmp_path_factory) -> Path:
+    """A real fast-field run, trained in this process for a few steps on a small synth scene."""
+    from radiance_scenes import write_transforms
+
+    from radiance.training import TrainConfig, train
+
+    tmp_path = tmp_path_factory.mktemp("small_fast")
+    data = write_transforms(tmp_path / "scene", n=8, size=(24, 18), holdout_every=4)
+    options = {"levels": 4, "log2_table_size": 12, "max_resolution": 64, "occupancy_resolution": 16,
+               "steps_per_diagonal": 64}
+    train(TrainConfig(data=str(data), model="fast", model_options=options, steps=3, threads=2),
+          tmp_path / "run", progress="none")
+    return tmp_path / "run"
+
+
+def test_the_teacher_in_parts_is_the_teacher_in_one_run_bit_for_bit(small_fast_run):
+    """Runs of whole chunks in threads of their own, joined: every field of the Teacher equal to
+    teacher_targets over all rays, for a pool that is not a whole number of chunks, in 2 and 3
+    parts, on the fast field's own renderer and on a field without one (uniform samples)."""
+    from preview_fixtures import SphereField
+
+    from radiance.data.rays import RayBatcher
+    from radiance.distill import Teacher, as_point_field, teacher_targets
+    from radiance.evaluation import load_run
+    from radiance.export import teacher_in_parts
+
+    model, dataset, _ = load_run(small_fast_run)
+    field = as_point_field(model.eval())
+    bg = torch.tensor(dataset.background, dtype=torch.float32)
+    rays = RayBatcher(dataset).distinct(5000, torch.Generator().manual_seed(0))
+    o, d = rays.origins, rays.directions
+    chunk = 512
+    assert o.shape[0] % chunk and o.shape[0] > 3 * chunk
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for f, scene in ((field, dataset.scene), (SphereField(), SCENE)):
+            with torch.no_grad():
+                one = teacher_targets(f, scene, o, d, 16, bg, chunk)
+                for parts in (2, 3):
+                    split = teacher_in_parts(f, scene, o, d, 16, bg, parts=parts, chunk=chunk)
+                    for k in Teacher.FIELDS:
+                        assert torch.equal(getattr(split, k), getattr(one, k)), (parts, k)
+                assert float(one.opacity.max()) > 0.1  # the rays see something
+    finally:
+        torch.set_num_threads(threads)
+    with pytest.raises(Exception, match="teacher parts must be at least 1"):
+        teacher_in_parts(field, dataset.scene, o, d, 16, bg, parts=0)
+
+
+def test_work_beside_the_fit_returns_its_value_and_raises_its_error():
+    from radiance.export import _Beside
+
+    ok = _Beside(lambda a, b: (a + b, torch.get_num_threads()), 2, 3)
+    ok.start()
+    assert ok.result() == (5, torch.get_num_threads())  # the caller's thread count
+    bad = _Beside(lambda: 1 / 0)
+    bad.start()
+    with pytest.raises(ZeroDivisionError):
+        bad.result()
+
+
+def test_an_export_side_by_side_writes_what_the_one_after_the_other_export_writes(small_fast_run, tmp_path):
+    """export_run at 2 threads with the teacher in two runs and the baseline beside the fit, and
+    with both one after the other (the march on the caller's 2 threads in both): the same fitted
+    Raymarcher (every tensor equal), the same baseline and the same AVR graph's outputs (it holds
+    the march and the field)."""
+    import shutil
+
+    from radiance.distill import FitConfig
+    from radiance.export import export_run
+    from radiance.renderers.raymarcher import RaymarcherConfig
+
+    run, other = tmp_path / "run", tmp_path / "run_sequential"
+    shutil.copytree(small_fast_run, run)
+    shutil.copytree(small_fast_run, other)
+    fit = FitConfig(iterations=60, colour_iterations=5, batch=64, colour_batch=256, log_every=20)
+    marcher = RaymarcherConfig(hidden=8, steps=2, grid=16)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    timings: dict[str, float] = {}
+    try:
+        export_run(run, refit=True, fit=fit, marcher_config=marcher, renderers=("avr",), timings_out=timings,
+                   march_threads=None)
+        export_run(other, refit=True, fit=fit, marcher_config=marcher, renderers=("avr",), side_by_side=False,
+                   march_threads=None)
+    finally:
+        torch.set_num_threads(threads)
+    assert {"teacher_s", "volume_s", "march_s", "polish_s", "baseline_s"} <= set(timings)
+    a = torch.load(run / "previews" / "raymarcher.pt", weights_only=True)["state_dict"]
+    b = torch.load(other / "previews" / "raymarcher.pt", weights_only=True)["state_dict"]
+    assert a.keys() == b.keys()
+    for k in a:  # tensors, and the colour copy's extra state (its sampler's generator)
+        x, y = (a[k], b[k]) if torch.is_tensor(a[k]) else (a[k]["generator"], b[k]["generator"])
+        assert torch.equal(x, y), k
+    meta = [json.loads({p.key: p.value for p in onnx.load(str(r / "onnx" / "avr.onnx")).metadata_props}["arcscan"])
+            for r in (run, other)]
+    assert meta[0]["baseline"] == meta[1]["baseline"]
+    from radiance.evaluation import load_run
+
+    o, d = example_rays(load_run(run)[1].scene, n=200, seed=1)
+    outs = [ort.InferenceSession(str(r / "onnx" / "avr.onnx"), providers=["CPUExecutionProvider"]).run(
+        None, {"origins": o.numpy(), "directions": d.numpy()}) for r in (run, other)]
+    for x, y in zip(*outs):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_the_march_fits_on_one_thread_and_the_export_gives_the_threads_back(small_fast_run, tmp_path, monkeypatch):
+    """With march_threads=1 (the default) torch computes on one thread from the march's first
+    progress report to its last, on the caller's two before and after (the polish); the baseline
+    beside it chooses what the sequential export chooses; a fit that fails still gives the
+    threads back."""
+    import shutil
+
+    import radiance.distill as distill
+    from radiance.distill import FitConfig
+    from radiance.errors import RadianceError
+    from radiance.export import export_run
+    from radiance.renderers.raymarcher import RaymarcherConfig
+
+    run, other = tmp_path / "run", tmp_path / "run_sequential"
+    shutil.copytree(small_fast_run, run)
+    shutil.copytree(small_fast_run, other)
+    fit = FitConfig(iterations=60, colour_iterations=5, batch=64, colour_batch=256, log_every=20)
+    marcher = RaymarcherConfig(hidden=8, steps=2, grid=16)
+    seen: list[tuple[str, int]] = []
+    polish = distill.polish_colour
+
+    def polish_seeing_threads(*args, **kwargs):
+        seen.append(("polish", torch.get_num_threads()))
+        return polish(*args, **kwargs)
+
+    monkeypatch.setattr(distill, "polish_colour", polish_seeing_threads)
+    monkeypatch.setattr(distill.log, "info", lambda msg, *a: seen.append((msg.split()[0], torch.get_num_threads()))
+                        if msg.startswith("fit ") else None)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        export_run(run, refit=True, fit=fit, marcher_config=marcher, renderers=("volume",))
+        assert torch.get_num_threads() == 2
+        export_run(other, refit=True, fit=fit, marcher_config=marcher, renderers=("volume",), side_by_side=False,
+                   march_threads=None)
+        monkeypatch.setattr(distill, "polish_colour", lambda *a, **k: (_ for _ in ()).throw(RadianceError("x")))
+        with pytest.raises(RadianceError):
+            export_run(run, refit=True, fit=fit, marcher_config=marcher, renderers=("volume",))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    # The log line of step 20 comes before its report, that of step 60 before the last one.
+    assert seen[:4] == [("fit", 2), ("fit", 1), ("fit", 1), ("polish", 2)], seen
+    meta = [json.loads({p.key: p.value for p in onnx.load(str(r / "onnx" / "volume.onnx")).metadata_props}["arcscan"])
+            for r in (run, other)]
+    assert meta[0]["baseline"]["samples"] == meta[1]["baseline"]["samples"]

@@ -13,7 +13,7 @@ import torch
 
 from radiance.distill import FitConfig
 from radiance.errors import RadianceError
-from radiance.export import EXPORTERS, RENDERERS, export_run
+from radiance.export import EXPORTERS, MARCH_THREADS, RENDERERS, export_run
 from radiance.renderers.avr import AVRConfig
 from radiance.renderers.raymarcher import RaymarcherConfig
 
@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how the graphs are captured: traced (default, about a second a graph) or by "
                         "torch.export (dynamo, ~10x slower, same renders)")
     p.add_argument("--threads", type=int, help="torch threads (default: all cores)")
+    p.add_argument("--march-threads", type=int, default=MARCH_THREADS,
+                   help="torch threads while the march is fitted (default %(default)s: its small ops run "
+                        "slower on more; 0: the same as --threads)")
     p.add_argument("--json", action="store_true", help="print {renderer: path} as one JSON line (for services)")
 
 
@@ -73,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_flush_denormal(True)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.march_threads < 0:
+        raise RadianceError(f"--march-threads must be 0 or more, got {args.march_threads}")
     fit = FitConfig() if args.fit_iterations is None else replace(FitConfig(), iterations=args.fit_iterations)
     if args.fit_pool is not None:
         if args.fit_pool < 1:
@@ -101,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     paths = export_run(args.run, refit=args.refit, fit=fit, marcher_config=marcher,
                        avr=avr, volume_samples=args.volume_samples,
                        renderers=tuple(r.strip() for r in args.only.split(",") if r.strip()), timings_out=timings,
-                       exporter=args.onnx_exporter)
+                       exporter=args.onnx_exporter, march_threads=args.march_threads or None)
     if args.json:
         print(json.dumps({"onnx": {name: str(path) for name, path in paths.items()}, "timings": timings}))
         return 0
