@@ -31,7 +31,9 @@ from radiance.renderers.raymarcher import (
     RaymarcherConfig,
     blend_points,
     ray_box,
+    mix_weight,
     rays_to_blend,
+    rays_to_mix,
     rays_to_render,
     render_raymarcher,
     scene_tensors,
@@ -533,7 +535,8 @@ def fit_raymarcher(
             for p in colour.parameters():
                 p.requires_grad_(fit.colour_in_fit)
         marcher = Raymarcher(scene, volume, marcher_config, colour=colour)
-        march_params = [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour."))]
+        # The mix head trains in the colour polish only (on the image at the march's points).
+        march_params = [p for n, p in marcher.named_parameters() if not n.startswith(("volume.", "colour.", "mix_head."))]
         groups = [{"params": [volume.learned], "lr": fit.lr * 2.0}, {"params": march_params, "lr": fit.lr}]
         if colour is not None and fit.colour_in_fit:
             groups.append({"params": list(colour.parameters()), "lr": fit.colour_lr})
@@ -583,6 +586,8 @@ def polish_colour(
         return {}
 
     blending = marcher.blend_head is not None
+    mixing = marcher.mix_head is not None
+    n_mix = marcher.mix_head[0].in_features - 6 if mixing else 0
 
     def reached(s: slice) -> tuple[Tensor, ...]:
         o, d = origins[s], directions[s]
@@ -602,27 +607,45 @@ def polish_colour(
             shares[at] = all_shares[b_index]
             sides[at] = blend_points(march, o, d, b_index)
             blended[at] = True
-        return (points[index], march["opacity"][index], d[index], rgb[s][index], shares, sides, blended)
+        # The grazing rays (rays_to_mix): their second point and the mix head's inputs.
+        mixed = torch.zeros(index.shape[0], dtype=torch.bool)
+        mix_at = torch.zeros(index.shape[0], 3)
+        mix_feats = torch.zeros(index.shape[0], n_mix)
+        if mixing:
+            pos = torch.full((o.shape[0],), -1, dtype=torch.int64)
+            pos[index] = torch.arange(index.shape[0])
+            m_index = rays_to_mix(march, keep)
+            at = pos[m_index]
+            mixed[at] = True
+            mix_at[at] = o[m_index] + march["t_mix"][m_index].unsqueeze(-1) * d[m_index]
+            mix_feats[at] = march["mix_feats"][m_index]
+        return (points[index], march["opacity"][index], d[index], rgb[s][index], shares, sides, blended,
+                mixed, mix_at, mix_feats)
 
     t_start = time.monotonic()
     with torch.no_grad():
         parts = list(_chunked(reached, origins.shape[0], chunk))
-    points, opacity, dirs, target, shares, sides, blended = (torch.cat(x) for x in zip(*parts))
+    points, opacity, dirs, target, shares, sides, blended, mixed, mix_at, mix_feats = (torch.cat(x) for x in zip(*parts))
     m = points.shape[0]
     # Each kept ray's row among the blended ones (-1: one colour).
     b_rows = torch.nonzero(blended).reshape(-1)
     b_pos = torch.full((m,), -1, dtype=torch.int64)
     b_pos[b_rows] = torch.arange(b_rows.shape[0])
     shares, sides = shares[b_rows], sides[b_rows]
+    m_rows = torch.nonzero(mixed).reshape(-1)
+    m_pos = torch.full((points.shape[0],), -1, dtype=torch.int64)
+    m_pos[m_rows] = torch.arange(m_rows.shape[0])
+    mix_at, mix_feats = mix_at[m_rows], mix_feats[m_rows]
     if m == 0:
         log.warning("colour polish: the march finds nothing on any fit ray; skipped")
         return {}
-    log.info("colour polish: %d of %d fit rays reach the field, %d of them blend three colours (%.1fs)", m,
-             origins.shape[0], b_rows.shape[0], time.monotonic() - t_start)
+    log.info("colour polish: %d of %d fit rays reach the field, %d of them blend three colours, %d graze (%.1fs)", m,
+             origins.shape[0], b_rows.shape[0], m_rows.shape[0], time.monotonic() - t_start)
     colour = marcher.colour
     for p in colour.parameters():  # the copy is the Raymarcher's own: all of it trains
         p.requires_grad_(True)
-    opt = torch.optim.Adam(colour.parameters(), lr=fit.colour_lr, fused=True)
+    train = list(colour.parameters()) + (list(marcher.mix_head.parameters()) if mixing else [])
+    opt = torch.optim.Adam(train, lr=fit.colour_lr, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.colour_iterations, eta_min=fit.colour_lr * 0.05)
     gen = torch.Generator().manual_seed(fit.seed + 1)
     bg = torch.as_tensor(background, dtype=points.dtype)
@@ -647,6 +670,16 @@ def polish_colour(
             cs = cs.reshape(nb, 2, 3)
             w = shares[bi]
             c = c.index_copy(0, rows, w[:, 0:1] * cs[:, 0] + w[:, 1:2] * c[rows] + w[:, 2:3] * cs[:, 1])
+        grazing = torch.nonzero(m_pos[idx] >= 0).reshape(-1)
+        if grazing.shape[0]:  # the grazing rays of the batch: the colour behind the edge, mixed in
+            mi = m_pos[idx[grazing]]
+            behind_at = mix_at[mi]
+            if shift is not None:
+                behind_at = behind_at + shift[grazing] * dirs[idx[grazing]]
+            with torch.no_grad():  # a read the copy learns where the rays that end there read it
+                _, behind = colour.query(behind_at, dirs[idx[grazing]])
+            a = mix_weight(marcher, mix_feats[mi], c[grazing], behind)
+            c = c.index_copy(0, grazing, (1.0 - a) * c[grazing] + a * behind)
         op = opacity[idx].unsqueeze(-1)
         loss = torch.mean((op * c + (1.0 - op) * bg - target[idx]) ** 2)
         opt.zero_grad(set_to_none=True)
@@ -681,8 +714,8 @@ def load_raymarcher(path: Path, field: PointField | None = None) -> tuple[Raymar
     path = Path(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        # A fit from before the window head had none: it loads as it was fitted.
-        config = RaymarcherConfig(**{"window_head": False, "blend_head": False, **ckpt["config"]})
+        # A fit from before the window (mix) head had none: it loads as it was fitted.
+        config = RaymarcherConfig(**{"window_head": False, "blend_head": False, "mix_head": False, **ckpt["config"]})
         scene = SceneBox.from_dict(ckpt["scene"])
         r = config.grid
         volume = FeatureVolume(scene, r, torch.zeros(r**3), torch.zeros(r**3), learned=config.learned,

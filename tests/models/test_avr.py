@@ -146,7 +146,7 @@ def test_the_fill_takes_the_raymarchers_blended_colour_where_its_rays_blend(sphe
     from radiance.distill import build_feature_volume
     from radiance.renderers.raymarcher import Raymarcher, RaymarcherConfig, render_raymarcher
 
-    cfg = RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True)
+    cfg = RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True, mix_head=False)
     marcher = Raymarcher(SCENE, build_feature_volume(sphere_field, SCENE, cfg), cfg).eval()
     with torch.no_grad():  # a third of the light in front, at the point and behind, 0.2 box sides off
         last = marcher.blend_head[2]

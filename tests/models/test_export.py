@@ -228,7 +228,7 @@ def test_a_raymarcher_whose_rays_blend_three_colours_exports_a_graph_that_matche
     from radiance.renderers.raymarcher import Raymarcher, RaymarcherConfig, rays_to_blend
 
     torch.manual_seed(0)
-    cfg = RaymarcherConfig(hidden=8, steps=3, grid=16, blend_head=True)
+    cfg = RaymarcherConfig(hidden=8, steps=3, grid=16, blend_head=True, mix_head=False)
     marcher = Raymarcher(SCENE, build_feature_volume(sphere_field, SCENE, cfg), cfg).eval()
     with torch.no_grad():  # shares that vary with the ray, about half of them over blend_min
         last = marcher.blend_head[2]

@@ -196,7 +196,7 @@ class _CountingField(torch.nn.Module):
 
 
 def test_skipping_empty_rays_asks_the_field_only_about_the_rest_and_changes_almost_nothing(sphere_field, fitted):
-    from radiance.renderers.raymarcher import rays_to_render
+    from radiance.renderers.raymarcher import rays_to_mix, rays_to_render
 
     marcher, _ = fitted
     o, d, _ = orbit_rays(2, 32, 24, seed=5)
@@ -211,9 +211,12 @@ def test_skipping_empty_rays_asks_the_field_only_about_the_rest_and_changes_almo
             skipped = render_raymarcher(sphere_field, marcher, o, d, bg, skip_empty=True)
         finally:
             marcher.colour = colour
-        keep, index = rays_to_render(marcher.march(o, d), marcher.config.skip_below)
+        m = marcher.march(o, d)
+        keep, index = rays_to_render(m, marcher.config.skip_below)
+        grazing = rays_to_mix(m, keep)
     assert 0 < int(keep.sum()) < o.shape[0]  # the sphere fills part of each view
-    assert counting.points == int(keep.sum()) and torch.equal(index, torch.nonzero(keep)[:, 0])
+    # One read per kept ray, and a second on the kept rays that graze (mix_colours).
+    assert counting.points == int(keep.sum()) + grazing.shape[0] and torch.equal(index, torch.nonzero(keep)[:, 0])
     # Kept rays render as before; a skipped one is the background, which its opacity under
     # skip_below kept within skip_below of the full render.
     assert torch.allclose(skipped["rgb"][keep], full["rgb"][keep], atol=1e-6)
@@ -228,7 +231,8 @@ def test_colour_polish_lowers_the_image_loss_and_moves_only_the_colour_copy(sphe
     from radiance.distill import FitConfig, polish_colour
 
     marcher = copy.deepcopy(fitted[0])  # the session's fitted marcher stays as it is
-    march_before = {k: v.clone() for k, v in marcher.state_dict().items() if not k.startswith("colour.")}
+    # The mix head trains with the copy (on the image at the march's points); the march stays.
+    march_before = {k: v.clone() for k, v in marcher.state_dict().items() if not k.startswith(("colour.", "mix_head."))}
     field_before = {k: v.clone() for k, v in sphere_field.state_dict().items()}
     o, d, _ = orbit_rays(3, 32, 24, seed=9)
     bg = torch.ones(3)
@@ -246,7 +250,7 @@ def test_colour_polish_lowers_the_image_loss_and_moves_only_the_colour_copy(sphe
     assert after < 0.7 * before, (before, after)
     assert parts["mse"] < before
     for k, v in marcher.state_dict().items():
-        if not k.startswith("colour."):
+        if not k.startswith(("colour.", "mix_head.")):
             assert torch.equal(v, march_before[k]), k  # the march (depth, opacity) is left alone
     for k, v in sphere_field.state_dict().items():
         assert torch.equal(v, field_before[k]), k
@@ -419,7 +423,7 @@ def test_the_teacher_splits_each_rays_light_around_its_median_depth(plate):
 def _blending_marcher(field, cfg=None):
     from radiance.renderers.raymarcher import RaymarcherConfig
 
-    cfg = cfg or RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True)
+    cfg = cfg or RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True, mix_head=False)
     marcher = Raymarcher(SCENE, build_feature_volume(field, SCENE, cfg), cfg).eval()
     with torch.no_grad():  # a third of the light in front, at the point and behind, 0.2 box sides off
         last = marcher.blend_head[2]
@@ -432,7 +436,7 @@ def _blending_marcher(field, cfg=None):
 def test_an_untrained_blend_head_reads_one_colour_and_a_blending_one_mixes_three_reads(sphere_field):
     from radiance.renderers.raymarcher import RaymarcherConfig
 
-    cfg = RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True)
+    cfg = RaymarcherConfig(hidden=8, steps=6, grid=24, blend_head=True, mix_head=False)
     assert not RaymarcherConfig().blend_head  # opt-in
     o, d, _ = orbit_rays(1, 24, 16, seed=3)
     bg = torch.ones(3)
@@ -469,7 +473,7 @@ def test_the_blend_head_learns_the_teachers_split_and_the_polish_blends_the_colo
     bg = torch.ones(3)
     with torch.no_grad():
         rgb = render_volume_uniform(field, SCENE, o, d, 256, bg)["rgb"]
-    cfg = RaymarcherConfig(hidden=8, steps=4, grid=16, blend_head=True)
+    cfg = RaymarcherConfig(hidden=8, steps=4, grid=16, blend_head=True, mix_head=False)
     marcher, parts = fit_raymarcher(field, SCENE, o, d, rgb, bg, cfg,
                                     FitConfig(iterations=120, batch=256, pool=1024, teacher_samples=256,
                                               colour="shared", colour_iterations=0, lr=2e-2))
@@ -487,3 +491,127 @@ def test_the_blend_head_learns_the_teachers_split_and_the_polish_blends_the_colo
         single = render_raymarcher(field, marcher, o, d, bg, blend=False)["rgb"]
     err_b, err_s = ((blended - rgb) ** 2).mean(), ((single - rgb) ** 2).mean()
     assert err_b < 0.5 * err_s, (err_b, err_s)
+
+
+def _mixing_marcher(field, cfg=None, weight_std: float = 0.0):
+    """A fresh marcher whose mix head gives half the colour behind (weight_std 0), or a share that
+    varies with the ray."""
+    from radiance.renderers.raymarcher import RaymarcherConfig
+
+    cfg = cfg or RaymarcherConfig(hidden=8, steps=6, grid=24)
+    marcher = Raymarcher(SCENE, build_feature_volume(field, SCENE, cfg), cfg).eval()
+    with torch.no_grad():
+        last = marcher.mix_head[2]
+        last.weight.normal_(0.0, weight_std) if weight_std > 0 else last.weight.zero_()
+        last.bias.zero_()
+    return marcher
+
+
+def test_only_rays_that_graze_read_a_second_colour_and_mix_it_in(sphere_field):
+    """mix_colours: a ray whose feature-volume distance is positive mix_probe behind its point
+    (it leaves the surface there: the sphere's outline) mixes the colour at the window's back end
+    into its own; every other ray reads one colour, as without the head."""
+    from radiance.renderers.raymarcher import RaymarcherConfig, rays_to_mix
+
+    assert RaymarcherConfig().mix_head  # on by default
+    with pytest.raises(ValueError, match="window_head"):
+        cfg = RaymarcherConfig(hidden=8, steps=6, grid=24, window_head=False)
+        Raymarcher(SCENE, build_feature_volume(sphere_field, SCENE, cfg), cfg)
+    o, d, _ = orbit_rays(1, 64, 48, seed=3)
+    bg = torch.ones(3)
+    marcher = _mixing_marcher(sphere_field)
+    with torch.no_grad():
+        one = render_raymarcher(sphere_field, marcher, o, d, bg, blend=False)
+        out = render_raymarcher(sphere_field, marcher, o, d, bg)
+        m = marcher.march(o, d)
+        keep = m["hit"]
+        grazing = rays_to_mix(m, keep)
+        c_point = sphere_field.query(o + m["t"].unsqueeze(-1) * d, d)[1]
+        c_behind = sphere_field.query(o + m["t_mix"].unsqueeze(-1) * d, d)[1]
+    # Of the rays that meet the grid's occupied sphere (its 24^3 occupancy reaches ~0.6 from the
+    # centre), those near its outline graze, none across the sphere's disc.
+    centre_dist = torch.linalg.norm(torch.cross(o, d, dim=-1), dim=-1)
+    near = centre_dist < 0.65
+    mixed = torch.zeros(o.shape[0], dtype=torch.bool)
+    mixed[grazing] = True
+    n_near, n_mixed = int(near.sum()), int((mixed & near).sum())
+    assert 0 < n_mixed < 0.5 * n_near, (n_mixed, n_near)
+    assert float(centre_dist[mixed & near].min()) > RADIUS, centre_dist[mixed & near].min()
+    assert bool((m["t_mix"] >= m["t"]).all() and (m["t_mix"] <= m["t1"] + 1e-6).all())
+    op = m["opacity"].unsqueeze(-1)
+    want = op * torch.where(mixed.unsqueeze(-1), 0.5 * (c_point + c_behind), c_point) + (1.0 - op) * bg
+    assert torch.allclose(out["rgb"], want, atol=1e-6)
+    assert torch.equal(out["rgb"][~mixed], one["rgb"][~mixed])
+    assert float((out["rgb"][mixed] - one["rgb"][mixed]).abs().max()) > 0.02  # the mix changed something
+
+
+def test_the_polish_learns_how_much_of_the_colour_behind_an_edge_to_mix_in():
+    """A half-transparent red plate before a blue wall, with rays across the gap between them (as
+    other views see past an edge): the march stops on the plate, behind which the carved volume is
+    free (the ray grazes); one colour read there is red, the truth purple. The polish fits the mix
+    head on the image, and the render lands near the truth where one read cannot."""
+    import copy
+
+    from radiance.distill import FitConfig, fit_raymarcher, polish_colour
+    from radiance.renderers.raymarcher import RaymarcherConfig, rays_to_mix
+
+    torch.manual_seed(0)
+    field = _RedPlateBeforeBlueWall(20.0)
+    o_plate, d_plate = _rays_along_minus_x(1024)
+    g = torch.Generator().manual_seed(1)
+    n_gap = 512  # along -y, between the plate (x > 0.27) and the wall (x < -0.4): they meet nothing
+    o_gap = torch.stack([torch.rand(n_gap, generator=g) * 0.55 - 0.35, torch.full((n_gap,), 3.0),
+                         (torch.rand(n_gap, generator=g) - 0.5) * 1.2], dim=-1)
+    d_gap = torch.tensor([[0.0, -1.0, 0.0]]).expand(n_gap, 3).contiguous()
+    o, d = torch.cat([o_plate, o_gap]), torch.cat([d_plate, d_gap])
+    bg = torch.ones(3)
+    with torch.no_grad():
+        rgb = render_volume_uniform(field, SCENE, o, d, 256, bg)["rgb"]
+    cfg = RaymarcherConfig(hidden=8, steps=4, grid=16)
+    marcher, _ = fit_raymarcher(field, SCENE, o, d, rgb, bg, cfg,
+                                FitConfig(iterations=120, batch=256, pool=o.shape[0], teacher_samples=256,
+                                          colour_iterations=0, lr=2e-2, window_reach=0.99))
+    assert marcher.colour is not None
+    plate = slice(0, o_plate.shape[0])
+    with torch.no_grad():
+        m = marcher.march(o_plate, d_plate)
+        grazing = rays_to_mix(m, m["hit"] & (m["opacity"] >= cfg.skip_below))
+        single = render_raymarcher(field, marcher, o_plate, d_plate, bg, blend=False)["rgb"]
+    assert grazing.shape[0] > 0.8 * o_plate.shape[0]  # the plate's rays leave it behind their point
+    head_before = copy.deepcopy(marcher.mix_head.state_dict())
+    polish_colour(marcher, o, d, rgb, bg, FitConfig(colour_iterations=200, colour_batch=512, colour_jitter=0.0))
+    assert any(not torch.equal(v, marcher.mix_head.state_dict()[k]) for k, v in head_before.items())
+    with torch.no_grad():
+        mixed = render_raymarcher(field, marcher, o_plate, d_plate, bg)["rgb"]
+    err_m, err_s = ((mixed - rgb[plate]) ** 2).mean(), ((single - rgb[plate]) ** 2).mean()
+    assert err_m < 0.3 * err_s, (err_m, err_s)
+
+
+def test_a_raymarcher_whose_rays_mix_two_colours_exports_a_graph_that_matches_torch(sphere_field, tmp_path):
+    """The grazing rays (rays_to_mix) are a data-dependent subset inside the skip's, each with its
+    own share of the second colour: the graph against torch."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from radiance.export import PreviewSpec, RaymarcherGraph, export_previews
+    from radiance.renderers.raymarcher import rays_to_mix
+
+    torch.manual_seed(0)
+    marcher = _mixing_marcher(sphere_field, weight_std=1.0)
+    spec = PreviewSpec(sphere_field, marcher, SCENE, (1.0, 1.0, 1.0), volume_samples=16,
+                       info={"camera": {"centre": [0.0, 0.0, 0.0], "radius": 3.0, "elevation_deg": 25.0,
+                                        "fov_x_deg": 55.0, "width": 40, "height": 30, "up": [0.0, 0.0, 1.0]}})
+    path = export_previews(spec, tmp_path / "onnx", renderers=("raymarcher",))["raymarcher"]
+    graph = RaymarcherGraph(sphere_field, marcher, torch.ones(3)).eval()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    o, d, _ = orbit_rays(2, 40, 30, seed=11)
+    with torch.no_grad():
+        m = marcher.march(o, d)
+        grazing = rays_to_mix(m, m["hit"] & (m["opacity"] >= marcher.config.skip_below))
+        want = graph(o, d)
+        plain = render_raymarcher(sphere_field, marcher, o, d, torch.ones(3), skip_empty=True, blend=False)["rgb"]
+    assert grazing.shape[0] > 20
+    assert float((want[0] - plain).abs().max()) > 0.02  # the graph's colour has the mix in it
+    got = sess.run(None, {"origins": o.numpy(), "directions": d.numpy()})
+    np.testing.assert_allclose(got[0], want[0].numpy(), rtol=0, atol=1e-4)
+    np.testing.assert_allclose(got[1] / SCENE.far, want[1].numpy() / SCENE.far, rtol=0, atol=1e-4)

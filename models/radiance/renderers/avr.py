@@ -16,6 +16,7 @@ from radiance.renderers.raymarcher import (
     PointField,
     Raymarcher,
     blend_colours,
+    mix_colours,
     ray_box,
     rays_to_render,
     scatter_rays,
@@ -46,8 +47,10 @@ class AVRConfig:
     spokes -0.67 -> -0.02, gear +0.04 -> +0.10; adding the whole gap in the Raymarcher's colour
     instead (no blend) gave -0.77, -0.29, -0.73 (README, Previews). One more field evaluation per
     ray (the colour copy's). fill_blend: the fill's colour is the Raymarcher's as it renders it,
-    three reads blended on the rays its blend head blends (RaymarcherConfig.blend_head), one read
-    elsewhere.
+    three reads blended on the rays its blend head blends (RaymarcherConfig.blend_head), two
+    mixed on the rays that graze (RaymarcherConfig.mix_head: the colour copy is polished for that
+    mix there; the glossy object's AVR read -0.69 dB at 160x120 with one read, -0.32 with the
+    mix), one read elsewhere.
 
     window: "learned" renders the stretch the march says holds the light (its window head: how
     far in front of and behind its depth), "fixed" +/-delta. A Raymarcher without a window head
@@ -164,6 +167,11 @@ def render_avr(
                 sub = {k: pick(m[k]) for k in ("t", "t0", "t1", "blend_logits", "blend_reach")}
                 c_march = blend_colours(colour, sub, o, d, c_march, torch.ones_like(sub["t"], dtype=torch.bool),
                                         marcher.config.blend_min)
+            if config.fill_blend and "mix_gate" in m:
+                # The same for the grazing rays: their colour with what lies behind the edge mixed
+                # in (the colour copy is polished for that mix, not for a single read there).
+                sub = {k: pick(m[k]) for k in ("t_mix", "mix_gate", "mix_feats")}
+                c_march = mix_colours(colour, marcher, sub, o, d, c_march, torch.ones_like(sub["mix_gate"]))
             expected = pick(m["opacity"])
             share = torch.clamp((expected - out["opacity"]) / torch.clamp(expected, min=1e-3), 0.0, 1.0)
             keep = (1.0 - share).unsqueeze(-1)

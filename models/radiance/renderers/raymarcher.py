@@ -179,7 +179,18 @@ class RaymarcherConfig:
     to -1.41 dB at 160x120 and from -1.62 to -1.74 at 320x240 (AVR, whose fill takes the blended
     colour: -0.46 to -0.39, -0.68 to -0.63), with half the rays blending at blend_min 0.1 and the
     colour polish twice as long; with teacher-given shares and points, on the sphere's outline
-    only, the same three reads cut the outline's error by 40 % (README, Previews)."""
+    only, the same three reads cut the outline's error by 40 % (README, Previews).
+    mix_head: rays that graze an edge read a second colour and mix it in. A ray grazes when the
+    feature volume's distance mix_probe (normalised units) behind its final point is positive: it
+    leaves the surface there, into space other rays crossed (the outline of a sphere over the
+    table behind it). Only those rays read the colour at the window's back end (t + window behind,
+    within the box: what lies behind the edge) and mix it in by a share a small MLP (mix_hidden)
+    gives from the march's summary, the feature volume at the probe and the two colours; the
+    colour polish fits it on the image with the colour copy. Every other ray reads one colour.
+    Needs the window head. On the glossy object (refit, torch on the 3 held-out views) it took
+    the Raymarcher from -0.95 to -0.52 dB at 160x120 and from -1.62 to -0.86 at 320x240 (AVR,
+    whose fill takes the mixed colour, -0.37 to -0.32 and -0.48 to -0.42); 23 % of the kept fit
+    rays graze there (README, Previews)."""
 
     hidden: int = 8
     steps: int = 10
@@ -196,6 +207,9 @@ class RaymarcherConfig:
     blend_head: bool = False
     blend_min: float = 0.1
     blend_hidden: int = 16
+    mix_head: bool = True
+    mix_probe: float = 0.05
+    mix_hidden: int = 16
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -251,6 +265,15 @@ class Raymarcher(nn.Module):
                 last.weight.mul_(0.1)
                 last.bias.copy_(torch.tensor([0.0, 4.0, 0.0, 0.0, 0.0]))
                 last.bias[3:].fill_(math.log(math.expm1(0.05 / _WINDOW_SCALE)))
+        self.mix_head = None
+        if config.mix_head:
+            if not config.window_head:
+                raise ValueError("a mix head reads its second colour at the window's back end; it needs window_head")
+            n_mix = config.hidden + 2 * volume.channels + 2 + 6
+            self.mix_head = nn.Sequential(nn.Linear(n_mix, config.mix_hidden), nn.ReLU(), nn.Linear(config.mix_hidden, 1))
+            with torch.no_grad():  # starts at ~2 % of the second colour
+                self.mix_head[2].weight.mul_(0.1)
+                self.mix_head[2].bias.fill_(-4.0)
         # Network inputs in normalised units: log density / 10, distance / box side; learned as is.
         if config.bounded and not volume.has_clearance:
             raise ValueError("a bounded march needs a feature volume with a clearance channel")
@@ -313,6 +336,14 @@ class Raymarcher(nn.Module):
             # through the shared state (the cup's Raymarcher lost 0.6 dB).
             reach = _WINDOW_SCALE * nn.functional.softplus(self.window_head(summary.detach())) + self.config.window_min
             out["window"] = reach * self.unit  # (N, 2): in front of t, behind it
+            if self.mix_head is not None:
+                # The ray grazes when the feature volume's distance is positive mix_probe behind
+                # its point (it leaves the surface there); those rays read a second colour at the
+                # window's back end (what lies behind the edge) and mix it in (mix_colours).
+                probe = self.volume.lookup(table, origins + (t + self.config.mix_probe * self.unit).unsqueeze(-1) * directions)
+                out["mix_gate"] = probe[:, 1] > 0.0
+                out["mix_feats"] = torch.cat([summary, probe * self.feat_scale], dim=-1).detach()
+                out["t_mix"] = torch.minimum(t + out["window"][:, 1], t1).detach()
         if self.blend_head is not None:
             b = self.blend_head(summary.detach())
             out["blend_logits"] = b[:, :3]  # (N, 3): light in front of t, at t, behind it
@@ -368,6 +399,31 @@ def blend_colours(colour_field: PointField, march: dict[str, Tensor], origins: T
     return rgb_point.index_copy(0, index, mixed)
 
 
+def rays_to_mix(march: dict[str, Tensor], keep: Tensor) -> Tensor:
+    """Indices (B,) of the `keep` rays that graze (the march's mix_gate): the ones that read a
+    second colour (mix_colours)."""
+    return torch.nonzero(keep & march["mix_gate"]).reshape(-1)
+
+
+def mix_weight(marcher: "Raymarcher", feats: Tensor, c_point: Tensor, c_behind: Tensor) -> Tensor:
+    """(B, 1): the share of the colour behind the edge in a grazing ray's colour, from the march's
+    summary and the two colours read (detached: they are inputs, not what it moves)."""
+    x = torch.cat([feats, c_point.detach(), c_behind.detach()], dim=-1)
+    return torch.sigmoid(marcher.mix_head(x))
+
+
+def mix_colours(colour_field: PointField, marcher: "Raymarcher", march: dict[str, Tensor], origins: Tensor,
+                directions: Tensor, rgb_point: Tensor, keep: Tensor) -> Tensor:
+    """rgb_point (N, 3) with the rays_to_mix rows replaced by their mix of the colour at the
+    march's point and the colour at t_mix (one field evaluation of B points)."""
+    index = rays_to_mix(march, keep)
+    o, d = origins.index_select(0, index), directions.index_select(0, index)
+    _, behind = colour_field.query(o + march["t_mix"].index_select(0, index).unsqueeze(-1) * d, d)
+    at = rgb_point.index_select(0, index)
+    a = mix_weight(marcher, march["mix_feats"].index_select(0, index), at, behind)
+    return rgb_point.index_copy(0, index, (1.0 - a) * at + a * behind)
+
+
 def render_raymarcher(
     field: PointField, marcher: Raymarcher, origins: Tensor, directions: Tensor, background: Tensor,
     detach_point: bool = False, skip_empty: bool = False, blend: bool = True,
@@ -397,6 +453,8 @@ def render_raymarcher(
         depth = torch.where(m["hit"], m["t"], far)
     if blend and "blend_logits" in m:
         rgb_point = blend_colours(colour_field, m, origins, directions, rgb_point, keep, marcher.config.blend_min)
+    if blend and "mix_gate" in m:
+        rgb_point = mix_colours(colour_field, marcher, m, origins, directions, rgb_point, keep)
     op = opacity.unsqueeze(-1)
     rgb = op * rgb_point + (1.0 - op) * background
     out = {"rgb": rgb, "depth": depth, "opacity": opacity, "t": m["t"], "t_raw": m["t_raw"], "hit": m["hit"]}
