@@ -173,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scan", default=None, help="refine this scan (with a transforms_true.json) instead of a synth")
     ap.add_argument("--backdrop", action="store_true", help="put the scan in front of a textured room (a copy)")
     ap.add_argument("--masks", default="alpha", help="mask sources, comma-separated: alpha, background, none")
+    ap.add_argument("--seeds", default="0", help="refine seeds, comma-separated (one row each; default 0)")
     ap.add_argument("--write", action="store_true", help="write the scan's refined files (for rig calibrate)")
     ap.add_argument("--intrinsics", default="focal",
                     help="rig+colmap's camera fits, comma-separated: focal, principal, rig (focal, then the principal "
@@ -210,15 +211,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scan: {folder}{' in front of a textured room' if args.backdrop else ''}, "
               f"in {time.perf_counter() - t0:.1f} s; {args.threads} threads", file=sys.stderr)
         rows, quality = [], None
-        runs = [(m, k, f) for m in methods for k in (mask_sets if m != "rig" else mask_sets[:1])
-                for f in (fits if m == "rig+colmap" else fits[:1])]
-        for method, masks, fit in runs:
-            work = Path(tmp) / f"work-{method}-{masks}-{fit}"
+        seeds = [int(v) for v in args.seeds.split(",")]
+        runs = [(m, k, f, seed) for m in methods for k in (mask_sets if m != "rig" else mask_sets[:1])
+                for f in (fits if m == "rig+colmap" else fits[:1]) for seed in (seeds if m != "rig" else seeds[:1])]
+        for method, masks, fit, seed in runs:
+            work = Path(tmp) / f"work-{method}-{masks}-{fit}-{seed}"
             t = time.perf_counter()
             try:
                 result = refine(scans[masks], method, threads=args.threads, workdir=work, masks=masks,
                                 intrinsics=fit if method == "rig+colmap" and fit != "rig" else "focal",
-                                principal_from_rig=fit == "rig")
+                                principal_from_rig=fit == "rig", seed=seed)
                 report, why = result.report, None
                 if args.write and method != "rig" and scans[masks] == folder:
                     name = ("transforms_refined_colmap.json" if method == "colmap"
@@ -229,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
                 report, why = None, str(exc)
             label = fit if method == "rig+colmap" else "-"
             rows.append(_row(method, time.perf_counter() - t, report, why, masks if method != "rig" else "-", label))
-            print(f"{method} ({masks}, {label}): {'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s",
+            rows[-1]["seed"] = seed
+            print(f"{method} ({masks}, {label}, seed {seed}): {'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s",
                   file=sys.stderr)
             if args.json:  # as it goes: a long run cut short keeps its rows
                 Path(args.json).write_text(json.dumps(rows, indent=2))
@@ -241,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{quality['iou']:.3f} ({quality['iou_worst']:.3f}), object covered {quality['covered']:.3f} "
               f"({quality['covered_worst']:.3f}), rest let in {quality['let_in']:.3f} ({quality['let_in_worst']:.3f})")
         rows.append({"mask_quality": quality})
-    head = f"{'method':<12}{'masks':<12}{'fit':<11}{'reg.':>9}{'reproj px':>11}{'s':>7}"
+    head = f"{'method':<12}{'masks':<12}{'fit':<11}{'seed':>5}{'reg.':>9}{'reproj px':>11}{'s':>7}"
     cols = [("raw", "centre_mm", "raw mm"), ("raw", "rotation_deg", "raw deg"),
             ("aligned", "centre_mm", "al. mm"), ("aligned", "rotation_deg", "al. deg")]
     for where, label in (("truth", "error against the truth, median, all views"),
@@ -258,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
             cells = "".join(f"{r[f'{where}.before.{f}.{w}']:>7.2f} ->{r[f'{where}.after.{f}.{w}']:>6.2f}"
                             for f, w, _ in cols)
             turn = float(np.linalg.norm(r[f"{where}.after.aligned.camera_turn_deg"]))
-            print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}{r['registered']:>4}/{r['views']:<4}{rp:>11}"
+            print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}{r['seed']:>5}{r['registered']:>4}/{r['views']:<4}{rp:>11}"
                   f"{r['seconds']:>7.1f}{cells}{r[f'{where}.after.aligned.rotation_deg_less_turn']:>11.3f}{turn:>10.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))

@@ -37,7 +37,9 @@ METHODS = ("rig", "colmap", "rig+colmap")
 # whole image); "auto" is alpha when every frame has one, else the background model.
 MASKS = ("auto", "alpha", "background", "none")
 MIN_RING = 3  # views an arc ring needs for its background model; a smaller ring's views get no features
-INTRINSICS = ("focal", "principal")  # what rig+colmap fits of the camera (see _rig_colmap)
+# What rig+colmap fits of the camera (see _rig_colmap); "principal-from-rig" is "focal" with
+# principal_from_rig (the principal point from the rig's model, `_turn_into_principal`).
+INTRINSICS = ("focal", "principal", "principal-from-rig")
 REFINED = "transforms_refined.json"
 EXHAUSTIVE_UP_TO = 64  # views; above it each view is matched with its nearest neighbours only
 NEIGHBOURS = 16
@@ -311,13 +313,28 @@ def _write_masks(dataset: Any, folder: Path, masks: str,
     return folder, {"masks": "background", "mask_model": _background_masks(dataset, folder)}
 
 
-def _match(db: Path, dataset: Any, threads: int) -> str:
+def _verification(threads: int, seed: int) -> tuple[Any, Any]:
+    """The matcher's and the two-view check's options: `threads` workers, each pair's RANSAC
+    seeded with `seed` (unseeded, COLMAP seeds each worker thread's sampler from the clock, and
+    the inlier matches, so the points and the adjusted poses, change from run to run)."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    return matching, verification
+
+
+def _match(db: Path, dataset: Any, threads: int, seed: int = 0) -> str:
     """Exhaustive on a small scan; above it, each view with its nearest views by the rig's centres
     (written to the database as position priors, which COLMAP's spatial matcher reads)."""
     import pycolmap
 
+    matching, verification = _verification(threads, seed)
     if len(dataset.frames) <= EXHAUSTIVE_UP_TO:
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
         return "exhaustive"
     centres = {f.file_path: f.transform_matrix[:3, 3] for f in dataset.frames}
     database = pycolmap.Database.open(db)
@@ -333,7 +350,8 @@ def _match(db: Path, dataset: Any, threads: int) -> str:
     pairing = pycolmap.SpatialPairingOptions()
     pairing.ignore_z, pairing.max_num_neighbors, pairing.num_threads = False, NEIGHBOURS, threads
     pairing.max_distance = 1e9
-    pycolmap.match_spatial(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+    pycolmap.match_spatial(db, matching_options=matching, pairing_options=pairing,
+                           verification_options=verification, device=pycolmap.Device.cpu)
     return f"{NEIGHBOURS} nearest views"
 
 
@@ -361,7 +379,8 @@ def _observations(image: Any) -> int:
 
 def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
                 intrinsics: str = "focal", masks: str = "auto",
-                background: tuple[Path, ...] = (), principal_from_rig: bool = False) -> tuple[Any, dict[str, Any]]:
+                background: tuple[Path, ...] = (), principal_from_rig: bool = False,
+                seed: int = 0) -> tuple[Any, dict[str, Any]]:
     """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
     triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds; with
     `intrinsics` "principal" a third adjustment frees the principal point too)."""
@@ -370,11 +389,17 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     from hostd.dataset import colmap_features
 
     mask_path, mask_info = _write_masks(dataset, work / "masks", masks, background)
-    db = colmap_features(dataset, work, threads, mask_path=mask_path, match=False, camera_model="RADIAL")
-    matching = _match(db, dataset, threads)
+    # One extraction thread: with more, COLMAP numbers the images in the order their features come
+    # out, which changes from run to run, and so does everything after (the pairs, the tracks).
+    db = colmap_features(dataset, work, 1, mask_path=mask_path, match=False, camera_model="RADIAL")
+    pycolmap.set_random_seed(seed)
+    matching = _match(db, dataset, threads, seed)
     rec = _rig_reconstruction(db, rig)
     tri = pycolmap.IncrementalPipelineOptions()
-    tri.num_threads = threads
+    # The triangulation's and the adjustments' solver on one thread: Ceres on two sums its parts
+    # in whichever order they finish, and the poses came out up to 0.01 apart from run to run.
+    tri.num_threads = 1
+    tri.random_seed = tri.triangulation.random_seed = seed
     tri.ba_refine_focal_length = tri.ba_refine_principal_point = tri.ba_refine_extra_params = False
     # The rig poses are off by a few pixels' worth (about 4.5 px at 320x240 on the hobby rig), so
     # the first triangulation accepts twice COLMAP's usual reprojection error.
@@ -390,7 +415,7 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
         # off (cy 113, true 118); "principal" frees it last, on the settled poses (on 96 views at
         # 640x480: 328.3, 235.5 for a true 326, 236). The distortion stays held: freed, k2 came out
         # -9.6 for a true 0.02, with no features far enough out on an object in mid-frame.
-        adjuster = _adjust(rec, rig, threads, prior_mm, focal=round_ > 0, principal=round_ == 2)
+        adjuster = _adjust(rec, rig, prior_mm, focal=round_ > 0, principal=round_ == 2)
         if adjuster is None:
             break
         if round_ == 2:
@@ -407,7 +432,7 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     return rec, info
 
 
-def _adjust(rec: Any, rig: dict[str, np.ndarray], threads: int, prior_mm: float, focal: bool,
+def _adjust(rec: Any, rig: dict[str, np.ndarray], prior_mm: float, focal: bool,
             principal: bool) -> Any:
     """One bundle adjustment of the registered views' poses and the points (and the focal length,
     principal point when asked) with the rig's camera centres as priors; the adjuster, or None
@@ -421,7 +446,7 @@ def _adjust(rec: Any, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
     options.print_summary = False
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.solver_options.max_num_iterations = 300
-    options.ceres.solver_options.num_threads = threads
+    options.ceres.solver_options.num_threads = 1  # see _rig_colmap: more threads, other poses
     config = pycolmap.BundleAdjustmentConfig()
     priors = []
     for image_id, image in rec.images.items():
@@ -590,7 +615,7 @@ def _work_folder(scan: Path, workdir: Path | str | None) -> Any:
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
            bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal",
            masks: str = "auto", background: list[Path | str] | tuple[Path | str, ...] = (),
-           principal_from_rig: bool = False) -> RefineResult:
+           principal_from_rig: bool = False, seed: int = 0) -> RefineResult:
     """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
     a solution broke. The report has the registered views, reprojection error, change against the
     kinematics and, when the dataset has a transforms_true.json, the error against the truth
@@ -598,7 +623,11 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
 
     `principal_from_rig` (rig+colmap): after the adjustment, fit the rig's model to the refined
     poses (as rig calibrate does, hostd.calibration.fit_rig) and move the one turn every camera
-    shares against it into the principal point (`_principal_from_rig`, `_turn_into_principal`)."""
+    shares against it into the principal point (`_principal_from_rig`, `_turn_into_principal`).
+
+    `seed` seeds COLMAP's random sampling (the two-view checks' and the triangulation's RANSAC):
+    the same input and seed give the same poses, whatever the threads (`threads` is the matcher's;
+    the features are extracted and the solver runs on one, since more reorder their results)."""
     from hostd.commands.poses import pose_error, umeyama
     from hostd.dataset import TRUE_TRANSFORMS, load_dataset, load_truth
 
@@ -608,6 +637,10 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         raise RefineError(f"poses refine: intrinsics must be one of {', '.join(INTRINSICS)}, got {intrinsics!r}")
     if masks not in MASKS:
         raise RefineError(f"poses refine: masks must be one of {', '.join(MASKS)}, got {masks!r}")
+    if intrinsics == "principal-from-rig":
+        intrinsics, principal_from_rig = "focal", True
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
+        raise RefineError(f"poses refine: seed must be a whole number from 0 to 2147483647, got {seed!r}")
     if not math.isfinite(prior_mm) or prior_mm <= 0:
         raise RefineError(f"poses refine: prior_mm must be a positive number, got {prior_mm!r}")
     photos = tuple(Path(p) for p in background)
@@ -633,7 +666,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         with _work_folder(dataset.folder, workdir) as work:
             if method == "rig+colmap":
                 rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks, photos,
-                                        principal_from_rig)
+                                        principal_from_rig, seed)
             else:
                 rec, info = _colmap_alone(dataset, work, threads, masks, photos)
             report.update(info)

@@ -120,6 +120,16 @@ def test_a_scan_without_alpha_is_refined_with_the_background_models_masks(scan, 
     assert report["registered"] >= refined["arcscan"]["refine"]["registered"] - 4
 
 
+def test_the_same_scan_and_seed_give_the_same_poses_whatever_the_threads(scan, refined):
+    # Unseeded, with the images numbered in the order their features came out and Ceres on two
+    # threads, two refines of this scan differed by up to 0.009 in the poses' entries.
+    assert arcscan(["poses", "refine", str(scan), "--threads", "2", "--seed", "0", "--out", "again.json"]) == 0
+    again = json.loads((scan / "again.json").read_text())
+    (scan / "again.json").unlink()
+    assert [f["transform_matrix"] for f in again["frames"]] == [f["transform_matrix"] for f in refined["frames"]]
+    assert again["fl_x"] == refined["fl_x"]
+
+
 def test_a_second_refine_never_replaces_the_file(scan, refined, capsys):
     before = _digest(scan)
     assert arcscan(["poses", "refine", str(scan)]) == 1
@@ -178,6 +188,8 @@ def test_bad_bounds_and_methods_are_named():
         refine("/nonexistent", intrinsics="fisheye")
     with pytest.raises(RefineError, match="masks must be one of auto, alpha, background, none, got 'room'"):
         refine("/nonexistent", masks="room")
+    with pytest.raises(RefineError, match="seed must be a whole number from 0 to 2147483647, got -1"):
+        refine("/nonexistent", seed=-1)
 
 
 def test_a_scan_of_over_64_views_is_matched_with_each_views_nearest_and_refined(tmp_path):

@@ -60,8 +60,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="refuse if the aligned centres are further than this from the rig's, median (default 30)")
     refine.add_argument("--max-reprojection", type=float, default=2.0, metavar="PX",
                         help="refuse above this mean reprojection error (default 2)")
-    refine.add_argument("--intrinsics", choices=("focal", "principal"), default="focal",
-                        help="rig+colmap: fit the focal length (default), or the principal point too")
+    refine.add_argument("--intrinsics", choices=("focal", "principal", "principal-from-rig"), default="focal",
+                        help="rig+colmap: fit the focal length (default), or the principal point too, or the focal "
+                             "length and the principal point from the rig's model (as --principal-from-rig)")
     refine.add_argument("--masks", choices=("auto", "alpha", "background", "none"), default="auto",
                         help="where features may be: the dataset's alpha images, a background model (per arc ring, "
                              "what stays the same while the table turns is the room), or the whole image; auto "
@@ -74,6 +75,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="a photo of the empty rig, taken with the scan's camera and size: the object is where a "
                              "view differs from it (background masks); one photo for every view, or the option again "
                              "for each arc ring, in ascending arc order")
+    refine.add_argument("--seed", type=int, default=0,
+                        help="seed of COLMAP's random sampling (default 0): the same scan and seed give the same "
+                             "poses, whatever --threads")
     refine.add_argument("--json", action="store_true", help="print the report as one JSON object")
     refine.set_defaults(func=run_refine)
 
@@ -208,7 +212,7 @@ def run_refine(args: argparse.Namespace) -> int:
                           max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
     result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds,
                     intrinsics=args.intrinsics, masks=args.masks, background=args.background,
-                    principal_from_rig=args.principal_from_rig)
+                    principal_from_rig=args.principal_from_rig, seed=args.seed)
     path = write_refined(args.folder, result, args.out)
     report = dict(result.report, written=str(path))
     if args.json:
