@@ -29,7 +29,7 @@ MESH_FORMATS = ("stl", "ply", "glb")
 MESH_RESOLUTIONS = (8, 1024)
 # What a poses stage may fit of the camera (hostd.poses_refine.INTRINSICS; here, so that reading a
 # config imports no refinement).
-POSES_INTRINSICS = ("focal", "principal")
+POSES_INTRINSICS = ("focal", "principal", "principal-from-rig")
 CONFIG_FILE = "hostd.toml"
 _RIG_ID_RE = re.compile(r"[a-z0-9-]{1,32}")
 # The job API's topic names under its root: no hostd id may be one, or a client of the root
@@ -223,8 +223,9 @@ class PipelineConfig:
     # Poses the training uses: "rig" (the kinematic ones) or a `poses` stage before it that refines
     # them ("rig+colmap", "colmap"; arcscan poses refine); a refused refinement keeps the rig's.
     poses: str = "rig"
-    # What the poses stage fits of the camera (arcscan poses refine --intrinsics): "focal", or
-    # "principal" (the principal point too, rig+colmap only).
+    # What the poses stage fits of the camera (arcscan poses refine --intrinsics): "focal",
+    # "principal" (the principal point too), or "principal-from-rig" (the focal length, and the
+    # principal point from the rig's model fitted to the refined poses); rig+colmap only.
     poses_intrinsics: str = "focal"
 
 

@@ -46,7 +46,7 @@ def test_poses_intrinsics_is_checked_at_the_request_and_the_config_and_reaches_t
     from hostd.poses_refine import INTRINSICS
 
     assert POSES_INTRINSICS == INTRINSICS  # the config's list is the refine's
-    with pytest.raises(ApiError, match="train.poses_intrinsics must be one of focal, principal, got 'k1'"):
+    with pytest.raises(ApiError, match="train.poses_intrinsics must be one of focal, principal, principal-from-rig, got 'k1'"):
         resolve_training({"poses": "rig+colmap", "poses_intrinsics": "k1"}, PipelineConfig(), CATALOGUE)
     with pytest.raises(ApiError, match="train.poses_intrinsics needs a poses stage"):
         resolve_training({"poses_intrinsics": "principal"}, PipelineConfig(), CATALOGUE)
