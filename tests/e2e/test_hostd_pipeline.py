@@ -39,6 +39,11 @@ def _wait(condition, timeout: float, what: str):
     raise AssertionError(f"{what}: not within {timeout}s")
 
 
+# A training request's first answer waits for hostd's model list (`radiance models`, a torch
+# import in a child it starts with): 3-10 s on loaded cores, past the request's default 10 s.
+START_TIMEOUT = 90
+
+
 def _checkpoint_step(run: Path) -> int:
     try:
         return int(json.loads((run / "checkpoint.json").read_text())["step"])
@@ -133,12 +138,15 @@ def test_one_start_request_captures_trains_evaluates_exports_and_meshes(tmp_path
 
 
 def test_pause_and_kill_9_during_training_resume_from_its_checkpoint_to_the_same_step_count(tmp_path):
-    steps = 200
+    # Enough steps that the kill lands before the end (it comes with the first checkpoints after
+    # the resume, a second or two of training: step 9 at load 12), few enough that the rest of
+    # the run after the restart is short (200 steps took 15 s more at load 12).
+    steps = 120
     data = tmp_path / "data"
     hostd = HostdProc(data, SCAN, pipeline=TRAIN_ONLY).start()
     api = hostd.api()
     try:
-        ack = api.request("start", views=8, holdout=1, train={"steps": steps})
+        ack = api.request("start", timeout=START_TIMEOUT, views=8, holdout=1, train={"steps": steps})
         job, run = ack["job"], Path(ack["run_dir"])
         _wait(lambda: _checkpoint_step(run) >= 3, 180, "a training checkpoint")
 
@@ -182,13 +190,13 @@ def test_kill_9_during_export_restarts_the_export_and_keeps_the_training(tmp_pat
     again), and the job ends with three ONNX files onnxruntime opens."""
     import onnxruntime as ort
 
-    steps = 30
+    steps = 10  # the export needs a trained run, not a good one
     data = tmp_path / "data"
     pipeline = {**PIPELINE, "evaluate": False, "mesh": False}
     hostd = HostdProc(data, SCAN, pipeline=pipeline).start()
     api = hostd.api()
     try:
-        ack = api.request("start", views=8, holdout=1, train={"steps": steps})
+        ack = api.request("start", timeout=START_TIMEOUT, views=8, holdout=1, train={"steps": steps})
         job, run = ack["job"], Path(ack["run_dir"])
 
         def exporting():
@@ -226,7 +234,7 @@ def test_second_capture_overlaps_the_first_training_cancel_ends_it_and_a_failed_
     watch = HostdWatch(hostd.api_address())
     api = hostd.api()
     try:
-        first = api.request("start", views=6, holdout=1, train={"steps": 100000})["job"]
+        first = api.request("start", timeout=START_TIMEOUT, views=6, holdout=1, train={"steps": 100000})["job"]
         watch.wait_for(lambda n, b: n == "progress" and b.get("job") == first and b["stage"] == "train"
                        and b.get("done", 0) > 0, timeout=180)
         # Long enough (31 views, about 3 s) for an e-stop to land in the middle.

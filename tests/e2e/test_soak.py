@@ -1,4 +1,5 @@
-"""The soak, short: bench/soak.py for 25 s of faults (each kind at least once) drawn from a fixed seed (hostd, broker and
+"""The soak, short: bench/soak.py with each fault kind once (the fault phase goes on past its 5 s until every kind
+has been met: 20-40 s), in an order drawn from a fixed seed (hostd, broker and
 rig-sim killed, frozen and restarted, an e-stop, a full disk, a camera glitch and a pulled camera cable; the kills
 during training and export are in test_soak_training.py), then every job must have ended with every frame on disk once,
 nothing left behind."""
@@ -17,7 +18,7 @@ from soak import CAPTURE_FAULTS  # noqa: E402  (bench/ is not a package)
 
 def test_short_soak_survives_every_fault_kind_with_nothing_lost(tmp_path):
     out = subprocess.run(
-        [sys.executable, str(SOAK), "--seconds", "25", "--seed", "7", "--mean-gap", "0.8", "--faults", "capture",
+        [sys.executable, str(SOAK), "--seconds", "5", "--seed", "7", "--mean-gap", "0.8", "--faults", "capture",
          "--views", "8", "--drain", "60", "--scans-size", "32m", "--work", str(tmp_path / "soak"), "--json"],
         capture_output=True, text=True, timeout=180)
     assert out.stdout.strip(), out.stderr[-2000:]
