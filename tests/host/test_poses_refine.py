@@ -184,7 +184,7 @@ def test_bad_bounds_and_methods_are_named():
         RefineBounds(max_rotation_change_deg=float("nan"))
     with pytest.raises(RefineError, match="method must be one of rig, colmap, rig\\+colmap"):
         refine("/nonexistent", method="sfm")
-    with pytest.raises(RefineError, match="intrinsics must be one of focal, principal, got 'fisheye'"):
+    with pytest.raises(RefineError, match="intrinsics must be one of focal, principal, principal-from-rig, got 'fisheye'"):
         refine("/nonexistent", intrinsics="fisheye")
     with pytest.raises(RefineError, match="masks must be one of auto, alpha, background, none, got 'room'"):
         refine("/nonexistent", masks="room")
