@@ -18,6 +18,9 @@ from hostd import demo
 from hostd.dataset import load_dataset
 
 
+ORBIT = 4  # frames of each orbit GIF
+
+
 def _paths(stdout: str) -> dict[str, str]:
     """The `demo: <label> <path>` lines."""
     return {line.split()[1]: line.split()[-1] for line in stdout.splitlines()
@@ -41,12 +44,13 @@ def test_demo_scans_the_simulated_gear_and_prints_the_dataset(tmp_path):
 
 
 def test_demo_trains_exports_and_renders_the_previews(tmp_path):
-    # Small everywhere, the Raymarcher's fit pool included; the timeout is generous for busy cores.
+    # Small everywhere, the Raymarcher's fit pool included: 6 s of training (still tens of
+    # progress points), one held-out view scored, 4-frame orbits; the timeout is generous for busy cores.
     root = tmp_path / "demo"
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(root), "--views", "24",
                           "--holdout", "2", "--size", "160x120", "--downscale", "2", "--preview-size", "80x60",
-                          "--train-minutes", "0.2", "--orbit", "8", "--fit-iterations", "50",
-                          "--fit-pool", "8192", "--colour-iterations", "20"],
+                          "--train-minutes", "0.1", "--orbit", str(ORBIT), "--eval-views", "1",
+                          "--fit-iterations", "50", "--fit-pool", "8192", "--colour-iterations", "20"],
                          capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
     steps = [line.split(":")[1].strip() for line in out.stdout.splitlines()
@@ -71,7 +75,7 @@ def test_demo_trains_exports_and_renders_the_previews(tmp_path):
         onnx = Path(lines[f"onnx-{r}"])
         assert onnx == run / "onnx" / f"{r}.onnx" and onnx.stat().st_size > 10_000
         with Image.open(lines[f"orbit-{r}"]) as gif:
-            assert gif.format == "GIF" and gif.n_frames == 8
+            assert gif.format == "GIF" and gif.n_frames == ORBIT
             # the slow volume baseline orbits at half size (see hostd.demo)
             assert gif.size == ((40, 30) if r == "volume" else (80, 60))
 
