@@ -44,8 +44,8 @@ def test_demo_scans_the_simulated_gear_and_prints_the_dataset(tmp_path):
 
 
 def test_demo_trains_exports_and_renders_the_previews(tmp_path):
-    # Small everywhere, the Raymarcher's fit pool included: 6 s of training (still tens of
-    # progress points), one held-out view scored, 4-frame orbits; the timeout is generous for busy cores.
+    # Small everywhere, the Raymarcher's fit pool included: 6 s of training (the bar still
+    # shows PSNR and ETA), one held-out view scored, 4-frame orbits; the timeout is generous for busy cores.
     root = tmp_path / "demo"
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(root), "--views", "24",
                           "--holdout", "2", "--size", "160x120", "--downscale", "2", "--preview-size", "80x60",
