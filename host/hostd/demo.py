@@ -61,15 +61,17 @@ def write_pipeline_config(data_dir: Path, args: argparse.Namespace) -> Path:
 
 
 def start_hostd(data_dir: Path, time_scale: float, size: str, timeout: float = 60.0,
-                hostd_id: str | None = None) -> tuple[subprocess.Popen, ApiClient]:
+                hostd_id: str | None = None, http: str | None = None) -> tuple[subprocess.Popen, ApiClient]:
     """`hostd run` on `data_dir` (embedded broker, rig-sim, sim camera), once its API answers;
-    `hostd_id` puts its job API under arcscan/v1/hostd/<id>/ (the client finds it in hostd.json)."""
+    `hostd_id` puts its job API under arcscan/v1/hostd/<id>/ (the client finds it in hostd.json);
+    `http` is hostd's `--http` (HOST:PORT or 'off'; None: its default)."""
     data_dir.mkdir(parents=True, exist_ok=True)
     log_path = data_dir / "hostd.log"
     with open(log_path, "ab") as out:
         proc = subprocess.Popen([sys.executable, "-m", "hostd.service", "run", "--data-dir",
                                  str(data_dir), "--time-scale", f"{time_scale:g}", "--size", size,
-                                 *(["--hostd-id", hostd_id] if hostd_id else [])],
+                                 *(["--hostd-id", hostd_id] if hostd_id else []),
+                                 *(["--http", http] if http else [])],
                                 stdout=out, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -83,6 +85,8 @@ def start_hostd(data_dir: Path, time_scale: float, size: str, timeout: float = 6
                             hostd_id=info.get("hostd_id")).connect()
             try:
                 api.request("status", timeout=5)
+                if info.get("http"):
+                    print(f"demo: hostd's web page at {info['http']}", flush=True)
                 return proc, api
             except HostdError:
                 api.close()
@@ -100,7 +104,7 @@ def run_job(out: Path, args: argparse.Namespace) -> tuple[dict, Path]:
     write_pipeline_config(data_dir, args)
     print(f"demo: starting hostd (embedded broker, rig-sim at time scale {args.time_scale:g}, "
           f"sim camera {args.size}) in {data_dir}", flush=True)
-    proc, api = start_hostd(data_dir, args.time_scale, args.size, hostd_id=args.hostd_id)
+    proc, api = start_hostd(data_dir, args.time_scale, args.size, hostd_id=args.hostd_id, http=args.http)
     try:
         train: object = False if args.no_train else True
         ack = api.request("start", views=args.views, holdout=args.holdout, name=name, train=train,
@@ -269,6 +273,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-train", action="store_true", help="scan only")
     parser.add_argument("--hostd-id", default=None, metavar="ID",
                         help="the demo hostd's id: its job API under arcscan/v1/hostd/ID/")
+    parser.add_argument("--http", default=None, metavar="HOST:PORT",
+                        help="where hostd's web page listens while the demo runs (default hostd's, "
+                             "127.0.0.1:8080; port 0 for a free one; 'off' for none)")
     parser.add_argument("--train-minutes", type=float, default=3.0, help="training budget (default 3)")
     parser.add_argument("--downscale", type=int, default=4, help="training image downscale (default 4)")
     parser.add_argument("--preview-size", type=_size, default=(160, 120),

@@ -7,6 +7,7 @@ behind."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -29,9 +30,11 @@ def _paths(stdout: str) -> dict[str, str]:
 
 def test_demo_scans_the_simulated_gear_and_prints_the_dataset(tmp_path):
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(tmp_path / "demo"),
-                          "--views", "10", "--holdout", "2", "--size", "160x120", "--no-train"],
+                          "--views", "10", "--holdout", "2", "--size", "160x120", "--no-train",
+                          "--http", "127.0.0.1:0"],  # a free port: 8080 may be taken
                          capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr
+    assert re.search(r"demo: hostd's web page at http://127\.0\.0\.1:[1-9]\d*", out.stdout), out.stdout
     lines = _paths(out.stdout)
     dataset = load_dataset(Path(lines["dataset"]).parent)
     assert dataset.complete and len(dataset.frames) == 12
@@ -50,7 +53,8 @@ def test_demo_trains_exports_and_renders_the_previews(tmp_path):
     out = subprocess.run([sys.executable, "-m", "hostd.demo", "--out", str(root), "--views", "24",
                           "--holdout", "2", "--size", "160x120", "--downscale", "2", "--preview-size", "80x60",
                           "--train-minutes", "0.1", "--orbit", str(ORBIT), "--eval-views", "1",
-                          "--fit-iterations", "50", "--fit-pool", "8192", "--colour-iterations", "20"],
+                          "--fit-iterations", "50", "--fit-pool", "8192", "--colour-iterations", "20",
+                          "--http", "off"],
                          capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
     steps = [line.split(":")[1].strip() for line in out.stdout.splitlines()
