@@ -174,7 +174,10 @@ def carve(levels: np.ndarray, depths: list[np.ndarray], cameras: Cameras, origin
     A point no camera sees keeps its level. Returns how many points were tested."""
     nx, ny, nz = levels.shape
     cell = float(voxel.max())
-    idx = torch.from_numpy(np.flatnonzero(candidates.reshape(-1)))
+    # int32 flat indices and positions where the grid allows (514^3 is ~2^27 points): at 512^3
+    # there are tens of millions of candidates, and each 8-byte array of them is ~150 MB.
+    small = torch.int32 if levels.size < 2**31 else torch.int64
+    idx = torch.from_numpy(np.flatnonzero(candidates.reshape(-1))).to(small)
     origin_t = torch.from_numpy(origin.astype(np.float32))
     voxel_t = torch.from_numpy(voxel.astype(np.float32))
 
@@ -188,7 +191,7 @@ def carve(levels: np.ndarray, depths: list[np.ndarray], cameras: Cameras, origin
     # drill a tunnel on its own.
     best = torch.full((agree, len(idx)), math.inf, dtype=torch.float32)
     # Carving only lowers a level: a point carved past -clip is done, and later views skip it.
-    live = torch.arange(len(idx))
+    live = torch.arange(len(idx), dtype=small)
     floor = -clip * cell
     for view, depth in enumerate(depths):
         d = torch.from_numpy(depth)
@@ -202,8 +205,12 @@ def carve(levels: np.ndarray, depths: list[np.ndarray], cameras: Cameras, origin
                 rows[r] = low
             best[:, sel] = rows
         live = live[best[-1, live] > floor]
+    del live
     flat = levels.reshape(-1)
-    got = np.clip(best[-1].numpy() / cell, -clip, clip)
+    got = best[-1].numpy()  # in place from here: best is done with
+    got /= cell
+    np.clip(got, -clip, clip, out=got)
     where = idx.numpy()
-    flat[where] = np.minimum(flat[where], got)  # inf (unseen) is clipped to +clip: no change
+    np.minimum(flat[where], got, out=got)  # inf (unseen) is clipped to +clip: no change
+    flat[where] = got
     return int(len(where))
