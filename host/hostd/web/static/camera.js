@@ -8,10 +8,22 @@ let visible = false;
 let timer = null;
 const times = [];
 
-function showBlob(blob) {
+// Decoded before it is shown: the view never blanks between frames (an <img> given a new src
+// drops its old picture until the new one loads), and a frame counts once it is on screen. An
+// image this document has decoded is shown at once when its URL is set.
+async function showBlob(blob) {
+  const url = URL.createObjectURL(blob);
+  const next = new Image();
+  next.src = url;
+  try {
+    await next.decode();
+  } catch (err) {
+    URL.revokeObjectURL(url);
+    throw new Error(`the camera sent a frame that does not decode (${err})`);
+  }
   const img = $("camera-img");
   const old = img.src;
-  img.src = URL.createObjectURL(blob);
+  img.src = url;
   if (old.startsWith("blob:")) URL.revokeObjectURL(old);
 }
 
@@ -27,7 +39,7 @@ async function showScanFrame(out) {
   if (last && img.dataset.scanFrame !== last.url) {
     img.dataset.scanFrame = last.url;
     const res = await fetch(last.url, { credentials: "same-origin" });
-    if (res.ok) showBlob(await res.blob());
+    if (res.ok) await showBlob(await res.blob());
   }
   $("camera-fps").textContent = "paused (scan)";
   settingsBusy(out.job);
@@ -40,7 +52,7 @@ async function tick() {
   try {
     const res = await fetch(`/api/camera.jpg?t=${Date.now()}`, { credentials: "same-origin" });
     if (res.ok) {
-      showBlob(await res.blob());
+      await showBlob(await res.blob());
       const img = $("camera-img");
       img.dataset.live = "true";
       delete img.dataset.scanFrame;
@@ -57,7 +69,8 @@ async function tick() {
       else $("camera-fps").textContent = `${out.err}: ${out.msg}`;
     }
   } catch (err) {
-    $("camera-fps").textContent = `hostd did not answer: ${err}`;
+    // fetch fails with a TypeError when hostd is gone; anything else says what it is.
+    $("camera-fps").textContent = err instanceof TypeError ? `hostd did not answer: ${err}` : String(err.message || err);
   }
   // A few frames a second at most, never more than one request at a time.
   const wait = Math.max(0, 250 - (performance.now() - started));
