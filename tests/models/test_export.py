@@ -212,7 +212,8 @@ def test_a_bad_avr_or_teacher_option_is_refused_before_any_work(tmp_path, capsys
     from radiance.cli import main
 
     for args, words in ((["--avr-samples", "0"], "AVR samples must be at least 1, got 0"),
-                        (["--teacher-rays", "-1"], "--teacher-rays must be 0 or more, got -1")):
+                        (["--teacher-rays", "-1"], "--teacher-rays must be 0 or more, got -1"),
+                        (["--fit-seed", "-3"], "--fit-seed must be 0 or more, got -3")):
         assert main(["export", str(tmp_path), *args]) != 0
         err = capsys.readouterr().err
         assert words in err and "not a run directory" not in err and "Traceback" not in err, err

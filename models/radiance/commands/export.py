@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", type=Path, help="run directory written by `radiance train`")
     p.add_argument("--refit", action="store_true", help="fit the Raymarcher again even if the run has one")
     p.add_argument("--fit-iterations", type=int, help=f"Raymarcher fit iterations (default {FitConfig.iterations})")
+    p.add_argument("--fit-seed", type=int,
+                   help=f"seed of the fit's ray pool, draws and starting weights (default {FitConfig.seed})")
     p.add_argument("--colour-iterations", type=int,
                    help=f"steps of the colour copy's polish after the fit (default {FitConfig.colour_iterations}; 0: none)")
     p.add_argument("--fit-pool", type=int,
@@ -83,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
         if args.fit_pool < 1:
             raise RadianceError(f"--fit-pool must be at least 1, got {args.fit_pool}")
         fit = replace(fit, pool=args.fit_pool)
+    if args.fit_seed is not None:
+        if args.fit_seed < 0:
+            raise RadianceError(f"--fit-seed must be 0 or more, got {args.fit_seed}")
+        fit = replace(fit, seed=args.fit_seed)
     if args.teacher_rays is not None:
         if args.teacher_rays < 0:
             raise RadianceError(f"--teacher-rays must be 0 or more, got {args.teacher_rays}")
