@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -35,16 +37,40 @@ PY = sys.executable
 FAMILY = ("gear", "spokes", "lattice", "chair", "cup", "bowl", "assembly", "texture", "glossy")
 
 
-def step(name: str, cmd: list[str], log_path: Path) -> float:
-    """Run one step, its output to log_path; seconds taken. A failure names the step and the log."""
+# The targets of the family's previews (issue 11); verdicts() checks the table against them.
+TARGETS = ("Raymarcher within 0.5 dB at >= 50x on the median object, no object worse than 1.0 dB; "
+           "AVR within 0.2 dB at >= 8x median, none worse than 0.5 dB; Raymarcher >= 10 fps at the "
+           "smallest size on every object; export <= 240 s")
+
+
+def step(name: str, cmd: list[str], log_path: Path, cpu: dict | None = None) -> float:
+    """Run one step, its output to log_path; seconds taken. A failure names the step and the log.
+    With cpu, its user + sys seconds go in cpu["s"] (what the step costs, whatever else runs)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     t = time.monotonic()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     with log_path.open("w") as log:
         rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if cpu is not None:
+        cpu["s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if rc != 0:
         tail = log_path.read_text().strip().splitlines()[-1:] or ["(no output)"]
         raise SystemExit(f"bench/preview_family.py: {name} failed (exit {rc}): {tail[0]}  (log: {log_path})")
     return time.monotonic() - t
+
+
+def code_commit() -> str:
+    """The commit of the code measured, the packages under models/ and host/ (with '+changes' where
+    they differ from it), or 'unknown'."""
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no", "--",
+                                "models", "host"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+changes" if dirty else "")
 
 
 def trained_steps(run: Path) -> int:
@@ -89,19 +115,29 @@ def one_object(name: str, args: argparse.Namespace) -> dict:
     if not (run / "eval.json").is_file():
         step("eval", [PY, "-m", "radiance", "eval", str(run), "--threads", str(args.threads)], logs / "eval.log")
     export_log = logs / "export.log"
+    load: dict[str, float] = {}
     if args.refit or not (run / "onnx" / "avr.onnx").is_file():
+        cpu: dict[str, float] = {}
+        load["export_start"] = os.getloadavg()[0]
         times["export"] = step("export", [PY, "-m", "radiance", "export", str(run), "--refit",
-                                          "--threads", str(args.threads)], export_log)
+                                          "--threads", str(args.threads)], export_log, cpu)
+        load["export_end"] = os.getloadavg()[0]
         (base / "export_s.txt").write_text(f"{times['export']:.1f}\n")
+        (base / "export_cpu_s.txt").write_text(f"{cpu['s']:.1f}\n")
     export_s = float((base / "export_s.txt").read_text()) if (base / "export_s.txt").is_file() else float("nan")
+    cpu_path = base / "export_cpu_s.txt"
+    export_cpu_s = float(cpu_path.read_text()) if cpu_path.is_file() else float("nan")
+    load["previews_start"] = os.getloadavg()[0]
     step("previews", [PY, str(ROOT / "bench" / "previews.py"), str(run), "--sizes", args.sizes, "--views",
                       str(args.views), "--repeats", str(args.repeats), "--threads", str(args.threads),
                       "--no-reference"], logs / "previews.log")
+    load["previews_end"] = os.getloadavg()[0]
     bench = json.loads((run / "bench" / "previews.json").read_text())
     field_psnr = json.loads((run / "eval.json").read_text())["psnr"]
     depth = depth_figures(run, args.views, args.threads)
     rows = {(r["size"], r["renderer"]): r for r in bench["results"]}
-    record = {"object": name, "field_psnr": field_psnr, "export_s": export_s, "depth": depth,
+    record = {"object": name, "commit": code_commit(), "load": load, "field_psnr": field_psnr,
+              "export_s": export_s, "export_cpu_s": export_cpu_s, "depth": depth,
             "results": bench["results"], "sizes": sorted({r["size"] for r in bench["results"]},
                                                          key=lambda s: int(s.split("x")[0])),
             "rows": {f"{k[0]} {k[1]}": v for k, v in rows.items()}}
@@ -109,52 +145,97 @@ def one_object(name: str, args: argparse.Namespace) -> dict:
     return record
 
 
-def table(records: list[dict], sizes: list[str]) -> list[str]:
-    head = ["object", "field dB"]
+def _nan(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
+def _cell(fmt: str, value: float) -> str:
+    return fmt.format(value) if value == value else "-"
+
+
+# Per column: its figure from a record, its format, and whether the worst is the smallest (True) or
+# the largest (False).
+def _columns(sizes: list[str]) -> list[tuple[str, object, str, bool]]:
+    cols: list[tuple[str, object, str, bool]] = [("field dB", lambda r: r["field_psnr"], "{:.2f}", True)]
     for s in sizes:
-        head += [f"{s} volume dB", "RM dPSNR", "RM x", "RM fps", "AVR dPSNR", "AVR x"]
-    head += ["depth err med", "p90", "1st surface outside AVR", "export s"]
+        def get(r, renderer, key, s=s):
+            return r["rows"][f"{s} {renderer}"][key]
+        cols += [
+            (f"{s} volume dB", lambda r, g=get: g(r, "volume", "psnr"), "{:.2f}", True),
+            ("RM dPSNR", lambda r, g=get: g(r, "raymarcher", "dpsnr"), "{:+.2f}", True),
+            ("RM x", lambda r, g=get: g(r, "raymarcher", "speedup"), "{:.1f}", True),
+            ("RM fps", lambda r, g=get: g(r, "raymarcher", "fps"), "{:.1f}", True),
+            ("AVR dPSNR", lambda r, g=get: g(r, "avr", "dpsnr"), "{:+.2f}", True),
+            ("AVR x", lambda r, g=get: g(r, "avr", "speedup"), "{:.1f}", True),
+        ]
+    cols += [
+        ("depth err med", lambda r: r["depth"]["median"], "{:.4f}", False),
+        ("p90", lambda r: r["depth"]["p90"], "{:.4f}", False),
+        ("1st surface outside AVR", lambda r: 100 * r["depth"]["first_surface_outside_window"], "{:.1f} %", False),
+        ("export s", lambda r: _nan(r.get("export_s")), "{:.0f}", False),
+        ("export CPU s", lambda r: _nan(r.get("export_cpu_s")), "{:.0f}", False),
+    ]
+    return cols
+
+
+def _worst(records: list[dict], get, smallest: bool) -> tuple[float, str]:
+    """The worst figure of a column and its object (NaN, '' where no record has it)."""
+    known = [(get(r), r["object"]) for r in records if get(r) == get(r)]
+    if not known:
+        return float("nan"), ""
+    return (min if smallest else max)(known, key=lambda vo: vo[0])
+
+
+def _median(records: list[dict], get) -> float:
+    known = [get(r) for r in records if get(r) == get(r)]
+    return statistics.median(known) if known else float("nan")
+
+
+def table(records: list[dict], sizes: list[str]) -> list[str]:
+    """The family's markdown table: a row per object, then the median and the worst object (the
+    worst cell of each column names its object)."""
+    cols = _columns(sizes)
+    head = ["object"] + [c[0] for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-
-    def cells(rec: dict) -> list[str]:
-        c = [rec["object"], f"{rec['field_psnr']:.2f}"]
-        for s in sizes:
-            vol, rm, avr = (rec["rows"][f"{s} {r}"] for r in ("volume", "raymarcher", "avr"))
-            c += [f"{vol['psnr']:.2f}", f"{rm['dpsnr']:+.2f}", f"{rm['speedup']:.1f}", f"{rm['fps']:.1f}",
-                  f"{avr['dpsnr']:+.2f}", f"{avr['speedup']:.1f}"]
-        d = rec["depth"]
-        c += [f"{d['median']:.4f}", f"{d['p90']:.4f}", f"{100 * d['first_surface_outside_window']:.1f} %",
-              f"{rec['export_s']:.0f}"]
-        return c
-
     for rec in records:
-        lines.append("| " + " | ".join(cells(rec)) + " |")
+        lines.append("| " + " | ".join([rec["object"]] + [_cell(fmt, get(rec)) for _, get, fmt, _ in cols]) + " |")
     if len(records) > 1:
-        for label, pick in (("median", statistics.median), ("worst", None)):
-            c = [label, f"{(pick or min)(r['field_psnr'] for r in records):.2f}"]
-            for s in sizes:
-                get = lambda r, k, s=s: r["rows"][f"{s} {k[0]}"][k[1]]
-                vals = {
-                    "vol": [get(r, ("volume", "psnr")) for r in records],
-                    "rm_d": [get(r, ("raymarcher", "dpsnr")) for r in records],
-                    "rm_x": [get(r, ("raymarcher", "speedup")) for r in records],
-                    "rm_f": [get(r, ("raymarcher", "fps")) for r in records],
-                    "avr_d": [get(r, ("avr", "dpsnr")) for r in records],
-                    "avr_x": [get(r, ("avr", "speedup")) for r in records],
-                }
-                f = pick or min
-                c += [f"{f(vals['vol']):.2f}", f"{f(vals['rm_d']):+.2f}", f"{f(vals['rm_x']):.1f}",
-                      f"{f(vals['rm_f']):.1f}", f"{f(vals['avr_d']):+.2f}", f"{f(vals['avr_x']):.1f}"]
-            worst = pick is None
-            dm = [r["depth"]["median"] for r in records]
-            d9 = [r["depth"]["p90"] for r in records]
-            dw = [r["depth"]["first_surface_outside_window"] for r in records]
-            ex = [r["export_s"] for r in records if r["export_s"] == r["export_s"]] or [float("nan")]  # not NaN
-            c += [f"{(max if worst else statistics.median)(dm):.4f}", f"{(max if worst else statistics.median)(d9):.4f}",
-                  f"{100 * (max if worst else statistics.median)(dw):.1f} %",
-                  f"{(max if worst else statistics.median)(ex):.0f}"]
-            lines.append("| " + " | ".join(c) + " |")
+        lines.append("| " + " | ".join(["median"] + [_cell(fmt, _median(records, get))
+                                                    for _, get, fmt, _ in cols]) + " |")
+        cells = ["worst"]
+        for _, get, fmt, smallest in cols:
+            v, obj = _worst(records, get, smallest)
+            cells.append(_cell(fmt, v) + (f" ({obj})" if obj else ""))
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+def verdicts(records: list[dict], sizes: list[str]) -> list[str]:
+    """Each target of the family's previews against the table: the figure, the bound, met or not."""
+    def line(label: str, value: float, obj: str, bound: float, at_least: bool, fmt: str) -> str:
+        ok = value >= bound if at_least else value <= bound
+        who = f" ({obj})" if obj else ""
+        state = "met" if ok else ("NOT met" if value == value else "not measured")
+        return f"{label}: {fmt.format(value)}{who}, target {'>=' if at_least else '<='} {fmt.format(bound)}: {state}"
+
+    out = []
+    for s in sizes:
+        for renderer, name, median_db, worst_db, speed in (("raymarcher", "Raymarcher", 0.5, 1.0, 50.0),
+                                                             ("avr", "AVR", 0.2, 0.5, 8.0)):
+            def get(r, key, s=s, renderer=renderer):
+                return r["rows"][f"{s} {renderer}"][key]
+            out.append(line(f"{s} {name} median dPSNR", _median(records, lambda r: get(r, "dpsnr")), "",
+                            -median_db, True, "{:+.2f} dB"))
+            out.append(line(f"{s} {name} median speed-up", _median(records, lambda r: get(r, "speedup")), "",
+                            speed, True, "{:.1f}x"))
+            out.append(line(f"{s} {name} worst dPSNR", *_worst(records, lambda r: get(r, "dpsnr"), True),
+                            -worst_db, True, "{:+.2f} dB"))
+    small = sizes[0]
+    out.append(line(f"{small} Raymarcher slowest fps",
+                    *_worst(records, lambda r: r["rows"][f"{small} raymarcher"]["fps"], True), 10.0, True, "{:.1f}"))
+    out.append(line("export, longest (wall s)", *_worst(records, lambda r: _nan(r.get("export_s")), False),
+                    240.0, False, "{:.0f}"))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -193,8 +274,13 @@ def main(argv: list[str] | None = None) -> int:
     sizes = records[0]["sizes"]
     print(f"\nfamily of {len(records)} objects ({', '.join(r['object'] for r in records)}); {args.steps} training steps, {args.views} held-out views, "
           f"median of {args.repeats} renders, {args.threads} threads; depth in box sides")
+    commits = sorted({r.get("commit", "unknown") for r in records})
+    print(f"code: {', '.join(commits)}" + ("  (records of several code versions)" if len(commits) > 1 else ""))
     for line in table(records, sizes):
         print(line)
+    print(f"\ntargets ({TARGETS}):")
+    for line in verdicts(records, sizes):
+        print("  " + line)
     args.work.mkdir(parents=True, exist_ok=True)
     (args.work / "family.json").write_text(json.dumps(records, indent=1))
     for s in sizes:
