@@ -302,14 +302,15 @@ def _drives(rigs: list[str]) -> list[str]:
 
 def acl_text(rig_ids: list[str], operator: str = OPERATOR_USER,
              operator_drives_rigs: bool = False,
-             hostds: dict[str, list[str] | None] | None = None) -> str:
+             hostds: dict[str | None, list[str] | None] | None = None) -> str:
     """mosquitto ACL lines: each rig its own topics, hostd its rigs' commands and its job API
     root, the operator every root's requests (and, if asked, the rigs' commands too). Nothing
     else is allowed.
 
     No `hostds`: one hostd (user `hostd`) serves the single root arcscan/v1/hostd/ and drives
     every rig. With `hostds` (id -> rigs, None: every rig), user hostd-ID may write and read only
-    arcscan/v1/hostd/ID/# and drive only its rigs; there is no single-root hostd then.
+    arcscan/v1/hostd/ID/# and drive only its rigs; the key None is the single root's hostd
+    beside them (user `hostd`, that root's own topics), and without it there is none.
     """
     out = ["# Written by `arcscan broker init`: anything not granted here is refused.", ""]
     for rig in rig_ids:
@@ -317,18 +318,16 @@ def acl_text(rig_ids: list[str], operator: str = OPERATOR_USER,
         out += [f"topic read {protocol.topic(rig, n)}" for n in RIG_READS]
         out += [f"topic write {protocol.topic(rig, n)}" for n in RIG_WRITES]
         out.append("")
-    if not hostds:
-        # The single root's topics one by one: `arcscan/v1/hostd/#` would also be every hostd
-        # id's root (no id is one of these names, so none overlaps an id's).
-        out += [f"user {HOSTD_USER}",
-                *[f"topic readwrite {API_ROOT}/{name}" for name in API_TOPICS],
-                *_drives(rig_ids), ""]
-        roots = [API_ROOT]
-    else:
-        for hostd_id, rigs in hostds.items():
-            out += [f"user {hostd_user(hostd_id)}", f"topic readwrite {api_root(hostd_id)}/#",
-                    *_drives(rig_ids if rigs is None else rigs), ""]
-        roots = [api_root(hostd_id) for hostd_id in hostds]
+    for hostd_id, rigs in (hostds or {None: None}).items():
+        if hostd_id is None:
+            # The single root's topics one by one: `arcscan/v1/hostd/#` would also be every
+            # hostd id's root (no id is one of these names, so none overlaps an id's).
+            grants = [f"topic readwrite {API_ROOT}/{name}" for name in API_TOPICS]
+        else:
+            grants = [f"topic readwrite {api_root(hostd_id)}/#"]
+        out += [f"user {hostd_user(hostd_id)}", *grants,
+                *_drives(rig_ids if rigs is None else rigs), ""]
+    roots = [api_root(hostd_id) for hostd_id in (hostds or {None: None})]
     out += [f"user {operator}", *[f"topic write {root}/cmd" for root in roots],
             f"topic read {API_ROOT}/#"]
     for rig in rig_ids:
@@ -340,7 +339,7 @@ def acl_text(rig_ids: list[str], operator: str = OPERATOR_USER,
 
 
 def check_users(rig_ids: list[str], operator: str,
-                hostds: dict[str, list[str] | None] | None = None) -> None:
+                hostds: dict[str | None, list[str] | None] | None = None) -> None:
     """Rig ids are topic levels and user names at once: refuse what would break either, and a
     hostd mapped to a rig that is not one of them."""
     if not rig_ids:
@@ -366,17 +365,35 @@ def check_users(rig_ids: list[str], operator: str,
         raise HostdError(f"--operator {operator!r}: a user name of letters, digits, - and _, "
                          f"not {HOSTD_USER!r} or a hostd-ID user")
     for hostd_id, rigs in (hostds or {}).items():
+        option = f"--hostd {hostd_id}" if hostd_id else "--single-root-hostd"
         for rig in rigs or []:
             if rig not in seen:
-                raise HostdError(f"--hostd {hostd_id}:{rig}: {rig!r} is not one of the --rig ids "
-                                 f"({', '.join(rig_ids)})")
+                raise HostdError(f"{option}{':' if hostd_id else ' '}{rig}: {rig!r} is not one of "
+                                 f"the --rig ids ({', '.join(rig_ids)})")
         if rigs is not None and len(set(rigs)) != len(rigs):
-            raise HostdError(f"--hostd {hostd_id}: a rig is listed twice ({','.join(rigs)})")
+            raise HostdError(f"{option}: a rig is listed twice ({','.join(rigs)})")
 
 
-def hostd_map(specs: list[str]) -> dict[str, list[str] | None]:
-    """The `--hostd` values as id -> rigs (None: every rig); an id given twice is refused."""
-    out: dict[str, list[str] | None] = {}
+def parse_single_root_hostd(spec: str) -> list[str] | None:
+    """`--single-root-hostd` alone (None: it may drive every rig) or `--single-root-hostd
+    RIG[,RIG...]` (only those)."""
+    if not spec:
+        return None
+    listed = [r.strip() for r in spec.split(",") if r.strip()]
+    if not listed:
+        raise HostdError(f"--single-root-hostd {spec!r}: no rig named (RIG[,RIG...], or nothing "
+                         f"for every rig)")
+    return listed
+
+
+def hostd_map(specs: list[str], single_root: str | None = None
+              ) -> dict[str | None, list[str] | None]:
+    """The `--hostd` values as id -> rigs (None: every rig); an id given twice is refused.
+    `single_root` (the `--single-root-hostd` value, "" for every rig): the hostd of the single
+    root arcscan/v1/hostd/ as well, under the key None."""
+    out: dict[str | None, list[str] | None] = {}
+    if single_root is not None:
+        out[None] = parse_single_root_hostd(single_root)
     for spec in specs:
         hostd_id, rigs = parse_hostd(spec)
         if hostd_id in out:
@@ -447,12 +464,13 @@ def init_locked_broker(folder: Path | str, rig_ids: list[str], *,
                        self_signed: list[str] | None = None, operator: str = OPERATOR_USER,
                        operator_drives_rigs: bool = False, run_as: str | None = None,
                        force: bool = False,
-                       hostds: dict[str, list[str] | None] | None = None) -> LockedBroker:
+                       hostds: dict[str | None, list[str] | None] | None = None) -> LockedBroker:
     """Write a mosquitto config with anonymous access off, a hashed password file, per-role
     ACLs and (optionally) a TLS listener into `folder`, and one password file per user.
 
     `hostds` (hostd id -> the rigs it drives, None: every rig): a user hostd-ID per id, each
-    confined to its own job API root; without it one user `hostd` serves the single root."""
+    confined to its own job API root, and under the key None the user `hostd` of the single root
+    beside them; without `hostds` that user alone serves the single root."""
     folder = Path(folder).expanduser().resolve()
     check_users(rig_ids, operator, hostds)
     if tls_listen and not (self_signed or (tls_cert and tls_key)):

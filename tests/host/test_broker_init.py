@@ -54,7 +54,27 @@ def test_each_hostd_id_gets_its_root_and_its_rigs_only():
     assert "topic read arcscan/v1/hostd/#" in op
 
 
+def test_the_single_root_hostd_beside_ids_gets_its_five_topics_and_its_rigs_only():
+    acl = _sections(acl_text(["rig1", "rig2"], hostds=hostd_map(["a:rig1"], "rig2")))
+    assert {l for l in acl["hostd"] if "hostd" in l} == {
+        f"topic readwrite arcscan/v1/hostd/{n}" for n in ("cmd", "ack", "progress", "job/+", "status")}
+    assert {l for l in acl["hostd"] if "/cmd" in l and "hostd" not in l} == {
+        "topic write arcscan/v1/rig2/cmd"}
+    assert {l for l in acl["hostd-a"] if "hostd" in l} == {"topic readwrite arcscan/v1/hostd/a/#"}
+    assert {l for l in acl["operator"] if l.startswith("topic write")} == {
+        "topic write arcscan/v1/hostd/cmd", "topic write arcscan/v1/hostd/a/cmd"}
+    # Named with no rig: it drives every one; alone, it is the default's ACL.
+    every = _sections(acl_text(["rig1", "rig2"], hostds=hostd_map(["a"], "")))
+    assert {l for l in every["hostd"] if "/cmd" in l and "hostd" not in l} == {
+        "topic write arcscan/v1/rig1/cmd", "topic write arcscan/v1/rig2/cmd"}
+    assert acl_text(["rig1"], hostds=hostd_map([], "")) == acl_text(["rig1"])
+
+
 @pytest.mark.parametrize("args, said", [
+    (["--single-root-hostd", "rig9"], "--single-root-hostd rig9: 'rig9' is not one of the --rig "
+                                      "ids (rig1)"),
+    (["--single-root-hostd", ","], "--single-root-hostd ',': no rig named"),
+    (["--single-root-hostd", "rig1,rig1"], "--single-root-hostd: a rig is listed twice"),
     (["--hostd", "cmd"], "--hostd 'cmd': the id 'cmd' is one of the job API's topic names"),
     (["--hostd", "Lab"], "--hostd 'Lab': the id 'Lab' must be 1-32 chars of [a-z0-9-]"),
     (["--hostd", "a/b"], "must be 1-32 chars of [a-z0-9-]"),

@@ -58,7 +58,7 @@ def _init(args: argparse.Namespace) -> int:
                             self_signed=self_signed, operator=args.operator,
                             operator_drives_rigs=args.operator_drives_rigs,
                             run_as=args.run_as, force=args.force,
-                            hostds=hostd_map(specs) or None)
+                            hostds=hostd_map(specs, args.single_root_hostd) or None)
     info = _summary(lb, args.rig, args.operator)
     if args.json:
         print(json.dumps(info))
@@ -74,7 +74,9 @@ def _init(args: argparse.Namespace) -> int:
         user = hostd_user(h)
         where = f"hostd {h!r}" if h else "hostd"
         print(f"\n{where}: its hostd.toml (copy the password file, mode 0600, owned by hostd's "
-              f"user); it may " + (f"serve only arcscan/v1/hostd/{h}/ and " if h else "")
+              f"user); it may " + (f"serve only arcscan/v1/hostd/{h}/ and " if h else
+                                   "serve only arcscan/v1/hostd/ (no id's root) and "
+                                   if len(lb.hostds) > 1 else "")
               + f"drive {', '.join(rigs)}:")
         if h:
             print(f'  [hostd]\n  id = "{h}"')
@@ -112,7 +114,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "and one per rig, each with a random password in DIR/secrets/USER.pw; ACLs: "
                     "a rig reads only its own cmd and writes only its own status/ack/event/state, "
                     "hostd drives the rigs and serves the job API (hostd-ID only its own root "
-                    "arcscan/v1/hostd/ID/ and its rigs), the operator uses every job API.")
+                    "arcscan/v1/hostd/ID/ and its rigs; hostd only the single root beside "
+                    "them with --single-root-hostd), the operator uses every job API.")
     p.add_argument("dir", help="folder for mosquitto.conf, passwd, acl, secrets/, data/")
     p.add_argument("--rig", action="append", required=True, metavar="ID",
                    help="a rig's id (1-32 chars of [a-z0-9-]); repeat for each rig")
@@ -121,6 +124,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "arcscan/v1/hostd/ID/ and drive the rigs named after the colon (none "
                         "named: every --rig); repeat for each hostd. Without it one user hostd "
                         "serves arcscan/v1/hostd/ and drives every rig")
+    p.add_argument("--single-root-hostd", nargs="?", const="", metavar="RIG[,RIG]",
+                   help="with --hostd: a hostd without an id as well (user hostd, the single root "
+                        "arcscan/v1/hostd/ and none of the ids' roots), driving the rigs named "
+                        "(none named: every --rig)")
     p.add_argument("--listen", default="0.0.0.0:1883", metavar="HOST:PORT",
                    help="the plain listener (default 0.0.0.0:1883)")
     p.add_argument("--tls-listen", metavar="HOST:PORT", help="a TLS listener as well")
