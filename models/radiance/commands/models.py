@@ -1,29 +1,18 @@
 """`radiance models`: the registered models and their options with defaults, for people and for
-services that check a request before starting a training (hostd asks once, as a child process).
+services that check a request before starting a training (hostd asks at every start, as a child
+process). It reads radiance.model_catalog and must never import torch or a field.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-from typing import Any
 
-from radiance.model import _REGISTRY, resolve_model
+from radiance.model_catalog import catalogue
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object: name -> description, options")
-
-
-def catalogue() -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for name, entry in _REGISTRY.items():
-        config_cls, _ = resolve_model(name)
-        defaults = dataclasses.asdict(config_cls())
-        out[name] = {"description": entry.description,
-                     "options": json.loads(json.dumps(defaults, default=str))}
-    return out
 
 
 def run(args: argparse.Namespace) -> int:
