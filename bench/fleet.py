@@ -27,6 +27,7 @@ import json
 import math
 import os
 import queue
+import random
 import shutil
 import signal
 import statistics
@@ -54,8 +55,18 @@ def percentile(values: list[float], q: float) -> float:
 
 # ---------------------------------------------------------------- one rig's driver (a process)
 
-def drive(broker: str, rig_id: str, seconds: float, pings_per_pose: int) -> dict:
-    """Home the rig, then move through GRID (pinging between moves) until `seconds` pass."""
+def start_delay(rig_id: str, stagger: float, seed: int) -> float:
+    """How long a rig waits after the common start before it homes: 0 for every rig (lockstep, the
+    worst case: every rig's commands and acks land at the same instants), else a seeded draw in
+    [0, stagger), as rigs started by different people at different times would be."""
+    return random.Random(f"{seed}:{rig_id}").uniform(0.0, stagger) if stagger > 0 else 0.0
+
+
+def drive(broker: str, rig_id: str, seconds: float, pings_per_pose: int,
+          ready: threading.Barrier | None = None, delay: float = 0.0) -> dict:
+    """Connect, wait at `ready` (every driver of the phase connected, the clock not yet running),
+    wait `delay`, then home the rig and move through GRID (pinging between moves) until `seconds`
+    pass."""
     host, port = broker.rsplit(":", 1)
     inbox: queue.Queue = queue.Queue()
     client = new_client(f"fleet-{rig_id}")
@@ -67,6 +78,9 @@ def drive(broker: str, rig_id: str, seconds: float, pings_per_pose: int) -> dict
     client.connect(host, int(port), keepalive=10)
     client.loop_start()
     subscribed.wait(10)
+    if ready is not None:
+        ready.wait()
+    time.sleep(delay)
     sent: dict[str, float] = {}
     latencies: list[float] = []
     stray = 0
@@ -115,19 +129,31 @@ def drive(broker: str, rig_id: str, seconds: float, pings_per_pose: int) -> dict
     return {"rig": rig_id, "latencies_ms": latencies, "poses": poses, "stray": stray}
 
 
-def drive_all(broker: str, rig_ids: list[str], seconds: float, pings_per_pose: int) -> dict:
+def drive_all(broker: str, rig_ids: list[str], seconds: float, pings_per_pose: int,
+              stagger: float = 0.0, seed: int = 0) -> dict:
     """drive() each rig in a thread of this process (its own paho client and network thread,
     as a hostd per rig would have); the results, and this process's CPU time over its wall
-    time from here (imports left out)."""
-    cpu0, t0 = time.process_time(), time.monotonic()
+    time from the start. Once every rig's client is connected it prints "ready" and waits for a
+    line on stdin: the phase's clock starts when every driver process is ready, so no driver
+    scans while others are still importing and connecting."""
     results: list[dict | None] = [None] * len(rig_ids)
     errors: list[BaseException] = []
+    clock: dict[str, float] = {}
+
+    def start() -> None:  # the barrier's action: runs once, when every rig's client is connected
+        print("ready", flush=True)
+        sys.stdin.readline()
+        clock.update(cpu0=time.process_time(), t0=time.monotonic())
+
+    ready = threading.Barrier(len(rig_ids), action=start)
 
     def one(i: int, rid: str) -> None:
         try:
-            results[i] = drive(broker, rid, seconds, pings_per_pose)
+            results[i] = drive(broker, rid, seconds, pings_per_pose, ready,
+                               start_delay(rid, stagger, seed))
         except BaseException as exc:  # SystemExit from drive() too: reported, not lost in a thread
             errors.append(exc)
+            ready.abort()
 
     threads = [threading.Thread(target=one, args=(i, rid), daemon=True) for i, rid in enumerate(rig_ids)]
     for t in threads:
@@ -136,7 +162,8 @@ def drive_all(broker: str, rig_ids: list[str], seconds: float, pings_per_pose: i
         t.join()
     if errors:
         raise SystemExit(f"fleet driver: {errors[0]}")
-    return {"results": results, "cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0}
+    return {"results": results, "cpu_s": time.process_time() - clock["cpu0"],
+            "wall_s": time.monotonic() - clock["t0"]}
 
 
 # ---------------------------------------------------------------- the run
@@ -183,15 +210,27 @@ def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path,
     try:
         pids = [sim.proc.pid for sim in sims]
         idle = _cpu_shares(pids, args.idle)
-        cpu0, t0 = [cpu_seconds(pid) for pid in pids], time.monotonic()
         groups = [rig_ids] if one_client else [[rid] for rid in rig_ids]
         drivers = [subprocess.Popen([sys.executable, __file__, "--driver", ",".join(group), "--broker",
                                      broker.address, "--seconds", str(args.seconds),
-                                     "--pings", str(args.pings)],
-                                    stdout=subprocess.PIPE, text=True) for group in groups]
+                                     "--pings", str(args.pings), "--stagger", str(args.stagger),
+                                     "--seed", str(args.seed)],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                   for group in groups]
+        for d in drivers:  # every driver imported and connected before any of them scans
+            line = d.stdout.readline()
+            if line.strip() != "ready":
+                d.wait(30)
+                raise SystemExit(f"fleet: a driver failed ({d.returncode}) before it was ready: "
+                                 f"{(line + d.stdout.read())[-500:]}")
+        cpu0, t0 = [cpu_seconds(pid) for pid in pids], time.monotonic()
+        for d in drivers:
+            d.stdin.write("go\n")
+            d.stdin.close()
         results, clients = [], []
         for d in drivers:
-            out, _ = d.communicate(timeout=args.seconds + 300)
+            out = d.stdout.read()
+            d.wait(args.seconds + args.stagger + 300)
             if d.returncode != 0:
                 raise SystemExit(f"fleet: a driver failed ({d.returncode}): {out[-500:]}")
             done = json.loads(out.strip().splitlines()[-1])
@@ -356,6 +395,7 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
         lock = threading.Lock()
 
         def scan(i: int) -> None:
+            time.sleep(start_delay(names[i], args.stagger, args.seed))
             api, end, n = apis[i], time.monotonic() + args.seconds, 0
             try:
                 while time.monotonic() < end:
@@ -472,15 +512,22 @@ def main(argv: list[str] | None = None) -> int:
                          "(repeatable, e.g. to compare a build before a change; default: the built one)")
     ap.add_argument("--idle", type=float, default=2.0,
                     help="seconds the rig-sims sit idle before scanning (their idle CPU is measured)")
+    ap.add_argument("--stagger", type=float, default=0.0,
+                    help="each rig (or hostd) starts scanning after a seeded random wait in [0, S) "
+                         "s; 0 (default): all at once, in lockstep, the worst case")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the --stagger waits")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--driver", help=argparse.SUPPRESS)
     ap.add_argument("--broker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.driver:
-        print(json.dumps(drive_all(args.broker, args.driver.split(","), args.seconds, args.pings)))
+        print(json.dumps(drive_all(args.broker, args.driver.split(","), args.seconds, args.pings,
+                                   args.stagger, args.seed)))
         return 0
     if args.rigs < 1 or args.hostds < 1 or args.hostd_views < 1:
         ap.error("--rigs, --hostds and --hostd-views must be at least 1")
+    if not 0 <= args.stagger <= 3600:
+        ap.error(f"--stagger {args.stagger:g}: give seconds from 0 to 3600")
     kinds = [k.strip() for k in args.clients.split(",") if k.strip()]
     if not kinds or set(kinds) - {"process", "one", "hostd"}:
         ap.error(f"--clients {args.clients!r}: 'process', 'one' and/or 'hostd', comma-separated")
@@ -545,7 +592,8 @@ def main(argv: list[str] | None = None) -> int:
     rig_level = [ph for ph in first if ph["kind"] == "rig"]
     hostd_level = [ph for ph in first if ph["kind"] == "hostd"]
     result = {"crossed": spy.crossed, "spied": spy.seen, "phases": phases,
-              "time_scale": args.time_scale, "seconds": args.seconds, "cpus": os.cpu_count(),
+              "time_scale": args.time_scale, "seconds": args.seconds, "stagger": args.stagger,
+              "seed": args.seed, "cpus": os.cpu_count(),
               "load": [round(x, 2) for x in os.getloadavg()]}
     if rig_level:
         single, fleets = rig_level[0], rig_level[1:]
@@ -569,7 +617,9 @@ def main(argv: list[str] | None = None) -> int:
     driven = ([f"{args.rigs} driven by bench clients"] if args.clients else []) + (
         [f"{args.hostds} by a hostd each"] if with_hostds else [])
     print(f"fleet: rig-sims on one mosquitto ({', '.join(driven)}), {args.seconds:g} s of "
-          f"scanning each phase at time scale {args.time_scale:g}, {os.cpu_count()} CPUs, load at "
+          f"scanning each phase at time scale {args.time_scale:g}, "
+          + (f"starts staggered over {args.stagger:g} s (seed {args.seed}), " if args.stagger else "all starting at once, ")
+          + f"{os.cpu_count()} CPUs, load at "
           f"the end {result['load'][0]}")
     print("| run | rigs | acks | poses | ack median ms | ack p99 ms | worst rig's p99 ms | stray "
           "| broker CPU | load |")
