@@ -85,6 +85,13 @@ def api_root(hostd_id: str | None = None) -> str:
     return f"{API_ROOT}/{hostd_id}"
 
 
+def api_client_id(hostd_id: str | None = None) -> str:
+    """The MQTT client id of the hostd serving the job API of `hostd_id` (the single root's
+    without one): the same for every hostd on one root, so a broker lets only one connect."""
+    api_root(hostd_id)  # the id's rule
+    return f"hostd-api-{hostd_id}" if hostd_id else "hostd-api"
+
+
 def api_topic(name: str, hostd_id: str | None = None) -> str:
     return f"{api_root(hostd_id)}/{name}"
 
@@ -649,13 +656,14 @@ class ApiClient:
 
 
 def live_hostd(host: str, port: int, root: str, username: str | None = None,
-               password: str | None = None, tls_ca: str | None = None, wait: float = 5.0
-               ) -> str | None:
+               password: str | None = None, tls_ca: str | None = None, wait: float = 5.0,
+               settle: float = 0.0) -> str | None:
     """Why a hostd may not serve the job API at `root` on this broker: a live hostd already
     does (its retained status is `online` and it answers a status request within `wait` s);
     None when none does, or when the broker cannot be asked (hostd's own connection says why).
     A retained `online` that nobody answers (left by a broker that lost its clients' wills) is
-    no holder."""
+    no holder. `settle`: how much longer to wait for an `offline` status to become `online` (the
+    will of a connection the broker has just replaced, then the new hostd's `online`)."""
     token = secrets.token_hex(4)
     cond = threading.Condition()
     seen: dict[str, Any] = {"subscribed": False, "status": None, "answered": False, "failed": False}
@@ -703,6 +711,8 @@ def live_hostd(host: str, port: int, root: str, username: str | None = None,
                 return None
             # The broker sends a retained message right behind the SUBACK; give it a moment.
             cond.wait_for(lambda: seen["status"] is not None, 0.5)
+            if settle > 0 and seen["status"] == "offline":
+                cond.wait_for(lambda: seen["status"] == "online", settle)
             if seen["status"] != "online":
                 return None
         client.publish(f"{root}/cmd", json.dumps({"id": f"probe-{token}", "op": "status"}), qos=1)

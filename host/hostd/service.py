@@ -13,7 +13,6 @@ import argparse
 import json
 import logging
 import os
-import secrets
 import signal
 import sys
 import threading
@@ -26,8 +25,8 @@ from typing import Any, Sequence
 import paho.mqtt.client as mqtt
 
 from hostd import config as cfgmod
-from hostd.api import (CHANGING_OPS, REMEMBERED_ACKS, ApiError, JobApi, api_root,
-                       decode_request, live_hostd, request_id)
+from hostd.api import (CHANGING_OPS, REMEMBERED_ACKS, ApiError, JobApi, api_client_id,
+                       api_root, decode_request, live_hostd, request_id)
 from hostd.atomic import atomic_write_text, remove_stale_temps
 from hostd.broker import EmbeddedBroker, port_accepts
 from hostd.cameras import make_camera
@@ -115,6 +114,8 @@ class Service:
         self._answered: OrderedDict[str, str] = OrderedDict()  # request id -> its ack, sent
         self.limits = Limits()
         self.web = None  # hostd.web.WebServer when [http] listen is set
+        self.failure: str | None = None  # why this hostd must stop (another took its API root)
+        self.failed = threading.Event()
 
     # ------------------------------------------------------------ life cycle
 
@@ -179,6 +180,8 @@ class Service:
         self.jobs = JobApi(self.store, cfg, self._models, self._current_limits, self._rig_summary,
                            self._job_record, self._claims, self._lock, self._wake_runner)
         self._start_api(host, port, cfg.broker.username, password, cfg.broker.tls_ca)
+        if self.failure:
+            raise HostdError(self.failure)
         if cfg.http.enabled:
             from hostd.web import WebServer
 
@@ -326,7 +329,9 @@ class Service:
             thread.join(timeout=60)
         # Each step on its own: a broker that is already gone (or any one failure) must not
         # keep the rest from being cleaned up.
-        if self.api:
+        if self.api and self.failure:
+            self.api.loop_stop()  # the root is another hostd's: its status is not ours to set
+        elif self.api:
             api = self.api
             _step("saying offline", lambda: api.publish(self._topic("status"), b"offline", qos=1,
                                                        retain=True).wait_for_publish(2))
@@ -402,7 +407,11 @@ class Service:
 
     def _start_api(self, host: str, port: int, username: str | None, password: str | None,
                    tls_ca: str | None = None) -> None:
-        client = new_client(f"hostd-api-{secrets.token_hex(3)}", tls_ca=tls_ca)
+        # One client id per job API root: the broker keeps one connection per id, so of two
+        # hostds on one root the later connection ends the earlier's at once (no window between
+        # the start-up check and the retained `online`), and a hostd restarted after kill -9
+        # takes over the session its dead self may still hold until the keepalive runs out.
+        client = new_client(api_client_id(self.config.hostd.id or None), tls_ca=tls_ca)
         if username:
             client.username_pw_set(username, password)
         client.will_set(self._topic("status"), b"offline", qos=1, retain=True)
@@ -421,7 +430,12 @@ class Service:
             c.publish(self._topic("status"), b"online", qos=1, retain=True)
             answered.set()
 
+        def on_disconnect(c, userdata, flags, reason_code, properties):
+            if reason_code.is_failure and not self.stop_event.is_set():
+                self._check_taken_over(c, host, port, username, password, tls_ca)
+
         client.on_connect = on_connect
+        client.on_disconnect = on_disconnect
         client.on_message = self._on_api_message
         client.connect_async(host, port, keepalive=self.config.broker.keepalive)
         client.loop_start()
@@ -432,6 +446,31 @@ class Service:
         elif refused:
             raise HostdError(f"broker {host}:{port} refused hostd: {refused[0]}; check "
                              "broker.username and broker.password_file in the config")
+
+    def _check_taken_over(self, client: mqtt.Client, host: str, port: int, username: str | None,
+                          password: str | None, tls_ca: str | None) -> None:
+        """After a lost connection to a shared broker: stop for good when another hostd's
+        connection with this root's client id replaced this one (it says `online` and answers
+        a status request), rather than reconnect and take the root back from it, which would
+        end its connection in turn, and so on. A broker that went away, or restarted, has no
+        such hostd on it: the client reconnects as before. Runs on the client's network thread,
+        which so holds off the reconnect until the answer is in."""
+        if self.config.broker.embedded:
+            return  # this hostd's own broker: no other hostd on it
+        holder = live_hostd(host, port, self.api_root, username, password, tls_ca,
+                            wait=2.0, settle=1.0)
+        if not holder:
+            log.info("lost the broker %s:%s; reconnecting", host, port)
+            return
+        self.failure = (f"another hostd took over the job API at {self.api_root}/ on the broker "
+                        f"{host}:{port} (its connection, with this root's client id "
+                        f"{api_client_id(self.config.hostd.id or None)}, replaced this one's); "
+                        f"this hostd stops: give each hostd its own [hostd] id (hostd run "
+                        f"--hostd-id ID)")
+        # No reconnect: the root is the other's now. (A disconnect() here would not hold: paho
+        # marks the connection lost after this callback; the ended loop does.)
+        client.loop_stop()
+        self.failed.set()
 
     def _on_api_message(self, client, userdata, msg) -> None:
         rid, op = None, None
@@ -643,10 +682,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     try:
         while not stop.wait(0.5):
-            pass
+            if service.failed.is_set():
+                log.error("%s", service.failure)
+                break
     finally:
         service.close()
-    return 0
+    return 1 if service.failure else 0
 
 
 if __name__ == "__main__":
