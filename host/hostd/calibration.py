@@ -70,6 +70,9 @@ class RigCalibration:
     # The geometry the rig was built to, that its errors are against (the simulator holds it).
     base: dict[str, Any] | None = None
     source: dict[str, Any] | None = None  # the calibration the scan was taken with (path, sha256), if any
+    # The fitted model's pose of every frame (camera-to-world, the mount turn included), in the
+    # frame of the fit's targets: where the rig, as fitted, puts each view (fit_rig).
+    poses: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def errors(self) -> RigErrors:
@@ -286,7 +289,17 @@ def fit_rig(frames: list[Any], targets: dict[str, np.ndarray], believed: RigGeom
         }
     log.info("rig calibrate: %d views, residual %.3f mm / %.3f deg", len(used),
              report["residual"]["centre_mm_median"], report["residual"]["rotation_deg_median"])
-    return RigCalibration(believed, values, sigma, held, report)
+    p = full.copy()
+    p[free] = fit.x[:n_free]
+    s, rot, shift = _gauge(fit.x[n_free:n_free + _GAUGE])
+    mount = _rot(fit.x[n_free + _GAUGE:])
+    poses = {}
+    for frame, pose in zip(frames, _model(model_geometry, p, angles)):
+        c2w = np.eye(4)
+        c2w[:3, :3] = rot @ pose[:3, :3] @ mount
+        c2w[:3, 3] = s * rot @ pose[:3, 3] + shift
+        poses[frame.file_path] = c2w
+    return RigCalibration(believed, values, sigma, held, report, poses=poses)
 
 
 def _toml_value(value: Any) -> str:

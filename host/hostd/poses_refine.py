@@ -9,8 +9,10 @@ the room, and features there would contradict the turn; or against photos of the
 matching (exhaustive on a small scan, else each view with its nearest views by the rig's camera
 centres), points
 triangulated from the rig poses, then bundle adjustment of poses, points and focal length with
-the rig's camera centres as priors, and a similarity (Umeyama) back onto the rig's centres so
-the frame and the metric scale are the rig's. colmap: COLMAP's own incremental mapping, aligned
+the rig's camera centres as priors, once more with the rig's model fitted to those poses as the
+priors (each camera where the fitted rig puts it: the edge-on views, whose few points on a thin
+band let a camera swing about the object, are held by the rest of the scan), and a similarity
+(Umeyama) back onto the rig's centres so the frame and the metric scale are the rig's. colmap: COLMAP's own incremental mapping, aligned
 the same way. rig: the kinematic poses as they are (the baseline, and a pipeline's no-op).
 """
 
@@ -44,6 +46,10 @@ REFINED = "transforms_refined.json"
 EXHAUSTIVE_UP_TO = 64  # views; above it each view is matched with its nearest neighbours only
 NEIGHBOURS = 16
 MIN_OBSERVATIONS = 15  # triangulated points a view needs to count as registered
+# rig+colmap's priors in the last adjustment: "fitted" (the rig's model fitted to the adjusted
+# poses, _fitted_rig_prior) or "kinematic" (the configured rig's centres only, prior_mm).
+RIG_PRIORS = ("fitted", "kinematic")
+RIG_PRIOR_MIN_MM = 0.1  # the fitted prior's sigma is never tighter than this
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
@@ -380,10 +386,19 @@ def _observations(image: Any) -> int:
 def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
                 intrinsics: str = "focal", masks: str = "auto",
                 background: tuple[Path, ...] = (), principal_from_rig: bool = False,
-                seed: int = 0) -> tuple[Any, dict[str, Any]]:
+                seed: int = 0, rig_prior: str = "fitted") -> tuple[Any, dict[str, Any]]:
     """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
     triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds; with
-    `intrinsics` "principal" a third adjustment frees the principal point too)."""
+    `intrinsics` "principal" a third adjustment frees the principal point too), then with
+    `rig_prior` "fitted" once more with the fitted rig's centres as the priors (_fitted_rig_prior).
+
+    Why the last one: on the 96-view hobby scan the edge-on rings (|arc| >= 60 deg) ended 0.67-1.34
+    mm off (ring medians) against 0.26 mm for the rest, almost all of it across the view (a camera
+    moved up or sideways and turned by 0.10 deg a mm, about a point near the object: correlation
+    -1.00), not along it. Their views have 80-200 points (1300 on the others) on tracks of 6-15
+    views (26), on a band 50-125 px tall: a camera can swing about them at little cost, and the 30
+    mm kinematic priors do not hold it. The rig fitted to the same poses puts those views within
+    0.15 mm of the truth, since it is fitted to all of them together."""
     import pycolmap
 
     from hostd.dataset import colmap_features
@@ -425,6 +440,14 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
             tri.triangulation.create_max_angle_error = 2.0
             rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", clear_points=True, options=tri)
     info = {"matching": matching, **mask_info, "first_triangulation": first}
+    if rig_prior == "fitted":
+        model, info["rig_prior"] = _fitted_rig_prior(dataset, rec)
+        if model is not None:
+            adjuster = _adjust(rec, model, info["rig_prior"]["sigma_mm"], focal=True, principal=intrinsics == "principal")
+            if adjuster is not None and intrinsics == "principal":
+                sigma = _intrinsics_sigma(rec, adjuster)
+    else:
+        info["rig_prior"] = {"used": False, "why": "rig_prior 'kinematic': the configured rig's centres only"}
     if sigma:
         info["intrinsics_sigma"] = sigma
     if principal_from_rig:
@@ -469,6 +492,39 @@ def _adjust(rec: Any, rig: dict[str, np.ndarray], prior_mm: float, focal: bool,
     return adjuster
 
 
+def _registered_poses(rec: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The model's registered images and their camera-to-world poses (the model's frame), by name."""
+    images = {im.name: im for im in rec.images.values() if im.has_pose and _observations(im) >= MIN_OBSERVATIONS}
+    poses = {}
+    for name, image in images.items():
+        m = np.asarray(image.cam_from_world().matrix())
+        poses[name] = _c2w(m[:, :3], m[:, 3])
+    return images, poses
+
+
+def _fitted_rig_prior(dataset: Any, rec: Any) -> tuple[dict[str, np.ndarray] | None, dict[str, Any]]:
+    """The rig's model fitted to the adjusted poses (hostd.calibration.fit_rig, as rig calibrate
+    fits it, in the model's frame): each view's pose as the fitted rig puts it, and the report's
+    words; (None, why) where the fit is refused. The fit's centre residual (median, at least
+    RIG_PRIOR_MIN_MM) is the prior's sigma, so a rig its model fits badly holds the views loosely."""
+    from hostd.calibration import CalibrationError, fit_rig
+    from hostd.geometry import GeometryError, RigGeometry
+
+    _, poses = _registered_poses(rec)
+    try:
+        believed = RigGeometry.from_dict(dataset.meta["geometry"])
+        cal = fit_rig(dataset.frames, poses, believed)
+    except KeyError:
+        return None, {"used": False, "why": "the dataset records no rig geometry (arcscan.geometry)"}
+    except (CalibrationError, GeometryError) as exc:
+        return None, {"used": False, "why": str(exc)}
+    residual = cal.report["residual"]
+    sigma = max(RIG_PRIOR_MIN_MM, float(residual["centre_mm_median"]))
+    moved = [1000.0 * float(np.linalg.norm(cal.poses[k][:3, 3] - poses[k][:3, 3])) for k in poses]
+    return cal.poses, {"used": True, "sigma_mm": sigma, "fit_residual": residual,
+                       "model_to_adjusted_mm": _stats(moved)}
+
+
 def _turn_into_principal(dataset: Any, rec: Any) -> dict[str, Any]:
     """--principal-from-rig on the adjusted model: the shared turn of the cameras against the rig's
     model (`_principal_from_rig`) moved into the camera's principal point and out of every
@@ -478,11 +534,7 @@ def _turn_into_principal(dataset: Any, rec: Any) -> dict[str, Any]:
     import pycolmap
 
     camera = next(iter(rec.cameras.values()))
-    images = {im.name: im for im in rec.images.values() if im.has_pose and _observations(im) >= MIN_OBSERVATIONS}
-    poses = {}
-    for name, image in images.items():
-        m = np.asarray(image.cam_from_world().matrix())
-        poses[name] = _c2w(m[:, :3], m[:, 3])
+    images, poses = _registered_poses(rec)
     f, cx, cy = (float(v) for v in camera.params[:3])
     fitted = {"fl_x": f, "fl_y": f, "cx": cx, "cy": cy}
     info = _principal_from_rig(dataset, poses, sorted(poses), fitted)
@@ -615,7 +667,7 @@ def _work_folder(scan: Path, workdir: Path | str | None) -> Any:
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
            bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal",
            masks: str = "auto", background: list[Path | str] | tuple[Path | str, ...] = (),
-           principal_from_rig: bool = False, seed: int = 0) -> RefineResult:
+           principal_from_rig: bool = False, seed: int = 0, rig_prior: str = "fitted") -> RefineResult:
     """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
     a solution broke. The report has the registered views, reprojection error, change against the
     kinematics and, when the dataset has a transforms_true.json, the error against the truth
@@ -637,6 +689,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         raise RefineError(f"poses refine: intrinsics must be one of {', '.join(INTRINSICS)}, got {intrinsics!r}")
     if masks not in MASKS:
         raise RefineError(f"poses refine: masks must be one of {', '.join(MASKS)}, got {masks!r}")
+    if rig_prior not in RIG_PRIORS:
+        raise RefineError(f"poses refine: rig_prior must be one of {', '.join(RIG_PRIORS)}, got {rig_prior!r}")
     if intrinsics == "principal-from-rig":
         intrinsics, principal_from_rig = "focal", True
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
@@ -666,7 +720,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         with _work_folder(dataset.folder, workdir) as work:
             if method == "rig+colmap":
                 rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks, photos,
-                                        principal_from_rig, seed)
+                                        principal_from_rig, seed, rig_prior)
             else:
                 rec, info = _colmap_alone(dataset, work, threads, masks, photos)
             report.update(info)

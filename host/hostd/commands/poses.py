@@ -75,6 +75,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="a photo of the empty rig, taken with the scan's camera and size: the object is where a "
                              "view differs from it (background masks); one photo for every view, or the option again "
                              "for each arc ring, in ascending arc order")
+    refine.add_argument("--rig-prior", choices=("fitted", "kinematic"), default="fitted",
+                        help="rig+colmap: the priors of the last adjustment: fitted (default: the rig's model, "
+                             "fitted to the adjusted poses as rig calibrate fits it, holds each camera where the "
+                             "fitted rig puts it, sigma the fit's residual; the kinematic priors where the fit is "
+                             "refused) or kinematic (the configured rig's centres, 30 mm, only)")
     refine.add_argument("--seed", type=int, default=0,
                         help="seed of COLMAP's random sampling (default 0): the same scan and seed give the same "
                              "poses, whatever --threads")
@@ -212,7 +217,7 @@ def run_refine(args: argparse.Namespace) -> int:
                           max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
     result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds,
                     intrinsics=args.intrinsics, masks=args.masks, background=args.background,
-                    principal_from_rig=args.principal_from_rig, seed=args.seed)
+                    principal_from_rig=args.principal_from_rig, seed=args.seed, rig_prior=args.rig_prior)
     path = write_refined(args.folder, result, args.out)
     report = dict(result.report, written=str(path))
     if args.json:
@@ -239,6 +244,10 @@ def run_refine(args: argparse.Namespace) -> int:
         if "cx" in i["after"]:
             print(f"principal point {i['before']['cx']:.2f}, {i['before']['cy']:.2f} -> {i['after']['cx']:.2f}, "
                   f"{i['after']['cy']:.2f} px")
+    prior = r.get("rig_prior")
+    if prior:
+        print(f"fitted rig as the prior: sigma {prior['sigma_mm']:.3f} mm (the fit's residual)" if prior["used"]
+              else f"fitted rig as the prior: not used ({prior['why']})")
     turn = r.get("principal_from_rig")
     if turn:
         print(f"principal point from the rig: cameras turned back by {np.linalg.norm(turn['turn_deg']):.3f} deg"
