@@ -5,6 +5,7 @@ before and after, as a table.
 Usage: .venv/bin/python bench/poses_refine.py [--views 96] [--size 640x480] [--object gear]
        [--errors hobby] [--methods rig,colmap,rig+colmap] [--threads 2] [--out DIR] [--json FILE]
        [--scan DIR] [--backdrop] [--masks alpha,background,none] [--intrinsics focal,principal,rig]
+       [--rig-prior fitted,kinematic] [--seeds 0,1,2]
 Synthesises the scan into DIR (default a temporary folder; a partial synth of the same options
 is resumed, a complete one refused: give it as --scan) with `arcscan synth --true-geometry`, or
 takes `--scan DIR` (e.g. one the sim camera took through hostd), then runs hostd.poses_refine.refine on it
@@ -15,7 +16,9 @@ result of the scan itself as transforms_refined.json, transforms_refined_princip
 transforms_refined_rig.json or transforms_refined_colmap.json, what `arcscan rig calibrate`
 reads). A refused method is a row saying why. Besides the median errors, each row gives the
 aligned rotation error less the turn every camera shares in its own axes (`less turn`) and that
-turn (`turn deg`; hostd.commands.poses.camera_turn).
+turn (`turn deg`; hostd.commands.poses.camera_turn), and each row the worst arc ring's median
+aligned centre error (`worst ring mm`: the edge-on rings were the worst). `--rig-prior` picks
+rig+colmap's last priors (`poses refine --rig-prior`: the fitted rig, or the kinematic centres only).
 
 `--backdrop` puts the scan in front of a textured room, as a real camera would see it: a copy of
 the scan where the white room (not the object, not the table, which turn together) is replaced
@@ -40,7 +43,7 @@ import numpy as np
 
 from hostd.cli import main as arcscan
 from hostd.calibration import REFINED_PRINCIPAL
-from hostd.poses_refine import INTRINSICS, MASKS, METHODS, REFINED, RefineError, refine, write_refined
+from hostd.poses_refine import INTRINSICS, MASKS, METHODS, REFINED, RIG_PRIORS, RefineError, refine, rings, write_refined
 
 ROOM_LEVEL = 238  # the simulated room is 245 (0.96); the table at most ~227, the object is in alpha
 
@@ -137,9 +140,23 @@ def mask_quality(truth: Path, masks: Path) -> dict:
             "let_in": float(np.median(a[:, 2])), "let_in_worst": float(a[:, 2].max())}
 
 
+def worst_ring(folder: Path, poses: dict) -> dict:
+    """Each arc ring's median aligned centre error (mm) against the truth, and the worst ring's."""
+    from hostd.commands.poses import pose_error
+    from hostd.dataset import load_dataset, load_truth
+
+    truth = {f.file_path: f.transform_matrix for f in load_truth(folder, check_images=False).frames}
+    per = {r["file_path"]: r["aligned_centre_mm"] for r in pose_error(poses, truth)["per_frame"]}
+    groups, _ = rings(load_dataset(folder, check_images=False))
+    medians = {float(g[0].arcscan.get("arc_cmd", g[0].arcscan.get("arc"))):
+               float(np.median([per[f.file_path] for f in g])) for g in groups}
+    worst = max(medians, key=medians.get)
+    return {"ring_mm": medians, "worst_ring_arc": worst, "worst_ring_mm": medians[worst]}
+
+
 def _row(method: str, seconds: float, report: dict | None, why: str | None, masks: str = "alpha",
-         intrinsics: str = "focal") -> dict:
-    row = {"method": method, "masks": masks, "intrinsics": intrinsics, "seconds": seconds}
+         intrinsics: str = "focal", prior: str = "-") -> dict:
+    row = {"method": method, "masks": masks, "intrinsics": intrinsics, "prior": prior, "seconds": seconds}
     if report is None:
         row["refused"] = why
         return row
@@ -178,8 +195,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--intrinsics", default="focal",
                     help="rig+colmap's camera fits, comma-separated: focal, principal, rig (focal, then the principal "
                          "point from the rig: poses refine --principal-from-rig)")
+    ap.add_argument("--rig-prior", default="fitted",
+                    help="rig+colmap's priors, comma-separated: fitted (the default), kinematic (poses refine --rig-prior)")
     args = ap.parse_args(argv)
     methods = args.methods.split(",")
+    priors = args.rig_prior.split(",")
+    for p in priors:
+        if p not in RIG_PRIORS:
+            ap.error(f"--rig-prior: {p!r} is not one of {', '.join(RIG_PRIORS)}")
     for m in methods:
         if m not in METHODS:
             ap.error(f"--methods: {m!r} is not one of {', '.join(METHODS)}")
@@ -212,15 +235,16 @@ def main(argv: list[str] | None = None) -> int:
               f"in {time.perf_counter() - t0:.1f} s; {args.threads} threads", file=sys.stderr)
         rows, quality = [], None
         seeds = [int(v) for v in args.seeds.split(",")]
-        runs = [(m, k, f, seed) for m in methods for k in (mask_sets if m != "rig" else mask_sets[:1])
-                for f in (fits if m == "rig+colmap" else fits[:1]) for seed in (seeds if m != "rig" else seeds[:1])]
-        for method, masks, fit, seed in runs:
-            work = Path(tmp) / f"work-{method}-{masks}-{fit}-{seed}"
+        runs = [(m, k, f, p, seed) for m in methods for k in (mask_sets if m != "rig" else mask_sets[:1])
+                for f in (fits if m == "rig+colmap" else fits[:1]) for p in (priors if m == "rig+colmap" else priors[:1])
+                for seed in (seeds if m != "rig" else seeds[:1])]
+        for method, masks, fit, prior, seed in runs:
+            work = Path(tmp) / f"work-{method}-{masks}-{fit}-{prior}-{seed}"
             t = time.perf_counter()
             try:
                 result = refine(scans[masks], method, threads=args.threads, workdir=work, masks=masks,
                                 intrinsics=fit if method == "rig+colmap" and fit != "rig" else "focal",
-                                principal_from_rig=fit == "rig", seed=seed)
+                                principal_from_rig=fit == "rig", seed=seed, rig_prior=prior)
                 report, why = result.report, None
                 if args.write and method != "rig" and scans[masks] == folder:
                     name = ("transforms_refined_colmap.json" if method == "colmap"
@@ -230,10 +254,13 @@ def main(argv: list[str] | None = None) -> int:
             except RefineError as exc:
                 report, why = None, str(exc)
             label = fit if method == "rig+colmap" else "-"
-            rows.append(_row(method, time.perf_counter() - t, report, why, masks if method != "rig" else "-", label))
+            rows.append(_row(method, time.perf_counter() - t, report, why, masks if method != "rig" else "-", label,
+                             prior if method == "rig+colmap" else "-"))
             rows[-1]["seed"] = seed
-            print(f"{method} ({masks}, {label}, seed {seed}): {'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s",
-                  file=sys.stderr)
+            if report is not None:
+                rows[-1].update(worst_ring(scans[masks], result.poses))
+            print(f"{method} ({masks}, {label}, {rows[-1]['prior']} prior, seed {seed}): "
+                  f"{'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s", file=sys.stderr)
             if args.json:  # as it goes: a long run cut short keeps its rows
                 Path(args.json).write_text(json.dumps(rows, indent=2))
             if masks == "background" and quality is None and (work / "masks").is_dir():
@@ -244,25 +271,29 @@ def main(argv: list[str] | None = None) -> int:
               f"{quality['iou']:.3f} ({quality['iou_worst']:.3f}), object covered {quality['covered']:.3f} "
               f"({quality['covered_worst']:.3f}), rest let in {quality['let_in']:.3f} ({quality['let_in_worst']:.3f})")
         rows.append({"mask_quality": quality})
-    head = f"{'method':<12}{'masks':<12}{'fit':<11}{'seed':>5}{'reg.':>9}{'reproj px':>11}{'s':>7}"
+    head = f"{'method':<12}{'masks':<12}{'fit':<11}{'prior':<10}{'seed':>5}{'reg.':>9}{'reproj px':>11}{'s':>7}"
     cols = [("raw", "centre_mm", "raw mm"), ("raw", "rotation_deg", "raw deg"),
             ("aligned", "centre_mm", "al. mm"), ("aligned", "rotation_deg", "al. deg")]
     for where, label in (("truth", "error against the truth, median, all views"),
                          ("truth_registered", "error against the truth, median, registered views")):
         print(f"\n{label} (before -> after)")
-        print(head + "".join(f"{c[2]:>16}" for c in cols) + f"{'less turn':>11}{'turn deg':>10}")
+        print(head + "".join(f"{c[2]:>16}" for c in cols) + f"{'less turn':>11}{'turn deg':>10}"
+              + (f"{'worst ring mm':>20}" if where == "truth" else ""))
         for r in rows:
             if "method" not in r:
                 continue
             if "refused" in r:
-                print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}refused in {r['seconds']:.1f} s: {r['refused']}")
+                print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}{r['prior']:<10}refused in {r['seconds']:.1f} s: "
+                      f"{r['refused']}")
                 continue
             rp = "-" if r["reprojection_px"] is None else f"{r['reprojection_px']:.3f}"
             cells = "".join(f"{r[f'{where}.before.{f}.{w}']:>7.2f} ->{r[f'{where}.after.{f}.{w}']:>6.2f}"
                             for f, w, _ in cols)
             turn = float(np.linalg.norm(r[f"{where}.after.aligned.camera_turn_deg"]))
-            print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}{r['seed']:>5}{r['registered']:>4}/{r['views']:<4}{rp:>11}"
-                  f"{r['seconds']:>7.1f}{cells}{r[f'{where}.after.aligned.rotation_deg_less_turn']:>11.3f}{turn:>10.3f}")
+            ring = f"{r['worst_ring_mm']:>9.2f} (arc {r['worst_ring_arc']:.0f})" if where == "truth" else ""
+            print(f"{r['method']:<12}{r['masks']:<12}{r['intrinsics']:<11}{r['prior']:<10}{r['seed']:>5}"
+                  f"{r['registered']:>4}/{r['views']:<4}{rp:>11}"
+                  f"{r['seconds']:>7.1f}{cells}{r[f'{where}.after.aligned.rotation_deg_less_turn']:>11.3f}{turn:>10.3f}{ring}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
