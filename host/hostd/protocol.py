@@ -442,12 +442,55 @@ def _validator(name: str) -> Any:
     doc = json.loads(path.read_text())
     cls = jsonschema.validators.validator_for(doc)
     cls.check_schema(doc)
-    return cls(doc, registry=registry, format_checker=cls.FORMAT_CHECKER)
+    docs = {other.name: json.loads(other.read_text()) for other in schemas.glob("*.json")}
+    try:
+        inlined = _inline_refs(doc, doc, docs)
+    except _Unresolvable:
+        return cls(doc, registry=registry, format_checker=cls.FORMAT_CHECKER)
+    return cls(inlined, registry=registry, format_checker=cls.FORMAT_CHECKER)
+
+
+class _Unresolvable(Exception):
+    """A $ref that _inline_refs leaves to jsonschema (recursive, or one it cannot follow)."""
+
+
+def _inline_refs(node: Any, doc: dict[str, Any], docs: dict[str, Any], depth: int = 0) -> Any:
+    """`node` (a part of schema `doc`) with every `$ref` replaced by what it points to (another
+    file of protocol/schemas, or a place in one), once, when the validator is made: resolving
+    references at every message cost jsonschema more than the checks themselves (a rig state
+    175 -> 60 us, and hostd reads ~17 states a frame while scanning). A `$ref` beside other
+    keywords becomes `allOf` of both, as draft 2020-12 evaluates it; the errors are the same."""
+    if depth > 32:
+        raise _Unresolvable("too deep")
+    if isinstance(node, list):
+        return [_inline_refs(v, doc, docs, depth + 1) for v in node]
+    if not isinstance(node, dict):
+        return node
+    ref = node.get("$ref")
+    out = {k: (v if k == "$defs" else _inline_refs(v, doc, docs, depth + 1))
+           for k, v in node.items() if k != "$ref"}
+    if not isinstance(ref, str):
+        return out
+    file, _, pointer = ref.partition("#")
+    target_doc = docs.get(file) if file else doc
+    if target_doc is None or (pointer and not pointer.startswith("/")):
+        raise _Unresolvable(ref)
+    target: Any = target_doc
+    for part in [p for p in pointer.split("/") if p]:
+        try:
+            target = target[part.replace("~1", "/").replace("~0", "~")]
+        except (KeyError, IndexError, TypeError):
+            raise _Unresolvable(ref) from None
+    target = _inline_refs(target, target_doc, docs, depth + 1)
+    if isinstance(target, dict):
+        target = {k: v for k, v in target.items() if k not in ("$id", "$schema", "$defs")}
+    return {"allOf": [target, out]} if out else target
 
 
 def schema(name: str) -> dict[str, Any]:
-    """The JSON Schema ``protocol/schemas/<name>.json`` as a dict."""
-    return dict(_validator(name).schema)
+    """The JSON Schema ``protocol/schemas/<name>.json`` as a dict (as written, references kept)."""
+    _validator(name)  # a schema that is not there is a ProtocolError
+    return json.loads((protocol_dir() / "schemas" / f"{name}.json").read_text())
 
 
 def _leaf_errors(errors: Any) -> list[Any]:
