@@ -44,9 +44,9 @@ class IdHostd(HostdProc):
         return [line for line in self.log_text().splitlines() if " ERROR " in line]
 
 
-def _serving_rig(hostd: IdHostd) -> str:
+def _serving_rig(hostd: IdHostd, timeout: float = 10.0) -> str:
     with hostd.api() as api:
-        return api.request("status", timeout=10)["rig"]["id"]
+        return api.request("status", timeout=timeout)["rig"]["id"]
 
 
 def _retained_status(mqtt_probe) -> bytes:
@@ -113,3 +113,27 @@ def test_a_frozen_hostd_replaced_on_its_id_stops_when_it_wakes_and_leaves_the_ro
         old.proc.send_signal(signal.SIGCONT)
         old.stop()
         new.stop()
+
+
+def test_a_restarted_shared_broker_is_no_takeover_and_the_hostd_serves_on(mosquitto_broker, mqtt_probe,
+                                                                         tmp_path):
+    hostd = IdHostd(tmp_path / "one", mosquitto_broker.address, "rig-one").start(timeout=60)
+    try:
+        # The lost connection's check finds the broker down, or back with hostd's retained
+        # `online` (it keeps its retained messages) and nobody answering it: no takeover.
+        mosquitto_broker.stop()
+        mosquitto_broker.start()
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                assert _serving_rig(hostd, timeout=2.0) == "rig-one"
+                break
+            except Exception:
+                assert time.monotonic() < deadline, hostd.log_tail()
+                time.sleep(0.2)
+        assert hostd.proc.poll() is None
+        assert hostd.errors() == [], hostd.errors()
+        assert "lost the broker" in hostd.log_text()
+        assert _retained_status(mqtt_probe) == b"online"
+    finally:
+        assert hostd.stop() == 0, hostd.log_tail()
