@@ -1,5 +1,6 @@
 """Two hostds on one job API root of a shared broker, where the start-up check cannot see the
-other: started in the same instant, or one frozen while the other starts. The broker keeps one
+other: started in the same instant (one config twice: the same id, the same rig), or one frozen
+while the other starts. The broker keeps one
 connection per root's client id, so exactly one serves; the one replaced stops with one line
 naming the root and leaves the root's retained status alone. A hostd killed with -9 and started
 again at once takes its root back (its old session is no holder)."""
@@ -14,7 +15,7 @@ from pathlib import Path
 from hostd.api import ApiClient
 from hostd.config import read_runtime
 
-from hostd_proc import VENV_BIN, HostdProc
+from hostd_proc import VENV_BIN, HostdProc, wait_job
 
 ROOT = "arcscan/v1/hostd/a"
 
@@ -57,7 +58,8 @@ def _retained_status(mqtt_probe) -> bytes:
 def test_two_hostds_started_together_on_one_id_leave_one_serving_and_a_kill9_restart_starts(
         mosquitto_broker, mqtt_probe, tmp_path):
     broker = mosquitto_broker.address
-    pair = [IdHostd(tmp_path / "one", broker, "rig-one"), IdHostd(tmp_path / "two", broker, "rig-two")]
+    # One config twice (as a unit started twice would be): the same id and the same rig.
+    pair = [IdHostd(tmp_path / "one", broker, "rig-one"), IdHostd(tmp_path / "two", broker, "rig-one")]
     for hostd in pair:
         hostd.launch()
     try:
@@ -74,11 +76,15 @@ def test_two_hostds_started_together_on_one_id_leave_one_serving_and_a_kill9_res
         errors = loser.errors()
         assert len(errors) == 1 and f"{ROOT}/" in errors[0], errors
         assert read_runtime(loser.data_dir) is None
-        rig = "rig-one" if winner is pair[0] else "rig-two"
+        rig = "rig-one"
         assert _serving_rig(winner) == rig
         time.sleep(1.0)  # the loser's last words, had it said any, are in by now
         assert winner.proc.poll() is None, winner.log_tail()
         assert _retained_status(mqtt_probe) == b"online"
+        with winner.api() as api:  # the rig the two shared scans for the one left
+            job = api.request("start", views=2, name="after")["job"]
+            rec = wait_job(api, job, timeout=60)
+        assert rec["state"] == "done" and rec["done"] == 2, rec
 
         # kill -9 and at once again: the dead hostd's session is no holder of the root.
         winner.kill9()
