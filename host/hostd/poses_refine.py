@@ -612,14 +612,30 @@ def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
 
 
 def _colmap_alone(dataset: Any, work: Path, threads: int, masks: str = "auto",
-                  background: tuple[Path, ...] = ()) -> tuple[Any, dict[str, Any]]:
-    from hostd.dataset import colmap_model
+                  background: tuple[Path, ...] = (), seed: int = 0) -> tuple[Any, dict[str, Any]]:
+    """COLMAP's own incremental mapping (the dataset's intrinsics, the focal length refined), made
+    repeatable as rig+colmap is: features extracted on one thread (image ids in file order), each
+    pair's RANSAC, the mapper and its triangulation seeded with `seed`, the mapper on one thread
+    (`threads` is the matcher's). The model with most registered views wins."""
+    import pycolmap
+
+    from hostd.dataset import colmap_features
 
     mask_path, mask_info = _write_masks(dataset, work / "masks", masks, background)
-    rec = colmap_model(dataset, work, threads, mask_path=mask_path, refine_focal_length=True)
-    if rec is None:
+    db = colmap_features(dataset, work, 1, mask_path=mask_path, match=False)
+    pycolmap.set_random_seed(seed)
+    matching, verification = _verification(threads, seed)
+    pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                              device=pycolmap.Device.cpu)
+    mapper = pycolmap.IncrementalPipelineOptions()
+    mapper.num_threads = mapper.mapper.num_threads = 1
+    mapper.random_seed = mapper.mapper.random_seed = mapper.triangulation.random_seed = seed
+    mapper.ba_refine_principal_point = mapper.ba_refine_extra_params = False
+    mapper.ba_refine_focal_length = True
+    models = pycolmap.incremental_mapping(db, dataset.folder, work, options=mapper)
+    if not models:
         raise RefineError("COLMAP made no model from the images (too few views or matches); kinematic poses kept")
-    return rec, {"matching": "exhaustive", **mask_info}
+    return max(models.values(), key=lambda m: m.num_reg_images()), {"matching": "exhaustive", **mask_info}
 
 
 WORK = ".poses_work"  # in the scan's folder, where a refine without a workdir keeps COLMAP's files
@@ -677,6 +693,11 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
     poses (as rig calibrate does, hostd.calibration.fit_rig) and move the one turn every camera
     shares against it into the principal point (`_principal_from_rig`, `_turn_into_principal`).
 
+    `rig_prior` (rig+colmap): "fitted" ends with an adjustment whose priors are the rig's model
+    fitted to the adjusted poses (`_fitted_rig_prior`; the report's `rig_prior` block says with
+    what sigma, or why the fit was refused and the kinematic priors stayed); "kinematic" leaves
+    the configured rig's centres (`prior_mm`) the only priors.
+
     `seed` seeds COLMAP's random sampling (the two-view checks' and the triangulation's RANSAC):
     the same input and seed give the same poses, whatever the threads (`threads` is the matcher's;
     the features are extracted and the solver runs on one, since more reorder their results)."""
@@ -722,7 +743,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
                 rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks, photos,
                                         principal_from_rig, seed, rig_prior)
             else:
-                rec, info = _colmap_alone(dataset, work, threads, masks, photos)
+                rec, info = _colmap_alone(dataset, work, threads, masks, photos, seed)
             report.update(info)
             found = {im.name: im for im in rec.images.values()
                      if im.has_pose and _observations(im) >= MIN_OBSERVATIONS and im.name in rig}

@@ -51,6 +51,8 @@ def test_rig_colmap_brings_the_hobby_rigs_poses_closer_to_the_truth(refined):
     report = refined["arcscan"]["refine"]
     assert report["method"] == "rig+colmap" and report["views"] == 48
     assert report["masks"] == "alpha"  # the simulated camera gives alpha
+    prior = report["rig_prior"]  # the last adjustment's priors: the rig fitted to the adjusted poses
+    assert prior["used"] is True and prior["sigma_mm"] == max(0.1, prior["fit_residual"]["centre_mm_median"]), prior
     assert report["registered"] >= 24
     assert report["reprojection_px"] < 1.0
     for where in ("truth", "truth_registered"):
@@ -128,6 +130,21 @@ def test_the_same_scan_and_seed_give_the_same_poses_whatever_the_threads(scan, r
     (scan / "again.json").unlink()
     assert [f["transform_matrix"] for f in again["frames"]] == [f["transform_matrix"] for f in refined["frames"]]
     assert again["fl_x"] == refined["fl_x"]
+
+
+def test_colmap_alone_gives_the_same_poses_for_the_same_seed_whatever_the_threads(tmp_path):
+    # COLMAP's own mapping, as rig+colmap: one extraction thread, seeded RANSAC and mapper, the
+    # mapper on one thread. Before, its images were numbered in the order their features came out.
+    folder = _synth(tmp_path / "scan", 24, "240x180")
+    # It registers 6 of these 24 views, some 16 deg off: the bounds let that through, since what is
+    # checked here is that two runs agree, not how good COLMAP alone is on so small a scan.
+    bounds = RefineBounds(min_registered_share=0.2, min_registered=5, max_rotation_change_deg=180.0,
+                          max_alignment_mm=1000.0)
+    first = refine(folder, "colmap", workdir=tmp_path / "w1", threads=1, bounds=bounds, seed=5)
+    second = refine(folder, "colmap", workdir=tmp_path / "w2", threads=2, bounds=bounds, seed=5)
+    assert first.registered == second.registered and len(first.registered) >= 5
+    assert all(np.array_equal(first.poses[k], second.poses[k]) for k in first.poses)
+    assert first.intrinsics == second.intrinsics
 
 
 def test_a_second_refine_never_replaces_the_file(scan, refined, capsys):
