@@ -36,6 +36,7 @@ from hostd.geometry import Limits
 from hostd.jobs import Job, JobStore
 from hostd.mqttclient import check_tls, new_client
 from hostd.pipeline import CPU_STAGES, ModelCatalogue, StageRunner
+from hostd.process import DataDirLock
 from hostd.rig import RigClient, RigError, RigSim
 from hostd import __version__
 from hostd.sequencer import JobControl, ScanSink, Sequencer
@@ -116,11 +117,16 @@ class Service:
         self.web = None  # hostd.web.WebServer when [http] listen is set
         self.failure: str | None = None  # why this hostd must stop (another took its API root)
         self.failed = threading.Event()
+        self._dir_lock = DataDirLock(self.data_dir)
 
     # ------------------------------------------------------------ life cycle
 
     def start(self) -> "Service":
         cfg = self.config
+        # First of all, before anything is written in the data dir: one hostd per data dir (two
+        # would share one job store and one broker folder).
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self._dir_lock.acquire()
         if not cfg.broker.embedded:
             # Before anything starts (rig-sim on the shared broker, radiance's model list): two
             # hostds on one job API root would both take every request and overwrite each
@@ -130,7 +136,6 @@ class Service:
                                 cfg.broker.password(), cfg.broker.tls_ca)
             if holder:
                 raise HostdError(holder)
-        self.data_dir.mkdir(parents=True, exist_ok=True)
         cfg.scans_dir.mkdir(parents=True, exist_ok=True)
         self._reap_stale_children()
         self.store = JobStore(cfg.jobs_db)
@@ -291,14 +296,12 @@ class Service:
 
     def _reap_stale_children(self) -> None:
         """A hostd killed with -9 leaves its broker and rig-sim behind; end them (only those,
-        by the pids it recorded) before starting new ones."""
+        by the pids it recorded) before starting new ones. The recorded hostd pid is not asked
+        about: this hostd holds the data dir's lock, so that one is gone (its pid may be
+        another process's by now)."""
         info = cfgmod.read_runtime(self.data_dir)
         if not info:
             return
-        pid = info.get("pid")
-        if isinstance(pid, int) and pid != os.getpid() and _alive(pid):
-            raise HostdError(f"another hostd (pid {pid}) is running on {self.data_dir}; stop it "
-                             "first or use another --data-dir")
         for child in info.get("children", []):
             if isinstance(child, int) and _alive(child) and _cmdline_has(child, ("mosquitto", "rig-sim")):
                 log.info("ending pid %d left behind by the previous hostd", child)
@@ -349,8 +352,9 @@ class Service:
         if self.store:
             _step("closing the job store", self.store.close)
         info = cfgmod.read_runtime(self.data_dir)
-        if info and info.get("pid") == os.getpid():
+        if info and info.get("pid") == os.getpid() and self._dir_lock.held:
             (self.data_dir / cfgmod.RUNTIME_FILE).unlink(missing_ok=True)
+        self._dir_lock.release()  # last: another hostd may start here from now on
         log.info("hostd stopped")
 
     # ------------------------------------------------------------ the two queues
