@@ -4,134 +4,23 @@ listener speaks only TLS, and hostd and the CLI get in with the credentials it p
 
 from __future__ import annotations
 
-import json
 import os
 import pwd
-import shutil
-import ssl
 import subprocess
-import sys
-import tempfile
-import threading
-from pathlib import Path
 
 import paho.mqtt.client as mqtt
-import pytest
-
-from hostd.broker import EmbeddedBroker, free_loopback_port
 from hostd.mqttclient import new_client
 
+from broker_fixtures import ARCSCAN, Client, broker_fixture, dropped, login_fixture
 from hostd_proc import HostdProc
 
-VENV_BIN = Path(sys.executable).parent
-ARCSCAN = str(VENV_BIN / "arcscan")
 RIGS = ["rig1", "rig2"]
 
 
-@pytest.fixture(scope="module")
-def locked():
-    """A broker from `arcscan broker init` (plain and TLS listeners on loopback), running."""
-    # Not under pytest's tmp folder: run as root, mosquitto drops to its own user, which must
-    # be able to enter every parent folder.
-    top = Path(tempfile.mkdtemp(prefix="arcscan-locked-"))
-    top.chmod(0o755)
-    plain, tls = free_loopback_port(), free_loopback_port()
-    out = subprocess.run(
-        [ARCSCAN, "broker", "init", str(top / "broker"), *sum((["--rig", r] for r in RIGS), []),
-         "--listen", f"127.0.0.1:{plain}", "--tls-listen", f"127.0.0.1:{tls}",
-         "--self-signed", "localhost,127.0.0.1", "--json"],
-        capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    info = json.loads(out.stdout)
-    broker = EmbeddedBroker(folder=top / "broker", port=plain, config=info["config"]).start()
-    info["plain_port"], info["tls_port"] = plain, tls
-    info["password"] = {u: Path(p).read_text().strip() for u, p in info["secrets"].items()}
-    yield info
-    broker.stop()
-    shutil.rmtree(top, ignore_errors=True)
-
-
-class Client:
-    """A paho client under one user that records what it receives and how it was answered."""
-
-    def __init__(self, port: int, user: str | None = None, password: str | None = None,
-                 tls_ca: str | None = None) -> None:
-        self.cond = threading.Condition()
-        self.messages: list[tuple[str, bytes]] = []
-        self.connack: str | None = None
-        self.c = new_client()
-        if user:
-            self.c.username_pw_set(user, password)
-        if tls_ca:
-            self.c.tls_set(ca_certs=tls_ca, cert_reqs=ssl.CERT_REQUIRED)
-        self.c.on_connect = self._on_connect
-        self.c.on_message = self._on_message
-        self.c.connect("127.0.0.1", port, keepalive=10)
-        self.c.loop_start()
-        with self.cond:
-            self.cond.wait_for(lambda: self.connack is not None, 5)
-
-    def _on_connect(self, c, userdata, flags, reason_code, properties) -> None:
-        with self.cond:
-            self.connack = str(reason_code)
-            self.cond.notify_all()
-            if reason_code.is_failure:
-                c.disconnect()
-
-    def _on_message(self, c, userdata, msg) -> None:
-        with self.cond:
-            self.messages.append((msg.topic, msg.payload))
-            self.cond.notify_all()
-
-    def subscribe(self, *topics: str) -> "Client":
-        done = threading.Event()
-        self.c.on_subscribe = lambda c, u, mid, rcs, p: done.set()
-        self.c.subscribe([(t, 1) for t in topics])
-        assert done.wait(5), "no SUBACK"
-        return self
-
-    def publish(self, topic: str, payload: bytes) -> None:
-        self.c.publish(topic, payload, qos=1).wait_for_publish(5)
-
-    def wait_for(self, topic: str, payload: bytes, timeout: float = 5.0) -> None:
-        with self.cond:
-            assert self.cond.wait_for(lambda: (topic, payload) in self.messages, timeout), \
-                f"{payload!r} never arrived on {topic}; got {self.messages}"
-
-    def close(self) -> None:
-        # DISCONNECT first: the network thread sends it and ends at once, instead of the
-        # loop_stop() waiting out its select timeout (a second per client).
-        self.c.disconnect()
-        self.c.loop_stop()
-
-
-@pytest.fixture
-def as_user(locked):
-    made: list[Client] = []
-
-    def make(user: str | None, password: str | None = None) -> Client:
-        client = Client(locked["plain_port"], user,
-                        locked["password"].get(user) if password is None and user else password)
-        made.append(client)
-        return client
-
-    yield make
-    for client in made:
-        client.close()
-
-
-def _dropped(forbidden_from: Client, topic: str, observer: Client, barrier_from: Client,
-             barrier_topic: str) -> bool:
-    """True when `forbidden_from`'s publish on `topic` never reaches `observer`.
-
-    The broker routes a QoS 1 publish before it acknowledges it, and keeps a subscriber's
-    messages in order: once a barrier published after that PUBACK has arrived, so would have
-    the forbidden message, had the broker let it through.
-    """
-    forbidden_from.publish(topic, b"forbidden")
-    barrier_from.publish(barrier_topic, b"barrier")
-    observer.wait_for(barrier_topic, b"barrier")
-    return (topic, b"forbidden") not in observer.messages
+# A broker from `arcscan broker init` (plain and TLS listeners on loopback), running.
+locked = broker_fixture("locked", "arcscan-locked-", *sum((["--rig", r] for r in RIGS), []),
+                        "--self-signed", "localhost,127.0.0.1", tls=True)
+as_user = login_fixture("locked")
 
 
 def test_anonymous_and_wrong_password_clients_are_refused(as_user):
@@ -152,10 +41,10 @@ def test_a_rig_reads_its_commands_and_writes_its_reports_only(as_user):
     hostd.publish("arcscan/v1/rig1/cmd", b"go")
     rig1.wait_for("arcscan/v1/rig1/cmd", b"go")
     # It cannot command another rig, speak for hostd, or read another rig's commands.
-    assert _dropped(rig1, "arcscan/v1/rig2/cmd", rig2, hostd, "arcscan/v1/rig2/cmd")
-    assert _dropped(rig1, "arcscan/v1/hostd/cmd", hostd, rig1, "arcscan/v1/rig1/state")
-    assert _dropped(rig1, "arcscan/v1/hostd/ack", hostd, rig1, "arcscan/v1/rig1/state")
-    assert _dropped(rig1, "arcscan/v1/rig2/state", hostd, rig1, "arcscan/v1/rig1/state")
+    assert dropped(rig1, "arcscan/v1/rig2/cmd", rig2, hostd, "arcscan/v1/rig2/cmd")
+    assert dropped(rig1, "arcscan/v1/hostd/cmd", hostd, rig1, "arcscan/v1/rig1/state")
+    assert dropped(rig1, "arcscan/v1/hostd/ack", hostd, rig1, "arcscan/v1/rig1/state")
+    assert dropped(rig1, "arcscan/v1/rig2/state", hostd, rig1, "arcscan/v1/rig1/state")
     hostd.publish("arcscan/v1/rig2/cmd", b"for rig2 only")
     hostd.publish("arcscan/v1/rig1/cmd", b"barrier")
     rig1.wait_for("arcscan/v1/rig1/cmd", b"barrier")
@@ -173,9 +62,9 @@ def test_the_operator_uses_the_job_api_and_cannot_speak_for_a_rig(as_user):
     op.wait_for("arcscan/v1/hostd/ack", b"ack")
     rig1.publish("arcscan/v1/rig1/state", b"seen by the operator")
     op.wait_for("arcscan/v1/rig1/state", b"seen by the operator")
-    assert _dropped(op, "arcscan/v1/rig1/state", hostd, op, "arcscan/v1/hostd/cmd")
-    assert _dropped(op, "arcscan/v1/rig1/cmd", rig1, hostd, "arcscan/v1/rig1/cmd")
-    assert _dropped(op, "arcscan/v1/hostd/ack", op, hostd, "arcscan/v1/hostd/ack")
+    assert dropped(op, "arcscan/v1/rig1/state", hostd, op, "arcscan/v1/hostd/cmd")
+    assert dropped(op, "arcscan/v1/rig1/cmd", rig1, hostd, "arcscan/v1/rig1/cmd")
+    assert dropped(op, "arcscan/v1/hostd/ack", op, hostd, "arcscan/v1/hostd/ack")
 
 
 def test_init_prints_the_certificates_sha1_for_a_rigs_broker_fp(locked):

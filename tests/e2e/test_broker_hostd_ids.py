@@ -6,56 +6,20 @@ credentials init printed (rig-sim logged in as its rig)."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
-import tempfile
 from pathlib import Path
 
-import pytest
-
 from hostd.api import ApiClient
-from hostd.broker import EmbeddedBroker, free_loopback_port
 from hostd.config import read_runtime
 
+from broker_fixtures import ARCSCAN, broker_fixture, dropped, login_fixture
 from hostd_proc import HostdProc, HostdWatch, wait_job
-from test_broker_auth import ARCSCAN, Client, _dropped
 
 
-@pytest.fixture(scope="module")
-def locked_ids():
-    """A broker from `broker init` with two hostd ids, each mapped to its own rig, running."""
-    # Not under pytest's tmp folder: run as root, mosquitto drops to its own user, which must
-    # be able to enter every parent folder.
-    top = Path(tempfile.mkdtemp(prefix="arcscan-locked-ids-"))
-    top.chmod(0o755)
-    port = free_loopback_port()
-    out = subprocess.run(
-        [ARCSCAN, "broker", "init", str(top / "broker"), "--rig", "rig1", "--rig", "rig2",
-         "--hostd", "a:rig1", "--hostd", "b:rig2", "--listen", f"127.0.0.1:{port}", "--json"],
-        capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    info = json.loads(out.stdout)
-    broker = EmbeddedBroker(folder=top / "broker", port=port, config=info["config"]).start()
-    info["port"] = port
-    info["password"] = {u: Path(p).read_text().strip() for u, p in info["secrets"].items()}
-    yield info
-    broker.stop()
-    shutil.rmtree(top, ignore_errors=True)
-
-
-@pytest.fixture
-def as_user(locked_ids):
-    made: list[Client] = []
-
-    def make(user: str) -> Client:
-        client = Client(locked_ids["port"], user, locked_ids["password"][user])
-        assert client.connack == "Success", (user, client.connack)
-        made.append(client)
-        return client
-
-    yield make
-    for client in made:
-        client.close()
+# A broker from `broker init` with two hostd ids, each mapped to its own rig, running.
+locked_ids = broker_fixture("locked_ids", "arcscan-locked-ids-", "--rig", "rig1", "--rig", "rig2",
+                            "--hostd", "a:rig1", "--hostd", "b:rig2")
+as_user = login_fixture("locked_ids")
 
 
 def test_init_writes_a_user_per_hostd_id_and_none_for_the_single_root(locked_ids):
@@ -84,9 +48,9 @@ def test_a_hostd_user_publishes_only_under_its_root_and_drives_only_its_rig(as_u
     # b's root, the single root, b's rig: dropped.
     for topic in ("arcscan/v1/hostd/b/ack", "arcscan/v1/hostd/b/status", "arcscan/v1/hostd/b/job/x",
                   "arcscan/v1/hostd/ack", "arcscan/v1/hostd/status"):
-        assert _dropped(a, topic, op, a, "arcscan/v1/hostd/a/ack"), topic
-    assert _dropped(a, "arcscan/v1/hostd/b/cmd", b, op, "arcscan/v1/hostd/b/cmd")
-    assert _dropped(a, "arcscan/v1/rig2/cmd", rig2, b, "arcscan/v1/rig2/cmd")
+        assert dropped(a, topic, op, a, "arcscan/v1/hostd/a/ack"), topic
+    assert dropped(a, "arcscan/v1/hostd/b/cmd", b, op, "arcscan/v1/hostd/b/cmd")
+    assert dropped(a, "arcscan/v1/rig2/cmd", rig2, b, "arcscan/v1/rig2/cmd")
     # Nor does it read b's requests or b's rig.
     rig2.publish("arcscan/v1/rig2/state", b"rig2 state")
     op.publish("arcscan/v1/hostd/b/cmd", b"for b only")
@@ -107,7 +71,7 @@ def test_the_operator_commands_both_hostds_and_reads_both_roots(as_user):
         hostd.publish(f"arcscan/v1/hostd/{name}/ack", name.encode())
         op.wait_for(f"arcscan/v1/hostd/{name}/ack", name.encode())
     # It asks; it never answers for a hostd.
-    assert _dropped(op, "arcscan/v1/hostd/a/ack", op, a, "arcscan/v1/hostd/a/ack")
+    assert dropped(op, "arcscan/v1/hostd/a/ack", op, a, "arcscan/v1/hostd/a/ack")
 
 
 class IdHostd(HostdProc):
@@ -122,7 +86,7 @@ class IdHostd(HostdProc):
 
 
 def test_a_hostd_with_id_a_serves_its_job_api_with_the_printed_credentials(locked_ids, tmp_path):
-    addr = f"127.0.0.1:{locked_ids['port']}"
+    addr = f"127.0.0.1:{locked_ids['plain_port']}"
     config = tmp_path / "hostd.toml"
     config.write_text(f'[hostd]\nid = "a"\n'
                       f'[broker]\nurl = "{addr}"\nusername = "hostd-a"\n'

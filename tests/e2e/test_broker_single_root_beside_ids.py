@@ -5,53 +5,13 @@ other's rig; the operator commands both."""
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
-import tempfile
-from pathlib import Path
-
-import pytest
-
-from hostd.broker import EmbeddedBroker, free_loopback_port
-
-from test_broker_auth import ARCSCAN, Client, _dropped
+from broker_fixtures import broker_fixture, dropped, login_fixture
 
 
-@pytest.fixture(scope="module")
-def locked_mixed():
-    # Not under pytest's tmp folder: run as root, mosquitto drops to its own user, which must
-    # be able to enter every parent folder.
-    top = Path(tempfile.mkdtemp(prefix="arcscan-locked-mixed-"))
-    top.chmod(0o755)
-    port = free_loopback_port()
-    out = subprocess.run(
-        [ARCSCAN, "broker", "init", str(top / "broker"), "--rig", "rig1", "--rig", "rig2",
-         "--hostd", "a:rig1", "--single-root-hostd", "rig2", "--listen", f"127.0.0.1:{port}",
-         "--json"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    info = json.loads(out.stdout)
-    broker = EmbeddedBroker(folder=top / "broker", port=port, config=info["config"]).start()
-    info["port"] = port
-    info["password"] = {u: Path(p).read_text().strip() for u, p in info["secrets"].items()}
-    yield info
-    broker.stop()
-    shutil.rmtree(top, ignore_errors=True)
-
-
-@pytest.fixture
-def as_user(locked_mixed):
-    made: list[Client] = []
-
-    def make(user: str) -> Client:
-        client = Client(locked_mixed["port"], user, locked_mixed["password"][user])
-        assert client.connack == "Success", (user, client.connack)
-        made.append(client)
-        return client
-
-    yield make
-    for client in made:
-        client.close()
+# A broker from `broker init` with hostd id a on rig1 and the single root's hostd on rig2.
+locked_mixed = broker_fixture("locked_mixed", "arcscan-locked-mixed-", "--rig", "rig1",
+                              "--rig", "rig2", "--hostd", "a:rig1", "--single-root-hostd", "rig2")
+as_user = login_fixture("locked_mixed")
 
 
 def test_init_writes_the_single_root_hostd_beside_the_ids(locked_mixed):
@@ -81,15 +41,15 @@ def test_the_single_root_hostd_and_an_id_hostd_keep_out_of_each_others_roots(as_
     # The single root's hostd on a's root, or on a's rig: dropped.
     for topic in ("arcscan/v1/hostd/a/ack", "arcscan/v1/hostd/a/status", "arcscan/v1/hostd/a/job/x",
                   "arcscan/v1/hostd/a/progress"):
-        assert _dropped(plain, topic, op, plain, "arcscan/v1/hostd/ack"), topic
-    assert _dropped(plain, "arcscan/v1/hostd/a/cmd", a, op, "arcscan/v1/hostd/a/cmd")
-    assert _dropped(plain, "arcscan/v1/rig1/cmd", rig1, a, "arcscan/v1/rig1/cmd")
+        assert dropped(plain, topic, op, plain, "arcscan/v1/hostd/ack"), topic
+    assert dropped(plain, "arcscan/v1/hostd/a/cmd", a, op, "arcscan/v1/hostd/a/cmd")
+    assert dropped(plain, "arcscan/v1/rig1/cmd", rig1, a, "arcscan/v1/rig1/cmd")
     # hostd-a on the single root, or on rig2: dropped.
     for topic in ("arcscan/v1/hostd/ack", "arcscan/v1/hostd/status", "arcscan/v1/hostd/job/x",
                   "arcscan/v1/hostd/progress"):
-        assert _dropped(a, topic, op, a, "arcscan/v1/hostd/a/ack"), topic
-    assert _dropped(a, "arcscan/v1/hostd/cmd", plain, op, "arcscan/v1/hostd/cmd")
-    assert _dropped(a, "arcscan/v1/rig2/cmd", rig2, plain, "arcscan/v1/rig2/cmd")
+        assert dropped(a, topic, op, a, "arcscan/v1/hostd/a/ack"), topic
+    assert dropped(a, "arcscan/v1/hostd/cmd", plain, op, "arcscan/v1/hostd/cmd")
+    assert dropped(a, "arcscan/v1/rig2/cmd", rig2, plain, "arcscan/v1/rig2/cmd")
     # Nor does either read the other's requests or the other's rig.
     rig1.publish("arcscan/v1/rig1/state", b"rig1 state")
     op.publish("arcscan/v1/hostd/a/cmd", b"for a only")
