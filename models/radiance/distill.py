@@ -76,7 +76,14 @@ class FitConfig:
     the teacher: the march fits on those, the feature volume is carved by them, while the colour
     polish reads every ray of the pool. The teacher is a rendering of the field, the export's
     costliest single step after the fit, and the march's 1000 x 1024 draws touch ~63 % of a
-    million rays anyway."""
+    million rays anyway.
+
+    mine_share: the share of each march batch drawn from the teacher rays that cross an outline
+    (hard_rays: some light, spread over more than mine_spread box sides) instead of uniformly. On
+    the demo gear's fresh field (3 held-out views at 160x120) the Raymarcher's loss sat on the
+    outline rays (7 % of the pixels: the teeth over the table, the table's rim over the backdrop),
+    where the march lands a little short or long; the rays spread wider than 0.06 are ~4 % of
+    the pixels and carry more than the whole net loss (README, Previews)."""
 
     iterations: int = 1000
     batch: int = 1024
@@ -99,6 +106,8 @@ class FitConfig:
     colour_batch: int = 8192
     colour_jitter: float = 0.005
     colour_in_fit: bool = True
+    mine_share: float = 0.25
+    mine_spread: float = 0.06
     seed: int = 0
     log_every: int = 50
 
@@ -107,6 +116,8 @@ class FitConfig:
             raise RadianceError(f"fit surface must be carved or density, got {self.surface!r}")
         if self.colour not in ("copy", "shared"):
             raise RadianceError(f"fit colour must be copy or shared, got {self.colour!r}")
+        if not 0.0 <= self.mine_share < 1.0:
+            raise RadianceError(f"fit mine_share must be in [0, 1), got {self.mine_share!r}")
 
 
 class _FastFieldPoints(nn.Module):
@@ -542,10 +553,11 @@ def fit_raymarcher(
             groups.append({"params": list(colour.parameters()), "lr": fit.colour_lr})
         opt = torch.optim.Adam(groups, fused=True)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.iterations, eta_min=fit.lr * 0.05)
+        draw = batch_draw(seen, k, scene, fit, gen)
         parts: dict[str, float] = {}
         t_start = time.monotonic()
         for step in range(1, fit.iterations + 1):
-            idx = torch.randint(0, k, (min(fit.batch, k),), generator=gen)
+            idx = draw(min(fit.batch, k))
             out = render_raymarcher(field, marcher, origins[idx], directions[idx], background,
                                     detach_point=colour is not None, blend=False)
             loss, parts = preview_loss(out, rgb[idx], seen[idx], scene, marcher.unit, fit)
@@ -573,6 +585,35 @@ def fit_raymarcher(
     finally:
         for p, w in zip(params, was):
             p.requires_grad_(w)
+
+
+def hard_rays(seen: "Teacher", scene: SceneBox, spread: float) -> Tensor:
+    """Indices of the teacher rays that lose some light (FRONT_OPACITY) and spread it over more
+    than `spread` box sides ([near, back], the window's stretch): the rays that cross an outline
+    (a tooth's edge over the table behind it, the table's rim over the backdrop), where the field
+    renders two surfaces or a soft one and a march that lands a little short or long reads
+    another colour."""
+    unit = float(max(scene.size))
+    wide = (seen.opacity > FRONT_OPACITY) & ((seen.back - seen.near) > spread * unit)
+    return torch.nonzero(wide).reshape(-1)
+
+
+def batch_draw(seen: "Teacher", k: int, scene: SceneBox, fit: FitConfig, gen: torch.Generator):
+    """The march fit's batch sampler over the k teacher rays: uniform, with fit.mine_share of
+    each batch drawn from hard_rays instead (none when there are none or mine_share is 0)."""
+    hard = hard_rays(seen, scene, fit.mine_spread) if fit.mine_share > 0 else torch.zeros(0, dtype=torch.int64)
+    if hard.shape[0]:
+        log.info("march fit: %d of %d teacher rays cross an outline; %.0f%% of each batch drawn from them",
+                 hard.shape[0], k, 100.0 * fit.mine_share)
+
+    def draw(n: int) -> Tensor:
+        n_hard = int(round(fit.mine_share * n)) if hard.shape[0] else 0
+        idx = torch.randint(0, k, (n - n_hard,), generator=gen)
+        if n_hard:
+            idx = torch.cat([idx, hard[torch.randint(0, hard.shape[0], (n_hard,), generator=gen)]])
+        return idx
+
+    return draw
 
 
 def polish_colour(
