@@ -118,6 +118,8 @@ class Service:
         self.failure: str | None = None  # why this hostd must stop (another took its API root)
         self.failed = threading.Event()
         self._dir_lock = DataDirLock(self.data_dir)
+        self._answering = threading.local()  # on the API's thread while a request is answered
+        self._wake_on_puback: set[int] = set()  # acks whose PUBACK wakes the workers (API thread)
 
     # ------------------------------------------------------------ life cycle
 
@@ -401,6 +403,9 @@ class Service:
             self._wake_runner()
 
     def _wake_runner(self) -> None:
+        if getattr(self._answering, "active", False):
+            self._answering.wake = True  # once the ack is out (_on_api_message)
+            return
         with self._wake:
             self._wake.notify_all()
 
@@ -435,12 +440,16 @@ class Service:
             answered.set()
 
         def on_disconnect(c, userdata, flags, reason_code, properties):
+            if self._wake_on_puback:  # no PUBACK may come now: the workers go on at once
+                self._wake_on_puback.clear()
+                self._wake_runner()
             if reason_code.is_failure and not self.stop_event.is_set():
                 self._check_taken_over(c, host, port, username, password, tls_ca)
 
         client.on_connect = on_connect
         client.on_disconnect = on_disconnect
         client.on_message = self._on_api_message
+        client.on_publish = self._on_api_publish
         client.connect_async(host, port, keepalive=self.config.broker.keepalive)
         client.loop_start()
         self.api = client
@@ -477,6 +486,27 @@ class Service:
         self.failed.set()
 
     def _on_api_message(self, client, userdata, msg) -> None:
+        # A started job wakes the workers only once the broker has its ack (its PUBACK): the
+        # job is committed already, and paho writes the ack only after this callback, so a
+        # worker taking the job at once (the store, the rig, the GIL) would hold the ack back.
+        self._answering.active, self._answering.wake = True, False
+        info = None
+        try:
+            info = self._answer(msg)
+        finally:
+            self._answering.active = False
+            if self._answering.wake:
+                if info is not None and info.rc == mqtt.MQTT_ERR_SUCCESS and not info.is_published():
+                    self._wake_on_puback.add(info.mid)
+                else:
+                    self._wake_runner()
+
+    def _on_api_publish(self, client, userdata, mid, reason_code, properties) -> None:
+        if mid in self._wake_on_puback:
+            self._wake_on_puback.discard(mid)
+            self._wake_runner()
+
+    def _answer(self, msg) -> mqtt.MQTTMessageInfo | None:
         rid, op = None, None
         try:
             request = decode_request(msg.payload)
@@ -485,8 +515,7 @@ class Service:
             if rid is not None and op in CHANGING_OPS and rid in self._answered:
                 # A redelivery (or a client's retry): the first answer again, nothing redone.
                 log.info("request %s (%s) seen before; acking it again", rid, op)
-                self._send_ack(self._answered[rid])
-                return
+                return self._send_ack(self._answered[rid])
             body = {"ok": True, **self.handle(request)}
         except ApiError as exc:
             log.warning("refused API request %r: %s", msg.payload[:200], exc)
@@ -507,11 +536,11 @@ class Service:
             self._answered[rid] = payload
             while len(self._answered) > REMEMBERED_ACKS:
                 self._answered.popitem(last=False)
-        self._send_ack(payload)
+        return self._send_ack(payload)
 
-    def _send_ack(self, payload: str) -> None:
+    def _send_ack(self, payload: str) -> mqtt.MQTTMessageInfo:
         assert self.api is not None
-        self.api.publish(self._topic("ack"), payload, qos=1)
+        return self.api.publish(self._topic("ack"), payload, qos=1)
 
     def handle(self, request: Any) -> dict[str, Any]:
         """Validate and carry out one API request; raises ApiError and then changes nothing."""
