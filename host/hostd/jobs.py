@@ -160,8 +160,32 @@ class FrameRow:
         return self.sha256 is not None
 
 
-def new_job_id() -> str:
-    return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + secrets.token_hex(2)
+class _JobIds:
+    """Job ids, `YYYYMMDD-HHMMSS-xxxx` (UTC, 4 random hex digits), never the same twice in one
+    process: two drawn in one second met 1 time in 65536 a pair, which a script's burst of
+    starts hits (100 in a second: 7 %), and the second start then failed on the store."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._second, self._drawn = "", set()
+
+    def new(self) -> str:
+        with self._lock:
+            while True:
+                second = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+                if second != self._second:
+                    self._second, self._drawn = second, set()
+                if len(self._drawn) < 0x10000:
+                    break
+                time.sleep(0.01)  # every id of this second is taken
+            while True:
+                job_id = f"{second}-{secrets.token_hex(2)}"
+                if job_id not in self._drawn:
+                    self._drawn.add(job_id)
+                    return job_id
+
+
+new_job_id = _JobIds().new
 
 
 def _disk_is_full(exc: BaseException) -> bool:
