@@ -3,7 +3,7 @@ hostd is pointed at the calibration fitted to scan A, against B's true poses and
 
 Usage: .venv/bin/python bench/calibrate_second_scan.py [--views 96] [--holdout 8] [--size 640x480]
        [--minutes 3 | --steps N] [--downscale 4] [--threads 2] [--model fast] [--out DIR] [--scan-a DIR]
-       [--intrinsics-from refine|camera-file] [--only ROWS] [--json FILE]
+       [--poses NAME] [--intrinsics-from refine|camera-file] [--only ROWS] [--json FILE]
 The simulated truth is the hobby error set against the nominal geometry, held fixed throughout:
 1. scan A: `arcscan synth --true-geometry hobby` with the nominal geometry, `arcscan poses refine`
    (`--intrinsics principal --out transforms_refined_principal.json`);
@@ -12,6 +12,8 @@ The simulated truth is the hobby error set against the nominal geometry, held fi
    --rig sim --camera DIR/camera.toml` (DIR/calibration.toml): the rig fitted to A's refined poses,
    the board's focal length and distortion, the refine's principal point moved by the camera turn
    the rig fit finds (`--intrinsics-from refine`, the default; `camera-file`: the board's alone);
+   `--poses NAME`: the refine of A to fit (`rig calibrate --poses NAME`, e.g. one A already has from
+   `poses refine --intrinsics principal-from-rig`), then no refine of A is run;
 3. scan B: the real `hostd run` (rig-sim, sim camera, `[sim] true_geometry = "hobby"`) with
    `[geometry] calibration = DIR/calibration.toml`, its own plan (hostd's planner, not synth's
    rings), so B's transforms.json holds the calibrated poses (backlash from each move's direction);
@@ -150,6 +152,9 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--scan-a", type=Path, default=None,
                    help="a hobby synth scan already refined (transforms_refined.json) to calibrate from, read only")
+    p.add_argument("--poses", default=None, metavar="NAME",
+                   help="scan A's refine to calibrate from (rig calibrate --poses NAME), already in --scan-a; "
+                        "default: run the two refines above and let rig calibrate pick")
     p.add_argument("--intrinsics-from", default="refine", choices=("refine", "camera-file"),
                    help="the calibration's lens: the refine's principal point on the board's lens (default), or the "
                         "board's lens alone")
@@ -169,9 +174,12 @@ def main() -> int:
     if not (scan_a / "transforms_true.json").is_file():
         assert arcscan(["synth", "--views", str(args.views), "--holdout", str(args.holdout), "--size", args.size,
                         "--out", str(scan_a), "--true-geometry", "hobby"]) == 0
-    if not (scan_a / "transforms_refined.json").is_file():
+    if args.poses is not None:
+        if Path(args.poses).name != args.poses or not (scan_a / args.poses).is_file():
+            raise SystemExit(f"--poses {args.poses}: no such refine in scan A {scan_a} (a file name in that folder)")
+    elif not (scan_a / "transforms_refined.json").is_file():
         assert arcscan(["poses", "refine", str(scan_a), "--threads", str(args.threads)]) == 0
-    if not (scan_a / REFINED_PRINCIPAL).is_file():
+    if args.poses is None and not (scan_a / REFINED_PRINCIPAL).is_file():
         assert arcscan(["poses", "refine", str(scan_a), "--threads", str(args.threads), "--intrinsics", "principal",
                         "--out", REFINED_PRINCIPAL]) == 0
     camera_file, calibration = work / "camera.toml", work / "calibration.toml"
@@ -179,7 +187,8 @@ def main() -> int:
         photos = [str(p) for p in _board_photos(work / "board")]
         assert arcscan(["camera", "calibrate", *photos, "--rig", "sim", "--out", str(camera_file)]) == 0
     if not calibration.is_file():
-        assert arcscan(["rig", "calibrate", str(scan_a), "--rig", "sim", "--camera", str(camera_file),
+        poses = ["--poses", args.poses] if args.poses else []
+        assert arcscan(["rig", "calibrate", str(scan_a), "--rig", "sim", "--camera", str(camera_file), *poses,
                         "--intrinsics-from", args.intrinsics_from, "--out", str(calibration)]) == 0
     timings["scan_a_and_calibration_s"] = time.monotonic() - t
     t = time.monotonic()
@@ -216,8 +225,9 @@ def main() -> int:
                      "step": ev.get("step"), "seconds": time.monotonic() - t, "load": os.getloadavg()[0]})
         print(f"{name}: {ev['psnr']:.2f} dB", file=sys.stderr, flush=True)
     cam = believed.intrinsics
-    print(f"scan B: {len(believed.frames)} views by hostd pointed at {calibration} (lens fl_x {cam.fl_x:.1f}, "
-          f"true {truth.intrinsics.fl_x:.1f}); trained "
+    print(f"scan B: {len(believed.frames)} views by hostd pointed at {calibration} (fitted to scan A's "
+          f"{args.poses or 'refine rig calibrate picked'}; lens fl_x {cam.fl_x:.1f} cx {cam.cx:.1f} cy {cam.cy:.1f}, "
+          f"true {truth.intrinsics.fl_x:.1f} {truth.intrinsics.cx:.1f} {truth.intrinsics.cy:.1f}); trained "
           f"{f'{args.steps} steps' if args.steps else f'{args.minutes:g} min'} at 1/{args.downscale} ({args.model}, "
           f"{args.threads} threads); load {load0:.1f} at the start")
     print(f"{'poses':<16}{'raw mm':>8}{'raw deg':>9}{'al. mm':>8}{'al. deg':>9}{'PSNR dB':>9}{'SSIM':>8}{'vs true':>9}"

@@ -3,10 +3,12 @@ on the true poses, the rig's kinematic poses, the refined ones (rig+colmap) and 
 the self-calibrated rig, as a table.
 
 Usage: .venv/bin/python bench/poses_training.py [--views 96] [--holdout 8] [--size 640x480]
-       [--minutes 2] [--downscale 4] [--threads 2] [--model fast] [--out DIR] [--json FILE]
+       [--minutes 2 | --steps N] [--downscale 4] [--threads 2] [--model fast] [--out DIR]
+       [--refine-args "ARGS"] [--refine-out NAME] [--json FILE]
 Synthesises the scan into DIR (reused when it is there) with `arcscan synth --true-geometry
-hobby`, refines it (`arcscan poses refine`, kept as DIR/scan/transforms_refined.json), fits the
-rig (`arcscan rig calibrate`) and writes the calibrated rig's poses with the true intrinsics (what
+hobby`, refines it (`arcscan poses refine` with --refine-args, kept as DIR/scan/NAME, default
+transforms_refined.json), fits the rig to that refine (`arcscan rig calibrate --poses NAME`) and
+writes the calibrated rig's poses with the true intrinsics (what
 `arcscan camera calibrate` gives, README Poses) as DIR/scan/transforms_calibrated.json, and the
 truth as DIR/scan/transforms_truth.json (transforms.json with the true poses and lens). Each pose
 set trains one field (`radiance train`, same seed and budget; a run already there is reused) and
@@ -18,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -82,12 +86,22 @@ def main() -> int:
     p.add_argument("--holdout", type=int, default=8)
     p.add_argument("--size", default="640x480")
     p.add_argument("--minutes", type=float, default=2.0)
+    p.add_argument("--steps", type=int, default=0,
+                   help="train each field this many steps instead of --minutes (the same work whatever the load)")
     p.add_argument("--downscale", type=int, default=4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--model", default="fast")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--refine-args", default="", metavar="ARGS",
+                   help='more options for arcscan poses refine, one string (e.g. "--intrinsics principal-from-rig")')
+    p.add_argument("--refine-out", default="transforms_refined.json", metavar="NAME",
+                   help="the refine's file in the scan folder (default transforms_refined.json); rig calibrate fits it")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
+    refine_args = shlex.split(args.refine_args)
+    if args.steps < 0:
+        p.error(f"--steps must be 0 (use --minutes) or more, got {args.steps}")
+    load0 = os.getloadavg()[0]
     work = args.out or Path(tempfile.mkdtemp(prefix="poses_training_"))
     scan = work / "scan"
     timings: dict[str, float] = {}
@@ -96,39 +110,43 @@ def main() -> int:
         assert arcscan(["synth", "--views", str(args.views), "--holdout", str(args.holdout), "--size", args.size,
                         "--out", str(scan), "--true-geometry", "hobby"]) == 0
         timings["synth_s"] = time.monotonic() - t
-    if not (scan / "transforms_refined.json").is_file():
+    if not (scan / args.refine_out).is_file():
         t = time.monotonic()
-        assert arcscan(["poses", "refine", str(scan), "--threads", str(args.threads)]) == 0
+        assert arcscan(["poses", "refine", str(scan), "--threads", str(args.threads), *refine_args,
+                        "--out", args.refine_out]) == 0
         timings["refine_s"] = time.monotonic() - t
     geometry = work / "geometry_calibrated.toml"
     if not geometry.is_file():
-        assert arcscan(["rig", "calibrate", str(scan), "--out", str(geometry)]) == 0
+        assert arcscan(["rig", "calibrate", str(scan), "--poses", args.refine_out, "--out", str(geometry)]) == 0
     truth = _poses(scan / "transforms_true.json")
     # transforms_true.json's arcscan block has no scene box: the truth goes into a copy of transforms.json.
     _variant(scan, "transforms_truth.json", truth, true_intrinsics=True)
     _variant(scan, "transforms_calibrated.json", _calibrated_poses(scan, geometry), true_intrinsics=True)
     rows = []
     for name, file in (("true", "transforms_truth.json"), ("rig", "transforms.json"),
-                       ("rig+colmap", "transforms_refined.json"), ("calibrated rig", "transforms_calibrated.json")):
+                       ("rig+colmap", args.refine_out), ("calibrated rig", "transforms_calibrated.json")):
         t = time.monotonic()
         ev = _train_eval(scan / file, work / "runs" / name.replace(" ", "_").replace("+", "_"), args)
         err = pose_error(_poses(scan / file), truth)["aligned"]
         rows.append({"poses": name, "file": file, "psnr": ev["psnr"], "ssim": ev["ssim"], "n_views": ev.get("n_views"),
                      "aligned_centre_mm": err["centre_mm"]["median"], "aligned_rotation_deg": err["rotation_deg"]["median"],
-                     "seconds": time.monotonic() - t})
+                     "step": ev.get("step"), "seconds": time.monotonic() - t, "load": os.getloadavg()[0]})
         print(f"{name}: {ev['psnr']:.2f} dB", file=sys.stderr, flush=True)
     true_psnr, rig_psnr = rows[0]["psnr"], rows[1]["psnr"]
     x = true_psnr - rig_psnr
-    print(f"held-out PSNR, {args.views} views + {args.holdout} held out at {args.size}, trained {args.minutes:g} min "
-          f"at 1/{args.downscale} ({args.model}, {args.threads} threads)")
-    print(f"{'poses':<16}{'al. mm':>9}{'al. deg':>9}{'PSNR dB':>9}{'SSIM':>8}{'vs true':>9}{'of X':>8}")
+    budget = f"{args.steps} steps" if args.steps else f"{args.minutes:g} min"
+    print(f"held-out PSNR, {args.views} views + {args.holdout} held out at {args.size}, trained {budget} "
+          f"at 1/{args.downscale} ({args.model}, {args.threads} threads); refine: arcscan poses refine "
+          f"{shlex.join(refine_args + ['--out', args.refine_out])}; load {load0:.1f} at the start")
+    print(f"{'poses':<16}{'al. mm':>9}{'al. deg':>9}{'PSNR dB':>9}{'SSIM':>8}{'vs true':>9}{'of X':>8}{'steps':>7}"
+          f"{'load':>6}")
     for r in rows:
         share = "" if r["poses"] in ("true", "rig") or x <= 0 else f"{100 * (r['psnr'] - rig_psnr) / x:.0f} %"
         print(f"{r['poses']:<16}{r['aligned_centre_mm']:>9.2f}{r['aligned_rotation_deg']:>9.3f}{r['psnr']:>9.2f}"
-              f"{r['ssim']:>8.3f}{r['psnr'] - true_psnr:>+9.2f}{share:>8}")
+              f"{r['ssim']:>8.3f}{r['psnr'] - true_psnr:>+9.2f}{share:>8}{r['step'] or 0:>7}{r['load']:>6.1f}")
     print(f"X (true - rig) = {x:.2f} dB; work folder {work}")
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "x_db": x, "timings": timings, "args": {
+        args.json.write_text(json.dumps({"rows": rows, "x_db": x, "timings": timings, "load_start": load0, "args": {
             k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}, indent=1))
     return 0
 
