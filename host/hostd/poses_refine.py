@@ -50,6 +50,19 @@ MIN_OBSERVATIONS = 15  # triangulated points a view needs to count as registered
 # poses, _fitted_rig_prior) or "kinematic" (the configured rig's centres only, prior_mm).
 RIG_PRIORS = ("fitted", "kinematic")
 RIG_PRIOR_MIN_MM = 0.1  # the fitted prior's sigma is never tighter than this
+# --principal-from-rig moves the principal point only when the rig's model fits the refined poses
+# this well (median over the registered views, the fit's residual, `_principal_from_rig`). The turn
+# it moves is some 0.3 deg, found from the model's camera looking along the arc's radius, so a
+# model that misses the poses by a good part of that cannot tell the turn from its own misfit: the
+# cup (82 of 96 views on 19-154 points each, every ring bent 2-3 mm) fitted with 2.38 mm and 0.50
+# deg, found a 0.84 deg turn at 14 sigma and put the principal point 11 px from the truth, so the
+# turn's sigma does not tell a poor fit (the fit's sigma takes the model as right). tg96 fitted
+# with 0.058 mm / 0.023 deg (0.58 mm / 0.059 deg with the kinematic prior) and the gear with the
+# second error set with 0.118 mm / 0.031 deg, each principal point within 0.1 px of the truth
+# (326.05, 235.97 for 326, 236; 315.03, 242.93 for 315, 243). The bounds sit between: 0.1 deg is
+# the rotation target itself, 1 mm twice the centres' target.
+PRINCIPAL_MAX_FIT_DEG = 0.1
+PRINCIPAL_MAX_FIT_MM = 1.0
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
@@ -564,7 +577,8 @@ def _principal_from_rig(dataset: Any, poses: dict[str, np.ndarray], registered: 
     the report's words. A camera really turned on its mount is then taken for a principal point
     (the images cannot tell, and a field trained on either sees the same rays). Where the rig fit
     is refused (no capture order, too few views, degenerate coverage) nothing changes and the
-    report says why."""
+    report says why; so it is where the model fits the poses worse than PRINCIPAL_MAX_FIT_MM or
+    PRINCIPAL_MAX_FIT_DEG (the report then gives the turn found, its sigma and the fit's residual)."""
     from dataclasses import replace
 
     from hostd.calibration import CalibrationError, _rot, fit_rig, unturned_principal_point
@@ -578,6 +592,19 @@ def _principal_from_rig(dataset: Any, poses: dict[str, np.ndarray], registered: 
     except (CalibrationError, GeometryError) as exc:
         return {"used": False, "why": str(exc)}
     turn = np.asarray(cal.report["camera_mount_rotvec"], dtype=np.float64)
+    residual = cal.report["residual"]
+    found = {"turn_deg": [float(v) for v in np.degrees(turn)],
+             "turn_sigma_deg": [float(v) for v in np.degrees(cal.report["camera_mount_sigma"])],
+             "rig_residual": residual,
+             "bound": {"centre_mm_median": PRINCIPAL_MAX_FIT_MM, "rotation_deg_median": PRINCIPAL_MAX_FIT_DEG}}
+    over = [f"{mm:.2f} mm (bound {PRINCIPAL_MAX_FIT_MM} mm)" for mm in [residual["centre_mm_median"]]
+            if not mm <= PRINCIPAL_MAX_FIT_MM]
+    over += [f"{deg:.3f} deg (bound {PRINCIPAL_MAX_FIT_DEG} deg)" for deg in [residual["rotation_deg_median"]]
+             if not deg <= PRINCIPAL_MAX_FIT_DEG]
+    if over:
+        return {"used": False, "why": f"the rig's model fits the refined poses with {' and '.join(over)}, "
+                                      "too poorly to tell the cameras' shared turn from its own misfit; "
+                                      "the principal point stays", **found}
     camera = replace(dataset.intrinsics, **fitted)
     cx, cy = unturned_principal_point(turn, camera)
     back = _rot(turn).T
@@ -586,9 +613,7 @@ def _principal_from_rig(dataset: Any, poses: dict[str, np.ndarray], registered: 
         poses[k][:3, :3] = poses[k][:3, :3] @ back
     before = {"cx": float(camera.cx), "cy": float(camera.cy)}
     fitted.update(cx=cx, cy=cy)
-    return {"used": True, "turn_deg": [float(v) for v in np.degrees(turn)],
-            "turn_sigma_deg": [float(v) for v in np.degrees(cal.report["camera_mount_sigma"])],
-            "principal_before": before, "rig_residual": cal.report["residual"]}
+    return {"used": True, **found, "principal_before": before}
 
 
 def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:

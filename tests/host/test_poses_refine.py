@@ -211,8 +211,9 @@ def test_bad_bounds_and_methods_are_named():
 
 def test_a_scan_of_over_64_views_is_matched_with_each_views_nearest_and_refined(tmp_path):
     folder = _synth(tmp_path / "wide", 72, "240x180")
-    # Measured: 36 of 72 registered, aligned rotation error of those 1.36 -> 0.90 deg. With the
-    # principal point from the rig too (the rig's fit on the registered views, one more adjustment).
+    # Measured: 36 of 72 registered, aligned rotation error of those 1.36 -> 0.90 deg. Asked for
+    # the principal point from the rig too: on a refine this poor the rig's model fits the poses
+    # with 1.97 mm and 0.28 deg, past the bounds, so the principal point stays where it was.
     result = refine(folder, bounds=RefineBounds(min_registered_share=0.4), principal_from_rig=True)
     report = result.report
     assert report["matching"] == "16 nearest views"
@@ -220,9 +221,9 @@ def test_a_scan_of_over_64_views_is_matched_with_each_views_nearest_and_refined(
     before, after = report["truth_registered"]["before"]["aligned"], report["truth_registered"]["after"]["aligned"]
     assert after["rotation_deg"]["median"] < 0.8 * before["rotation_deg"]["median"]
     turn = report["principal_from_rig"]
-    assert turn["used"] is True, turn
-    # The principal point moved by the turn taken out of the poses, within a few pixels of the
-    # image centre (the hobby lens's is 2.25, -1.5 px off it at 240x180).
-    assert set(result.intrinsics) == {"fl_x", "fl_y", "cx", "cy"}
-    assert abs(result.intrinsics["cx"] - 120) < 6 and abs(result.intrinsics["cy"] - 90) < 6, result.intrinsics
+    assert turn["used"] is False and "too poorly" in turn["why"], turn
+    fit = turn["rig_residual"]
+    assert fit["centre_mm_median"] > turn["bound"]["centre_mm_median"] or \
+        fit["rotation_deg_median"] > turn["bound"]["rotation_deg_median"], turn
+    assert set(result.intrinsics) == {"fl_x", "fl_y"}  # the focal refine's camera, its principal point held
     assert not (folder / "transforms_refined.json").exists()  # refine() itself writes nothing

@@ -72,3 +72,43 @@ def test_without_the_rig_fit_nothing_changes_and_the_report_says_why(scan: Path)
     bare = SimpleNamespace(meta={}, frames=ds.frames, intrinsics=ds.intrinsics)
     info = _principal_from_rig(bare, poses, sorted(refined), fitted)
     assert info == {"used": False, "why": "the dataset records no rig geometry (arcscan.geometry)"}
+
+
+def test_a_rig_fit_too_poor_to_carry_the_turn_leaves_the_principal_point_and_says_why(scan: Path) -> None:
+    """The cup's refine: every ring bent a few mm and turned a fraction of a degree its own way
+    (few points, the whole model bent). The rig's model misses those poses by more than the bound,
+    so the turn it finds is not taken for the principal point's."""
+    ds = load_dataset(scan, check_images=False)
+    refined = {f.file_path: f.transform_matrix for f in load_dataset(scan, check_images=False,
+                                                                     name="transforms_refined.json").frames}
+    rng = np.random.default_rng(7)
+    bends = {}
+    bent = {}
+    for frame in ds.frames:
+        ring = round(float(frame.arcscan["arc"]), 3)
+        if ring not in bends:  # one rigid bend a ring: 2.5 mm, 0.6 deg, each ring its own way
+            axis = rng.normal(size=3)
+            shift = rng.normal(size=3)
+            bends[ring] = (Rotation.from_rotvec(np.radians(0.6) * axis / np.linalg.norm(axis)).as_matrix(),
+                           0.0025 * shift / np.linalg.norm(shift))
+        rot, shift = bends[ring]
+        m = refined[frame.file_path].copy()
+        m[:3, :3] = rot @ m[:3, :3]
+        m[:3, 3] = rot @ m[:3, 3] + shift
+        bent[frame.file_path] = m
+    assert len(bends) >= 3
+    poses, fitted = dict(bent), {}
+    info = _principal_from_rig(ds, poses, sorted(bent), fitted)
+    assert info["used"] is False, info
+    assert "too poorly" in info["why"] and "the principal point stays" in info["why"], info["why"]
+    residual = info["rig_residual"]
+    assert (residual["centre_mm_median"] > info["bound"]["centre_mm_median"]
+            or residual["rotation_deg_median"] > info["bound"]["rotation_deg_median"]), info
+    assert len(info["turn_deg"]) == 3 and len(info["turn_sigma_deg"]) == 3  # what was found, for the record
+    assert fitted == {} and all(poses[k] is bent[k] for k in bent)  # the focal refine's poses and camera stay
+    assert json.dumps(info)
+    # The same poses unbent pass the bound (the first test moves them).
+    info = _principal_from_rig(ds, dict(refined), sorted(refined), {})
+    assert info["used"] is True
+    assert info["rig_residual"]["centre_mm_median"] <= info["bound"]["centre_mm_median"]
+    assert info["rig_residual"]["rotation_deg_median"] <= info["bound"]["rotation_deg_median"]
