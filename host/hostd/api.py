@@ -265,7 +265,8 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
                        f"got {shown(fit)}")
     if "poses_intrinsics" in value and poses == "rig":
         raise ApiError("E_FIELD", f"{where}.poses_intrinsics needs a poses stage ({where}.poses colmap or rig+colmap)")
-    if fit != "focal" and poses != "rig":  # left out for the default, so a job reads as before
+    # Left out for "focal": a record without the key was written when that was the default.
+    if fit != "focal" and poses != "rig":
         out["poses_intrinsics"] = fit
     return out
 

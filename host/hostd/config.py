@@ -224,9 +224,10 @@ class PipelineConfig:
     # them ("rig+colmap", "colmap"; arcscan poses refine); a refused refinement keeps the rig's.
     poses: str = "rig"
     # What the poses stage fits of the camera (arcscan poses refine --intrinsics): "focal",
-    # "principal" (the principal point too), or "principal-from-rig" (the focal length, and the
-    # principal point from the rig's model fitted to the refined poses); rig+colmap only.
-    poses_intrinsics: str = "focal"
+    # "principal" (the principal point too), or "principal-from-rig" (the default: the focal
+    # length, and the principal point from the rig's model fitted to the refined poses); rig+colmap
+    # only. A job record without the key was written when "focal" was the default and reads so.
+    poses_intrinsics: str = "principal-from-rig"
 
 
 # onnxruntime intra-op threads a preview session may have (config key and web.preview alike).

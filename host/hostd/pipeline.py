@@ -101,7 +101,7 @@ class StageRunner:
             fit = training.get("poses_intrinsics", "focal")
             return [self.python, "-m", "hostd.cli", "poses", "refine", str(job.scan_dir),
                     "--method", training["poses"], "--out", refined_name(training["poses"], fit), "--json",
-                    "--workdir", str(poses_workdir(job)), *(["--intrinsics", fit] if fit != "focal" else []),
+                    "--workdir", str(poses_workdir(job)), "--intrinsics", fit,
                     *threads]
         if stage == "train":
             budget = (["--steps", str(training["steps"])] if "steps" in training

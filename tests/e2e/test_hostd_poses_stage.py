@@ -1,6 +1,6 @@
 """The poses stage: a job configured with `[pipeline] poses = "rig+colmap"` refines its scan's poses
 (arcscan poses refine, a child process) between the capture and the training, keeps the report
-in its record and trains on transforms_refined.json. The real `hostd run` with its rig-sim and the
+in its record and trains on transforms_refined_principal-from-rig.json (the default camera fit). The real `hostd run` with its rig-sim and the
 sim camera of the imperfect hobby rig, 30 views at 320x240, two training steps. (A refused
 refinement, the stage skipped and the training on the rig's poses: tests/host/test_poses_stage.py.)"""
 
@@ -54,13 +54,14 @@ def test_a_poses_stage_refines_the_scan_before_training_and_the_training_uses_it
         poses = _stage(record, "poses")
         assert poses["state"] == "done" and poses["error"] is None
         result = poses["result"]
-        assert result["method"] == "rig+colmap" and result["poses"] == "transforms_refined.json"
+        assert result["method"] == "rig+colmap" and result["poses"] == "transforms_refined_principal-from-rig.json"
+        assert record["request"]["train"]["poses_intrinsics"] == "principal-from-rig"
         assert 15 <= result["registered"] <= result["views"] == 30
         truth = result["truth_registered"]  # the sim's true poses: refined is nearer
         assert truth["after"]["aligned_rotation_deg"] < truth["before"]["aligned_rotation_deg"]
         scan = Path(record["scan_dir"])
-        assert (scan / "transforms_refined.json").is_file()
-        assert f"--data {scan / 'transforms_refined.json'} " in _train_command(data, job)
+        assert (scan / "transforms_refined_principal-from-rig.json").is_file()
+        assert f"--data {scan / 'transforms_refined_principal-from-rig.json'} " in _train_command(data, job)
 
         ended = [b["state"] for n, b in watch.messages if n == "progress" and b["stage"] == "poses"]
         assert ended[0] == "running" and ended[-1] == "done"

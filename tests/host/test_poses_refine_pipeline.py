@@ -69,3 +69,17 @@ def test_scan_start_takes_poses_intrinsics_principal_from_rig(capsys) -> None:
     assert "invalid choice: 'rig'" in capsys.readouterr().err
     args = build_parser().parse_args(["poses", "refine", "scan", "--intrinsics", FIT, "--seed", "3"])
     assert (args.intrinsics, args.seed) == (FIT, 3)
+
+
+def test_principal_from_rig_is_the_default_and_a_record_without_the_key_is_a_focal_fits(tmp_path: Path) -> None:
+    assert PipelineConfig().poses_intrinsics == FIT
+    training = resolve_training({"poses": "rig+colmap"}, PipelineConfig(), CATALOGUE)
+    assert training["poses_intrinsics"] == FIT  # in the record, so the record says which fit it was
+    cmd = _command(tmp_path / "new", training)
+    assert cmd[cmd.index("--intrinsics") + 1] == FIT and cmd[cmd.index("--out") + 1] == refined_name("rig+colmap", FIT)
+    # A job recorded before (no key) is the focal fit's, with its file, and says so to the refine,
+    # whose own default is now principal-from-rig.
+    old = _command(tmp_path / "old", {k: v for k, v in training.items() if k != "poses_intrinsics"})
+    assert old[old.index("--intrinsics") + 1] == "focal" and old[old.index("--out") + 1] == "transforms_refined.json"
+    assert build_parser().parse_args(["poses", "refine", "scan"]).intrinsics == FIT
+    assert build_parser().parse_args(old[old.index("poses"):]).intrinsics == "focal"

@@ -56,7 +56,8 @@ def test_the_poses_stage_records_which_masks_and_the_models_summary_and_the_reco
     assert info["masks"] == "background" and info["mask_model"]["rings"] >= 2
     _refined(scan, info)
     store = JobStore(tmp_path / "jobs.sqlite")
-    training = resolve_training({"steps": 1, "poses": "rig+colmap"}, PipelineConfig(), {"fast": {"options": {}}})
+    training = resolve_training({"steps": 1, "poses": "rig+colmap", "poses_intrinsics": "focal"}, PipelineConfig(),
+                                {"fast": {"options": {}}})
     job = store.create("scan", {"train": training}, scan, [], stages=stages_for(training), run_dir=tmp_path / "run")
     store.stage_start(job.id, "capture")
     store.stage_end(job.id, "capture", "done", result={"frames": 24})

@@ -26,7 +26,7 @@ CATALOGUE = {"fast": {"options": {}}}
 
 def _job(tmp_path: Path, scan: Path, poses: str = "rig+colmap"):
     store = JobStore(tmp_path / "jobs.sqlite")
-    training = resolve_training({"steps": 1, "poses": poses}, PipelineConfig(), CATALOGUE)
+    training = resolve_training({"steps": 1, "poses": poses, "poses_intrinsics": "focal"}, PipelineConfig(), CATALOGUE)
     job = store.create("scan", {"train": training}, scan, [], stages=stages_for(training), run_dir=tmp_path / "run")
     store.stage_start(job.id, "capture")
     store.stage_end(job.id, "capture", "done", result={"frames": 12})

@@ -58,8 +58,12 @@ def test_poses_intrinsics_is_checked_at_the_request_and_the_config_and_reaches_t
     defaults = load(path, tmp_path).pipeline
     training = resolve_training({}, defaults, CATALOGUE)
     assert training["poses_intrinsics"] == "principal"
-    # The default is left out of the record (a job reads as before), and so is a fit without a stage.
-    assert "poses_intrinsics" not in resolve_training({"poses": "rig+colmap"}, PipelineConfig(), CATALOGUE)
+    # The default, principal-from-rig, is in the record (a record without the key is a focal fit's,
+    # the default before it); a fit without a stage is left out.
+    assert resolve_training({"poses": "rig+colmap"}, PipelineConfig(), CATALOGUE)["poses_intrinsics"] == \
+        "principal-from-rig"
+    assert "poses_intrinsics" not in resolve_training({"poses": "rig+colmap", "poses_intrinsics": "focal"},
+                                                      PipelineConfig(), CATALOGUE)
     assert "poses_intrinsics" not in resolve_training({"poses": "rig"}, defaults, CATALOGUE)
     store, job = _job(tmp_path, tmp_path / "scan", training)
     cmd = StageRunner(PipelineConfig(threads=1), store, tmp_path / "logs").command(job, "poses")
@@ -67,9 +71,11 @@ def test_poses_intrinsics_is_checked_at_the_request_and_the_config_and_reaches_t
     assert cmd[cmd.index("--out") + 1] == "transforms_refined_principal.json"  # not the focal fit's file
     assert cmd[cmd.index("--workdir") + 1] == str(tmp_path / "run" / "poses-colmap")
     focal = StageRunner(PipelineConfig(threads=1), store, tmp_path / "logs").command(
-        _job(tmp_path / "f", tmp_path / "scan", resolve_training({"poses": "rig+colmap"}, PipelineConfig(), CATALOGUE))[1],
+        _job(tmp_path / "f", tmp_path / "scan", resolve_training({"poses": "rig+colmap", "poses_intrinsics": "focal"},
+                                                                 PipelineConfig(), CATALOGUE))[1],
         "poses")
-    assert "--intrinsics" not in focal and focal[focal.index("--out") + 1] == "transforms_refined.json"
+    assert focal[focal.index("--intrinsics") + 1] == "focal"  # said, since the refine's own default is not
+    assert focal[focal.index("--out") + 1] == "transforms_refined.json"
 
 
 def test_a_killed_stages_working_files_are_cleared_at_its_next_start_and_gone_after_it(

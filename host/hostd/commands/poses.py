@@ -60,9 +60,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="refuse if the aligned centres are further than this from the rig's, median (default 30)")
     refine.add_argument("--max-reprojection", type=float, default=2.0, metavar="PX",
                         help="refuse above this mean reprojection error (default 2)")
-    refine.add_argument("--intrinsics", choices=("focal", "principal", "principal-from-rig"), default="focal",
-                        help="rig+colmap: fit the focal length (default), or the principal point too, or the focal "
-                             "length and the principal point from the rig's model (as --principal-from-rig)")
+    refine.add_argument("--intrinsics", choices=("focal", "principal", "principal-from-rig"),
+                        default="principal-from-rig",
+                        help="rig+colmap: the focal length and the principal point from the rig's model (default; "
+                             "as --principal-from-rig), the focal length alone, or the principal point too")
     refine.add_argument("--masks", choices=("auto", "alpha", "background", "none"), default="auto",
                         help="where features may be: the dataset's alpha images, a background model (per arc ring, "
                              "what stays the same while the table turns is the room), or the whole image; auto "
