@@ -82,7 +82,7 @@ class FitConfig:
     (hard_rays: some light, spread over more than mine_spread box sides) instead of uniformly. On
     the demo gear's fresh field (3 held-out views at 160x120) the Raymarcher's loss sat on the
     outline rays (7 % of the pixels: the teeth over the table, the table's rim over the backdrop),
-    where the march lands a little short or long; the rays spread wider than 0.06 are ~4 % of
+    where the march lands a little short or long; the rays spread wider than 0.06 are ~8 % of
     the pixels and carry more than the whole net loss (README, Previews)."""
 
     iterations: int = 1000
