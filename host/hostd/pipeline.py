@@ -341,7 +341,8 @@ def training_data(job: Job) -> Path:
 def poses_summary(report: dict[str, Any]) -> dict[str, Any]:
     """What a job record keeps of `poses refine --json`'s report (not the per-frame rows)."""
     out = {k: report[k] for k in ("method", "views", "registered", "reprojection_px", "change", "alignment",
-                                  "intrinsics", "masks", "mask_model") if k in report}
+                                  "intrinsics", "masks", "mask_model", "rig_prior", "principal_from_rig")
+           if k in report}
     out["poses"] = Path(report["written"]).name
     for where in ("truth", "truth_registered"):  # the simulated rig's error, medians
         if "after" in report.get(where, {}):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from hostd.api import validate_message
 from hostd.errors import HostdError
 
 from hostd_proc import TEST_PIPELINE, HostdProc, HostdWatch, _toml_value, wait_job
@@ -57,6 +58,11 @@ def test_a_poses_stage_refines_the_scan_before_training_and_the_training_uses_it
         assert result["method"] == "rig+colmap" and result["poses"] == "transforms_refined_principal-from-rig.json"
         assert record["request"]["train"]["poses_intrinsics"] == "principal-from-rig"
         assert 15 <= result["registered"] <= result["views"] == 30
+        # The report's last priors and the principal point's move (or why not), in a valid record.
+        assert isinstance(result["rig_prior"]["used"], bool) and isinstance(result["principal_from_rig"]["used"], bool)
+        assert result["rig_prior"]["used"] or result["rig_prior"]["why"]
+        assert result["principal_from_rig"]["used"] or result["principal_from_rig"]["why"]
+        validate_message(f"job/{job}", record)
         truth = result["truth_registered"]  # the sim's true poses: refined is nearer
         assert truth["after"]["aligned_rotation_deg"] < truth["before"]["aligned_rotation_deg"]
         scan = Path(record["scan_dir"])

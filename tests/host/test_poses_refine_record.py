@@ -81,3 +81,47 @@ def test_alpha_and_a_fallback_to_none_are_recorded_as_the_report_says() -> None:
     fallback = poses_summary({**base, "masks": "none", "mask_model": "no alpha images and no arc ring of 3 views"})
     assert (fallback["masks"], fallback["mask_model"]) == ("none", "no alpha images and no arc ring of 3 views")
     assert "masks" not in poses_summary(base)  # an older report without the key keeps the record as it was
+
+
+def test_the_poses_stage_records_the_rig_prior_and_the_principal_points_move_or_why_not(
+        tmp_path: Path, bare_scan: Path) -> None:
+    """The stage's result carries the report's `rig_prior` block (the fitted rig's sigma and fit, or
+    why it was refused) and `principal_from_rig` (the turn moved, or why not), and the record with
+    either is valid; a wrong shape is not."""
+    scan = tmp_path / "scan"
+    shutil.copytree(bare_scan, scan)
+    fitted = {"used": True, "sigma_mm": 0.405, "fit_residual": {"centre_mm_median": 0.405, "rotation_deg_median": 0.045},
+              "model_to_adjusted_mm": {"median": 0.405, "p90": 1.2, "max": 6.8}}
+    refused = {"used": False, "why": "the rig's model fits the refined poses with 2.38 mm (bound 1.0 mm) ...",
+               "turn_deg": [-0.16, 0.82, -0.04], "turn_sigma_deg": [0.06, 0.06, 0.06],
+               "rig_residual": {"centre_mm_median": 2.38, "rotation_deg_median": 0.50},
+               "bound": {"centre_mm_median": 1.0, "rotation_deg_median": 0.1}}
+    _refined(scan, {"masks": "alpha", "rig_prior": fitted, "principal_from_rig": refused})
+    store = JobStore(tmp_path / "jobs.sqlite")
+    training = resolve_training({"steps": 1, "poses": "rig+colmap", "poses_intrinsics": "focal"}, PipelineConfig(),
+                                {"fast": {"options": {}}})
+    job = store.create("scan", {"train": training}, scan, [], stages=stages_for(training), run_dir=tmp_path / "run")
+    store.stage_start(job.id, "capture")
+    store.stage_end(job.id, "capture", "done", result={"frames": 24})
+    job = StageRunner(PipelineConfig(threads=1), store, tmp_path / "logs").run(job.id, "poses", JobControl())
+    result = job.stage("poses").result
+    assert result["rig_prior"] == fitted and result["principal_from_rig"] == refused
+    record = job.to_dict()
+    validate_message(f"job/{job.id}", record)
+    for key, value in (("rig_prior", {"used": False, "why": "rig_prior 'kinematic': the configured rig's centres only"}),
+                       ("principal_from_rig", {"used": True, "turn_deg": [-0.19, 0.28, 0.0],
+                                               "turn_sigma_deg": [0.002, 0.002, 0.002],
+                                               "rig_residual": {"centre_mm_median": 0.06, "rotation_deg_median": 0.02},
+                                               "bound": {"centre_mm_median": 1.0, "rotation_deg_median": 0.1},
+                                               "principal_before": {"cx": 320.0, "cy": 240.0}})):
+        other = json.loads(json.dumps(record))
+        next(s for s in other["stages"] if s["name"] == "poses")["result"][key] = value
+        validate_message(f"job/{job.id}", other)
+    for key, bad in (("rig_prior", {"sigma_mm": 0.4}), ("rig_prior", {"used": "yes"}),
+                     ("principal_from_rig", {"used": True, "turn_deg": [0.1, 0.2]}), ("principal_from_rig", 3)):
+        broken = json.loads(json.dumps(record))
+        next(s for s in broken["stages"] if s["name"] == "poses")["result"][key] = bad
+        with pytest.raises(ProtocolError, match=key):
+            validate_message(f"job/{job.id}", broken)
+    base = {"method": "rig+colmap", "views": 8, "registered": 8, "written": "/s/transforms_refined.json"}
+    assert "rig_prior" not in poses_summary(base)  # a report from before the fitted rig keeps its record
