@@ -263,10 +263,12 @@ def resolve_training(value: Any, defaults: Any, catalogue: Mapping[str, Any], wh
     if fit not in POSES_INTRINSICS:
         raise ApiError("E_FIELD", f"{where}.poses_intrinsics must be one of {', '.join(POSES_INTRINSICS)}, "
                        f"got {shown(fit)}")
-    if "poses_intrinsics" in value and poses == "rig":
-        raise ApiError("E_FIELD", f"{where}.poses_intrinsics needs a poses stage ({where}.poses colmap or rig+colmap)")
+    if "poses_intrinsics" in value and (poses == "rig" or (poses == "colmap" and fit != "focal")):
+        # Only rig+colmap fits the camera as told; COLMAP alone solves it its own way.
+        raise ApiError("E_FIELD", f"{where}.poses_intrinsics needs a poses stage that fits the camera as told "
+                       f"({where}.poses rig+colmap), not {where}.poses {shown(poses)}")
     # Left out for "focal": a record without the key was written when that was the default.
-    if fit != "focal" and poses != "rig":
+    if fit != "focal" and poses == "rig+colmap":
         out["poses_intrinsics"] = fit
     return out
 

@@ -17,7 +17,7 @@ from hostd.api import ApiError, resolve_training, stages_for
 from hostd.cli import main as arcscan
 from hostd.config import ConfigError, PipelineConfig, load
 from hostd.jobs import JobStore
-from hostd.pipeline import StageRunner, poses_workdir
+from hostd.pipeline import StageRunner, poses_workdir, refined_name
 from hostd.sequencer import JobControl
 
 pytest.importorskip("pycolmap")
@@ -65,6 +65,14 @@ def test_poses_intrinsics_is_checked_at_the_request_and_the_config_and_reaches_t
     assert "poses_intrinsics" not in resolve_training({"poses": "rig+colmap", "poses_intrinsics": "focal"},
                                                       PipelineConfig(), CATALOGUE)
     assert "poses_intrinsics" not in resolve_training({"poses": "rig"}, defaults, CATALOGUE)
+    # COLMAP alone solves the camera its own way: the default fit is not recorded for it (its file
+    # is transforms_refined_colmap.json), and one asked for is refused by name.
+    colmap = resolve_training({"poses": "colmap"}, PipelineConfig(), CATALOGUE)
+    assert "poses_intrinsics" not in colmap and refined_name("colmap", colmap.get("poses_intrinsics", "focal")) \
+        == "transforms_refined_colmap.json"
+    with pytest.raises(ApiError, match="train.poses_intrinsics needs a poses stage that fits the camera as told "
+                                       r"\(train.poses rig\+colmap\), not train.poses 'colmap'"):
+        resolve_training({"poses": "colmap", "poses_intrinsics": "principal"}, PipelineConfig(), CATALOGUE)
     store, job = _job(tmp_path, tmp_path / "scan", training)
     cmd = StageRunner(PipelineConfig(threads=1), store, tmp_path / "logs").command(job, "poses")
     assert cmd[cmd.index("--intrinsics") + 1] == "principal"

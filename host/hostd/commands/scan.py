@@ -73,8 +73,10 @@ def training_fields(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "poses", None) is not None:
         out["poses"] = args.poses
     if getattr(args, "poses_intrinsics", None) is not None:
-        if args.poses == "rig":
-            raise HostdError("--poses-intrinsics needs a poses stage (--poses colmap or rig+colmap), not --poses rig")
+        if args.poses == "rig" or (args.poses == "colmap" and args.poses_intrinsics != "focal"):
+            # only rig+colmap fits the camera as told; COLMAP alone solves it its own way
+            raise HostdError("--poses-intrinsics needs a poses stage that fits the camera as told (--poses "
+                             f"rig+colmap), not --poses {args.poses}")
         out["poses_intrinsics"] = args.poses_intrinsics
     return out
 
