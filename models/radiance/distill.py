@@ -83,7 +83,9 @@ class FitConfig:
     the demo gear's fresh field (3 held-out views at 160x120) the Raymarcher's loss sat on the
     outline rays (7 % of the pixels: the teeth over the table, the table's rim over the backdrop),
     where the march lands a little short or long; the rays spread wider than 0.06 are ~8 % of
-    the pixels and carry more than the whole net loss (README, Previews)."""
+    the pixels and carry more than the whole net loss (README, Previews). 0.25 took the gear's
+    Raymarcher from -0.78/-0.56/-0.69 dB (seeds 0-2) to -0.50/-0.58/-0.61, but the glossy object's
+    (seed 0) from -0.93 to -1.26, so it is off by default."""
 
     iterations: int = 1000
     batch: int = 1024
@@ -106,7 +108,7 @@ class FitConfig:
     colour_batch: int = 8192
     colour_jitter: float = 0.005
     colour_in_fit: bool = True
-    mine_share: float = 0.25
+    mine_share: float = 0.0
     mine_spread: float = 0.06
     seed: int = 0
     log_every: int = 50
