@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from radiance.cli import main
 from radiance.errors import RadianceError
 from radiance.mesh import MeshOptions, mesh_from_field, parse_box, write_mesh
+from radiance import model as radiance_model
 from radiance.model import ModelEntry, RadianceModel, register_model
 from radiance.scene import SceneBox
 
@@ -319,7 +320,10 @@ class NoDensityModel(RadianceModel):
         raise NotImplementedError
 
 
-def test_a_run_whose_model_has_no_density_field_is_refused_by_name(tiny_run, tmp_path, capsys):
+def test_a_run_whose_model_has_no_density_field_is_refused_by_name(tiny_run, tmp_path, capsys, monkeypatch):
+    # Registered for this test only: the registry is the process's, and other tests (the model
+    # catalogue's) hold it to the built-in models.
+    monkeypatch.setattr(radiance_model, "_REGISTRY", dict(radiance_model._REGISTRY))
     register_model(ModelEntry("no-density", __name__, "NoDensityConfig", "NoDensityModel"))
     run = tmp_path / "run"
     run.mkdir()
