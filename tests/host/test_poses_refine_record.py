@@ -55,13 +55,7 @@ def test_the_poses_stage_records_which_masks_and_the_models_summary_and_the_reco
     info = _write_masks(load_dataset(scan), tmp_path / "masks", "auto")[1]  # the real model's words
     assert info["masks"] == "background" and info["mask_model"]["rings"] >= 2
     _refined(scan, info)
-    store = JobStore(tmp_path / "jobs.sqlite")
-    training = resolve_training({"steps": 1, "poses": "rig+colmap", "poses_intrinsics": "focal"}, PipelineConfig(),
-                                {"fast": {"options": {}}})
-    job = store.create("scan", {"train": training}, scan, [], stages=stages_for(training), run_dir=tmp_path / "run")
-    store.stage_start(job.id, "capture")
-    store.stage_end(job.id, "capture", "done", result={"frames": 24})
-    job = StageRunner(PipelineConfig(threads=1), store, tmp_path / "logs").run(job.id, "poses", JobControl())
+    job = _poses_stage_of_a_captured_job(tmp_path, scan)
     result = job.stage("poses").result
     assert result["masks"] == "background"
     assert result["mask_model"] == info["mask_model"]
@@ -97,13 +91,7 @@ def test_the_poses_stage_records_the_rig_prior_and_the_principal_points_move_or_
                "rig_residual": {"centre_mm_median": 2.38, "rotation_deg_median": 0.50},
                "bound": {"centre_mm_median": 1.0, "rotation_deg_median": 0.1}}
     _refined(scan, {"masks": "alpha", "rig_prior": fitted, "principal_from_rig": refused})
-    store = JobStore(tmp_path / "jobs.sqlite")
-    training = resolve_training({"steps": 1, "poses": "rig+colmap", "poses_intrinsics": "focal"}, PipelineConfig(),
-                                {"fast": {"options": {}}})
-    job = store.create("scan", {"train": training}, scan, [], stages=stages_for(training), run_dir=tmp_path / "run")
-    store.stage_start(job.id, "capture")
-    store.stage_end(job.id, "capture", "done", result={"frames": 24})
-    job = StageRunner(PipelineConfig(threads=1), store, tmp_path / "logs").run(job.id, "poses", JobControl())
+    job = _poses_stage_of_a_captured_job(tmp_path, scan)
     result = job.stage("poses").result
     assert result["rig_prior"] == fitted and result["principal_from_rig"] == refused
     record = job.to_dict()
@@ -125,3 +113,14 @@ def test_the_poses_stage_records_the_rig_prior_and_the_principal_points_move_or_
             validate_message(f"job/{job.id}", broken)
     base = {"method": "rig+colmap", "views": 8, "registered": 8, "written": "/s/transforms_refined.json"}
     assert "rig_prior" not in poses_summary(base)  # a report from before the fitted rig keeps its record
+
+
+def _poses_stage_of_a_captured_job(tmp_path: Path, scan: Path):
+    """A rig+colmap job whose capture is done, its poses stage run (on the scan's refinement)."""
+    store = JobStore(tmp_path / "jobs.sqlite")
+    training = resolve_training({"steps": 1, "poses": "rig+colmap", "poses_intrinsics": "focal"}, PipelineConfig(),
+                                {"fast": {"options": {}}})
+    job = store.create("scan", {"train": training}, scan, [], stages=stages_for(training), run_dir=tmp_path / "run")
+    store.stage_start(job.id, "capture")
+    store.stage_end(job.id, "capture", "done", result={"frames": 24})
+    return StageRunner(PipelineConfig(threads=1), store, tmp_path / "logs").run(job.id, "poses", JobControl())
