@@ -432,17 +432,18 @@ def _validator(name: str) -> Any:
     path = schemas / f"{name}.json"
     if not path.is_file():
         raise ProtocolError("E_MESSAGE", f"no schema {name} at {path}")
+    # Every schema file, read once: the registry's resources and the documents $refs are
+    # inlined from (neither changes them).
+    docs = {other.name: json.loads(other.read_text()) for other in sorted(schemas.glob("*.json"))}
     resources = []
-    for other in sorted(schemas.glob("*.json")):
-        doc = json.loads(other.read_text())
-        resources.append((other.name, Resource.from_contents(doc)))
-        if "$id" in doc:
-            resources.append((doc["$id"], Resource.from_contents(doc)))
+    for file, other in docs.items():
+        resources.append((file, Resource.from_contents(other)))
+        if "$id" in other:
+            resources.append((other["$id"], Resource.from_contents(other)))
     registry = Registry().with_resources(resources)
-    doc = json.loads(path.read_text())
+    doc = docs[path.name]
     cls = jsonschema.validators.validator_for(doc)
     cls.check_schema(doc)
-    docs = {other.name: json.loads(other.read_text()) for other in schemas.glob("*.json")}
     try:
         inlined = _inline_refs(doc, doc, docs)
     except _Unresolvable:

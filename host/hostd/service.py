@@ -116,7 +116,6 @@ class Service:
         self.limits = Limits()
         self.web = None  # hostd.web.WebServer when [http] listen is set
         self.failure: str | None = None  # why this hostd must stop (another took its API root)
-        self.failed = threading.Event()
         self._dir_lock = DataDirLock(self.data_dir)
         self._answering = threading.local()  # on the API's thread while a request is answered
         self._wake_on_puback: set[int] = set()  # acks whose PUBACK wakes the workers (API thread)
@@ -483,7 +482,6 @@ class Service:
         # No reconnect: the root is the other's now. (A disconnect() here would not hold: paho
         # marks the connection lost after this callback; the ended loop does.)
         client.loop_stop()
-        self.failed.set()
 
     def _on_api_message(self, client, userdata, msg) -> None:
         # A started job wakes the workers only once the broker has its ack (its PUBACK): the
@@ -715,7 +713,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     try:
         while not stop.wait(0.5):
-            if service.failed.is_set():
+            if service.failure:
                 log.error("%s", service.failure)
                 break
     finally:
