@@ -725,17 +725,38 @@ def colmap_features(dataset: Dataset, workdir: Path | str, threads: int = 1, mas
     return db
 
 
+def colmap_matching_options(threads: int, seed: int) -> tuple[Any, Any]:
+    """The matcher's and the two-view check's options: `threads` workers, each pair's RANSAC
+    seeded with `seed` (unseeded, COLMAP seeds each worker thread's sampler from the clock, and
+    the inlier matches, so the points and the adjusted poses, change from run to run)."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    return matching, verification
+
+
 def colmap_model(dataset: Dataset, workdir: Path | str, threads: int = 1, mask_path: Path | None = None,
-                 refine_focal_length: bool = False) -> Any:
+                 refine_focal_length: bool = False, seed: int = 0) -> Any:
     """COLMAP's own reconstruction (pycolmap.Reconstruction) of the dataset's images, or None when
     it makes none: `colmap_features`, then incremental mapping with the dataset's intrinsics held
-    fixed (but the focal length where asked); the model with most registered views wins."""
+    fixed (but the focal length where asked); the model with most registered views wins.
+    Repeatable: features extracted on one thread (image ids in file order), each pair's RANSAC,
+    the mapper and its triangulation seeded with `seed`, the mapper on one thread (`threads` is
+    the matcher's)."""
     import pycolmap
 
     workdir = Path(workdir)
-    db = colmap_features(dataset, workdir, threads, mask_path=mask_path)
+    db = colmap_features(dataset, workdir, 1, mask_path=mask_path, match=False)
+    pycolmap.set_random_seed(seed)
+    matching, verification = colmap_matching_options(threads, seed)
+    pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                              device=pycolmap.Device.cpu)
     mapper = pycolmap.IncrementalPipelineOptions()
-    mapper.num_threads = threads
+    mapper.num_threads = mapper.mapper.num_threads = 1
+    mapper.random_seed = mapper.mapper.random_seed = mapper.triangulation.random_seed = seed
     mapper.ba_refine_principal_point = mapper.ba_refine_extra_params = False
     mapper.ba_refine_focal_length = refine_focal_length
     models = pycolmap.incremental_mapping(db, dataset.folder, workdir, options=mapper)

@@ -332,25 +332,14 @@ def _write_masks(dataset: Any, folder: Path, masks: str,
     return folder, {"masks": "background", "mask_model": _background_masks(dataset, folder)}
 
 
-def _verification(threads: int, seed: int) -> tuple[Any, Any]:
-    """The matcher's and the two-view check's options: `threads` workers, each pair's RANSAC
-    seeded with `seed` (unseeded, COLMAP seeds each worker thread's sampler from the clock, and
-    the inlier matches, so the points and the adjusted poses, change from run to run)."""
-    import pycolmap
-
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = threads
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = seed
-    return matching, verification
-
-
 def _match(db: Path, dataset: Any, threads: int, seed: int = 0) -> str:
     """Exhaustive on a small scan; above it, each view with its nearest views by the rig's centres
     (written to the database as position priors, which COLMAP's spatial matcher reads)."""
     import pycolmap
 
-    matching, verification = _verification(threads, seed)
+    from hostd.dataset import colmap_matching_options
+
+    matching, verification = colmap_matching_options(threads, seed)
     if len(dataset.frames) <= EXHAUSTIVE_UP_TO:
         pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
                                   device=pycolmap.Device.cpu)
@@ -638,29 +627,15 @@ def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
 
 def _colmap_alone(dataset: Any, work: Path, threads: int, masks: str = "auto",
                   background: tuple[Path, ...] = (), seed: int = 0) -> tuple[Any, dict[str, Any]]:
-    """COLMAP's own incremental mapping (the dataset's intrinsics, the focal length refined), made
-    repeatable as rig+colmap is: features extracted on one thread (image ids in file order), each
-    pair's RANSAC, the mapper and its triangulation seeded with `seed`, the mapper on one thread
-    (`threads` is the matcher's). The model with most registered views wins."""
-    import pycolmap
-
-    from hostd.dataset import colmap_features
+    """COLMAP's own incremental mapping (hostd.dataset.colmap_model: the dataset's intrinsics, the
+    focal length refined), repeatable as rig+colmap is (seeded with `seed`)."""
+    from hostd.dataset import colmap_model
 
     mask_path, mask_info = _write_masks(dataset, work / "masks", masks, background)
-    db = colmap_features(dataset, work, 1, mask_path=mask_path, match=False)
-    pycolmap.set_random_seed(seed)
-    matching, verification = _verification(threads, seed)
-    pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
-                              device=pycolmap.Device.cpu)
-    mapper = pycolmap.IncrementalPipelineOptions()
-    mapper.num_threads = mapper.mapper.num_threads = 1
-    mapper.random_seed = mapper.mapper.random_seed = mapper.triangulation.random_seed = seed
-    mapper.ba_refine_principal_point = mapper.ba_refine_extra_params = False
-    mapper.ba_refine_focal_length = True
-    models = pycolmap.incremental_mapping(db, dataset.folder, work, options=mapper)
-    if not models:
+    rec = colmap_model(dataset, work, threads, mask_path=mask_path, refine_focal_length=True, seed=seed)
+    if rec is None:
         raise RefineError("COLMAP made no model from the images (too few views or matches); kinematic poses kept")
-    return max(models.values(), key=lambda m: m.num_reg_images()), {"matching": "exhaustive", **mask_info}
+    return rec, {"matching": "exhaustive", **mask_info}
 
 
 WORK = ".poses_work"  # in the scan's folder, where a refine without a workdir keeps COLMAP's files
