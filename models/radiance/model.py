@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from radiance.errors import RadianceError
+from radiance.model_catalog import MODELS
 from radiance.scene import SceneBox
 
 
@@ -78,13 +79,14 @@ class ModelEntry:
     description: str = ""
 
 
+# The descriptions are the catalogue's (radiance.model_catalog, read without torch).
 _REGISTRY: dict[str, ModelEntry] = {
     "fast": ModelEntry("fast", "radiance.fields.fast", "FastConfig", "FastModel",
-                       "hash-grid features + small MLP + occupancy grid; the CPU default"),
+                       MODELS["fast"]["description"]),
     "tinynerf": ModelEntry("tinynerf", "radiance.fields.tinynerf", "TinyNerfConfig", "TinyNerfModel",
-                           "the research rig's TinyNeRF: 6x256 + 64, uniform samples"),
+                           MODELS["tinynerf"]["description"]),
     "nerf": ModelEntry("nerf", "radiance.fields.nerf", "NerfConfig", "NerfModel",
-                       "NeRF: 8x256 with skip, view directions, coarse + fine sampling"),
+                       MODELS["nerf"]["description"]),
 }
 
 
