@@ -152,12 +152,20 @@ def blend(rgb: np.ndarray, alpha: np.ndarray | None, background: tuple[float, fl
 
 
 def undistort(img: np.ndarray, frame: Frame) -> np.ndarray:
-    """Remove OpenCV-model lens distortion (k1, k2, p1, p2, k3), keeping the same intrinsics."""
+    """Remove OpenCV-model lens distortion (k1, k2, p1, p2, k3), keeping the same intrinsics: a
+    point the lens put at (u, v) lands where the pinhole camera fx, fy, cx, cy puts it, the pixel
+    whose ray (rays.pixel_rays) passes through it.
+
+    cx, cy count as nerfstudio does (pixel u spans [u, u+1), its centre at u + 0.5, the sim
+    camera's convention too); OpenCV puts pixel centres at whole numbers, so it is given the
+    principal point half a pixel less. Without that shift the lens's centre sits half a pixel off
+    and a strong lens's corners land 0.18 px wrong (tests/models/test_loader_distortion.py: k1 -0.3,
+    k2 0.08; 0.04 px with it; the hobby lens's error was about 0.01 px)."""
     d = frame.distortion
     coeffs = np.array([d.get("k1", 0.0), d.get("k2", 0.0), d.get("p1", 0.0), d.get("p2", 0.0), d.get("k3", 0.0)])
     if not np.any(coeffs):
         return img
-    k = np.array([[frame.fx, 0, frame.cx], [0, frame.fy, frame.cy], [0, 0, 1]], dtype=np.float64)
+    k = np.array([[frame.fx, 0, frame.cx - 0.5], [0, frame.fy, frame.cy - 0.5], [0, 0, 1]], dtype=np.float64)
     return cv2.undistort(img, k, coeffs)
 
 
