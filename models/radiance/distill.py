@@ -85,7 +85,17 @@ class FitConfig:
     where the march lands a little short or long; the rays spread wider than 0.06 are ~8 % of
     the pixels and carry more than the whole net loss (README, Previews). 0.25 took the gear's
     Raymarcher from -0.78/-0.56/-0.69 dB (seeds 0-2) to -0.50/-0.58/-0.61, but the glossy object's
-    (seed 0) from -0.93 to -1.26, so it is off by default."""
+    (seed 0) from -0.93 to -1.26, so it is off by default.
+
+    mine_by: which teacher rays count as crossing an outline. "spread": by the light's spread
+    along the ray (hard_rays, mine_spread), which the glossy object defeats: the field spreads
+    its light deep along every ray on the vase. "jump": in image space, a ray whose median depth
+    differs from a 4-neighbour's in its own training view by more than mine_jump box sides
+    (outline_rays; a ray with less than half its light counts as at far): the near and the far
+    side of each outline, whatever the light does along the ray. Needs the pool's pixels.
+
+    subpixel: the export draws each pool ray up to +/- subpixel / 2 pixels off its pixel's
+    centre, with the image read there bilinearly (export.jittered_rays); 0: pixel centres."""
 
     iterations: int = 1000
     batch: int = 1024
@@ -110,6 +120,9 @@ class FitConfig:
     colour_in_fit: bool = True
     mine_share: float = 0.0
     mine_spread: float = 0.06
+    mine_by: str = "spread"
+    mine_jump: float = 0.03
+    subpixel: float = 0.0
     seed: int = 0
     log_every: int = 50
 
@@ -120,6 +133,12 @@ class FitConfig:
             raise RadianceError(f"fit colour must be copy or shared, got {self.colour!r}")
         if not 0.0 <= self.mine_share < 1.0:
             raise RadianceError(f"fit mine_share must be in [0, 1), got {self.mine_share!r}")
+        if self.mine_by not in ("spread", "jump"):
+            raise RadianceError(f"fit mine_by must be spread or jump, got {self.mine_by!r}")
+        if not 0.0 <= self.subpixel <= 1.0:
+            raise RadianceError(f"fit subpixel must be in [0, 1] pixels, got {self.subpixel!r}")
+        if not self.mine_jump > 0:
+            raise RadianceError(f"fit mine_jump must be positive, got {self.mine_jump!r}")
 
 
 class _FastFieldPoints(nn.Module):
@@ -498,11 +517,14 @@ def fit_raymarcher(
     fit: FitConfig = FitConfig(),
     progress: Any = None,
     seen: "Teacher | None" = None,
+    pixels: "tuple[Tensor, int, int] | None" = None,
 ) -> tuple[Raymarcher, dict[str, float]]:
     """Fit a Raymarcher on training rays (origins, directions, rgb: (M, 3)). The field's parameters
     are frozen for the duration (gradients still flow through its inputs, so the image loss moves
     the final point). `progress(step, total, parts)` is called every log_every steps. `seen`: the
-    rays' Teacher when the caller has it already (teacher_targets on the same rays). The returned
+    rays' Teacher when the caller has it already (teacher_targets on the same rays). `pixels`:
+    (flat index view * h * w + row * w + column of each ray, h, w), where each ray comes from in
+    the training views (fit.mine_by "jump" needs it). The returned
     parts are the last losses and `timings` (seconds of each phase: teacher_s, volume_s, march_s,
     polish_s)."""
     torch.manual_seed(fit.seed)
@@ -517,6 +539,7 @@ def fit_raymarcher(
             keep = torch.randperm(m, generator=gen)[: fit.pool]
             origins, directions, rgb = origins[keep], directions[keep], rgb[keep]
             seen = seen[keep] if seen is not None else None
+            pixels = (pixels[0][keep], *pixels[1:]) if pixels is not None else None
             m = fit.pool
         clock = time.monotonic()
         timings: dict[str, float] = {}
@@ -555,7 +578,12 @@ def fit_raymarcher(
             groups.append({"params": list(colour.parameters()), "lr": fit.colour_lr})
         opt = torch.optim.Adam(groups, fused=True)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, fit.iterations, eta_min=fit.lr * 0.05)
-        draw = batch_draw(seen, k, scene, fit, gen)
+        hard = None
+        if fit.mine_share > 0 and fit.mine_by == "jump":
+            if pixels is None:
+                raise RadianceError("fit mine_by jump needs the pool's pixels (fit_raymarcher's pixels)")
+            hard = outline_rays(seen, pixels[0][:k], pixels[1], pixels[2], scene, fit.mine_jump)
+        draw = batch_draw(seen, k, scene, fit, gen, hard=hard)
         parts: dict[str, float] = {}
         t_start = time.monotonic()
         for step in range(1, fit.iterations + 1):
@@ -600,10 +628,33 @@ def hard_rays(seen: "Teacher", scene: SceneBox, spread: float) -> Tensor:
     return torch.nonzero(wide).reshape(-1)
 
 
-def batch_draw(seen: "Teacher", k: int, scene: SceneBox, fit: FitConfig, gen: torch.Generator):
+def outline_rays(seen: "Teacher", pixels: Tensor, h: int, w: int, scene: SceneBox, jump: float) -> Tensor:
+    """Indices of the teacher rays whose median depth differs from a 4-neighbour's by more than
+    `jump` box sides: the near and the far side of each outline in the training views' own
+    image space. pixels (M,): each ray's flat index view * h * w + row * w + column. A ray with
+    less than half its light is at far; a neighbour the teacher did not render is not compared."""
+    unit = float(max(scene.size))
+    depth = torch.where(seen.opacity > 0.5, seen.depth, torch.full_like(seen.depth, float(scene.far))) / unit
+    views = int(pixels.max().item()) // (h * w) + 1 if pixels.numel() else 0
+    img = torch.full((views * h * w,), float("nan"))
+    img[pixels] = depth.to(img.dtype)
+    img = torch.nn.functional.pad(img.reshape(views, 1, h, w), (1, 1, 1, 1), value=float("nan"))[:, 0]
+    centre = img[:, 1:-1, 1:-1]
+    wide = torch.zeros_like(centre, dtype=torch.bool)
+    for nb in (img[:, :-2, 1:-1], img[:, 2:, 1:-1], img[:, 1:-1, :-2], img[:, 1:-1, 2:]):
+        wide |= (nb - centre).abs() > jump  # NaN (no teacher) compares False
+    return torch.nonzero(wide.reshape(-1)[pixels]).reshape(-1)
+
+
+def batch_draw(seen: "Teacher", k: int, scene: SceneBox, fit: FitConfig, gen: torch.Generator,
+               hard: Tensor | None = None):
     """The march fit's batch sampler over the k teacher rays: uniform, with fit.mine_share of
-    each batch drawn from hard_rays instead (none when there are none or mine_share is 0)."""
-    hard = hard_rays(seen, scene, fit.mine_spread) if fit.mine_share > 0 else torch.zeros(0, dtype=torch.int64)
+    each batch drawn from the hard rays instead (`hard`, else hard_rays; none when there are none
+    or mine_share is 0)."""
+    if fit.mine_share <= 0:
+        hard = torch.zeros(0, dtype=torch.int64)
+    elif hard is None:
+        hard = hard_rays(seen, scene, fit.mine_spread)
     if hard.shape[0]:
         log.info("march fit: %d of %d teacher rays cross an outline; %.0f%% of each batch drawn from them",
                  hard.shape[0], k, 100.0 * fit.mine_share)

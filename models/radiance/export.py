@@ -298,6 +298,35 @@ BASELINE_CANDIDATES = (32, 64, 96, 128, 192, 256)
 BASELINE_TOLERANCE_DB = 0.1
 
 
+def jittered_rays(batcher: Any, flat: Tensor, jitter: float, generator: torch.Generator) -> Any:
+    """The rays of the training pixels `flat` (RayBatcher's flat index), each moved within its
+    pixel by up to +/- jitter / 2 pixels on both axes, with the image read there bilinearly: the
+    fit then sees rays between the training views' pixel centres, as a preview at a size other
+    than the scan's does."""
+    from radiance.data.rays import RayBatch, pixel_rays
+
+    h, w = batcher.h, batcher.w
+    img = flat // (h * w)
+    pix = flat % (h * w)
+    py, px = (pix // w).to(torch.float32), (pix % w).to(torch.float32)
+    u = (torch.rand(flat.shape[0], generator=generator) - 0.5) * jitter
+    v = (torch.rand(flat.shape[0], generator=generator) - 0.5) * jitter
+    x, y = px + u, py + v
+    origins, dirs = pixel_rays(batcher.c2w[img], batcher.intrinsics[img], x, y)
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = (x - x0).unsqueeze(-1), (y - y0).unsqueeze(-1)
+    x0, y0 = x0.long(), y0.long()
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    x0, y0 = x0.clamp(min=0), y0.clamp(min=0)
+
+    def at(yy: Tensor, xx: Tensor) -> Tensor:
+        return batcher.images[img, yy, xx].to(torch.float32) / 255.0
+
+    top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
+    bottom = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
+    return RayBatch(origins, dirs, top * (1 - fy) + bottom * fy)
+
+
 def _last_train_psnr(run_dir: Path) -> float | None:
     path = run_dir / "metrics.jsonl"
     if not path.is_file():
@@ -413,7 +442,15 @@ def export_run(
         marcher, stats = load_raymarcher(marcher_path, point_field)
         log.info("using the fitted Raymarcher in %s", marcher_path)
     else:
-        batch = RayBatcher(dataset).distinct(fit.pool, torch.Generator().manual_seed(fit.seed))
+        # The pool in random order, as RayBatcher.distinct draws it, with each ray's pixel kept
+        # (outline mining compares a ray with its neighbours in its training view).
+        batcher = RayBatcher(dataset)
+        flat = torch.randperm(batcher.n * batcher.h * batcher.w, generator=torch.Generator().manual_seed(fit.seed))
+        flat = flat[: fit.pool]
+        if fit.subpixel > 0:
+            batch = jittered_rays(batcher, flat, fit.subpixel, torch.Generator().manual_seed(fit.seed + 2))
+        else:
+            batch = batcher._rays(flat)
         marcher_config = marcher_config or RaymarcherConfig()
         t = time.monotonic()
         # The fit's teacher, rendered here in two runs side by side (teacher_in_parts): the rays
@@ -448,7 +485,8 @@ def export_run(
 
         try:
             marcher, parts = fit_raymarcher(point_field, dataset.scene, batch.origins, batch.directions, batch.rgb,
-                                            bg, marcher_config, fit, progress=during_march, seen=seen)
+                                            bg, marcher_config, fit, progress=during_march, seen=seen,
+                                            pixels=(flat, batcher.h, batcher.w))
         finally:
             torch.set_num_threads(threads)
         timings = parts.pop("timings", {})

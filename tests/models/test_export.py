@@ -213,7 +213,9 @@ def test_a_bad_avr_or_teacher_option_is_refused_before_any_work(tmp_path, capsys
 
     for args, words in ((["--avr-samples", "0"], "AVR samples must be at least 1, got 0"),
                         (["--teacher-rays", "-1"], "--teacher-rays must be 0 or more, got -1"),
-                        (["--fit-seed", "-3"], "--fit-seed must be 0 or more, got -3")):
+                        (["--fit-seed", "-3"], "--fit-seed must be 0 or more, got -3"),
+                        (["--fit-subpixel", "1.5"], "--fit-subpixel: fit subpixel must be in [0, 1] pixels, got 1.5"),
+                        (["--mine-share", "1"], "--mine-share: fit mine_share must be in [0, 1), got 1")):
         assert main(["export", str(tmp_path), *args]) != 0
         err = capsys.readouterr().err
         assert words in err and "not a run directory" not in err and "Traceback" not in err, err
@@ -414,3 +416,41 @@ def test_the_march_fits_on_one_thread_and_the_export_gives_the_threads_back(smal
     meta = [json.loads({p.key: p.value for p in onnx.load(str(r / "onnx" / "volume.onnx")).metadata_props}["arcscan"])
             for r in (run, other)]
     assert meta[0]["baseline"]["samples"] == meta[1]["baseline"]["samples"]
+
+
+def test_jittered_rays_move_within_their_pixel_and_read_the_image_there(small_fast_run):
+    """No jitter: the pixel centres' rays and colours bit for bit; full jitter: every ray within
+    half a pixel of its centre (by its camera-frame direction), and its colour the bilinear mix
+    of the pixels around it (a flat image reads flat; between two pixels, their mean)."""
+    from radiance.data.rays import RayBatcher
+    from radiance.evaluation import load_run
+    from radiance.export import jittered_rays
+
+    _, dataset, _ = load_run(small_fast_run)
+    batcher = RayBatcher(dataset)
+    flat = torch.randperm(batcher.n * batcher.h * batcher.w, generator=torch.Generator().manual_seed(0))[:3000]
+    centre = batcher._rays(flat)
+    still = jittered_rays(batcher, flat, 0.0, torch.Generator().manual_seed(1))
+    assert torch.equal(still.rgb, centre.rgb) and torch.allclose(still.directions, centre.directions, atol=1e-6)
+    moved = jittered_rays(batcher, flat, 1.0, torch.Generator().manual_seed(1))
+    img = flat // (batcher.h * batcher.w)
+    # each ray's pixel coordinates, back through its camera: within +/- 0.5 of the centre's, not on it
+    rot = batcher.c2w[img][:, :3, :3]
+    fx, fy, cx, cy = batcher.intrinsics[img].unbind(-1)
+
+    def pixel(dirs):
+        cam = torch.einsum("bji,bj->bi", rot, dirs)
+        return cam[:, 0] / -cam[:, 2] * fx + cx - 0.5, -cam[:, 1] / -cam[:, 2] * fy + cy - 0.5
+
+    (x0, y0), (x1, y1) = pixel(centre.directions), pixel(moved.directions)
+    off = torch.stack([x1 - x0, y1 - y0], -1)
+    assert float(off.abs().max()) <= 0.5 + 1e-3 and float(off.abs().mean()) > 0.2
+    assert torch.equal(moved.origins, centre.origins)
+    # the colour lies between the darkest and brightest of the 3 x 3 pixels around the centre
+    imgs = batcher.images.to(torch.float32) / 255.0
+    pix = flat % (batcher.h * batcher.w)
+    py, px = pix // batcher.w, pix % batcher.w
+    around = torch.stack([imgs[img, (py + a).clamp(0, batcher.h - 1), (px + b).clamp(0, batcher.w - 1)]
+                          for a in (-1, 0, 1) for b in (-1, 0, 1)])
+    assert bool((moved.rgb >= around.amin(0) - 1e-6).all() and (moved.rgb <= around.amax(0) + 1e-6).all())
+    assert float((moved.rgb - centre.rgb).abs().max()) > 0.0

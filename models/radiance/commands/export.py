@@ -24,6 +24,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fit-iterations", type=int, help=f"Raymarcher fit iterations (default {FitConfig.iterations})")
     p.add_argument("--fit-seed", type=int,
                    help=f"seed of the fit's ray pool, draws and starting weights (default {FitConfig.seed})")
+    p.add_argument("--mine-share", type=float,
+                   help="share of each march batch drawn from the teacher rays that cross an outline "
+                        f"(default {FitConfig.mine_share}; 0: uniform draws)")
+    p.add_argument("--mine-by", choices=("spread", "jump"),
+                   help="which rays cross an outline: the light's spread along the ray, or the depth jump to a "
+                        f"neighbouring pixel of the training view (default {FitConfig.mine_by})")
+    p.add_argument("--fit-subpixel", type=float,
+                   help="fit rays drawn up to +/- half this many pixels off the training pixels' centres "
+                        f"(default {FitConfig.subpixel}; 0: the centres)")
     p.add_argument("--colour-iterations", type=int,
                    help=f"steps of the colour copy's polish after the fit (default {FitConfig.colour_iterations}; 0: none)")
     p.add_argument("--fit-pool", type=int,
@@ -89,6 +98,17 @@ def run(args: argparse.Namespace) -> int:
         if args.fit_seed < 0:
             raise RadianceError(f"--fit-seed must be 0 or more, got {args.fit_seed}")
         fit = replace(fit, seed=args.fit_seed)
+    if args.mine_share is not None or args.mine_by is not None:
+        try:
+            fit = replace(fit, mine_share=fit.mine_share if args.mine_share is None else args.mine_share,
+                          mine_by=args.mine_by or fit.mine_by)
+        except RadianceError as exc:
+            raise RadianceError(f"--mine-share: {exc}") from None
+    if args.fit_subpixel is not None:
+        try:
+            fit = replace(fit, subpixel=args.fit_subpixel)
+        except RadianceError as exc:
+            raise RadianceError(f"--fit-subpixel: {exc}") from None
     if args.teacher_rays is not None:
         if args.teacher_rays < 0:
             raise RadianceError(f"--teacher-rays must be 0 or more, got {args.teacher_rays}")
