@@ -14,8 +14,9 @@ under arcscan/v1/hostd/<id>/, the rig-sim its child), all scanning through the j
 one hostd alone, then the fleet. There the rigs' ack latency is measured by a spy on
 arcscan/v1/+/cmd and +/ack (a command's first arrival to its first ack, both as the spy
 receives them: under load its thread may read a command and its ack in one go, so that figure
-is a lower bound), the job API's by the bench's client (request to ack, a whole round trip
-through a hostd).
+is a lower bound), the job API's by the clients that drive the hostds (request to ack, a whole
+round trip through a hostd). The spy and the clients are each a process of their own, apart
+from the bench's: sharing one GIL, each one's wait for it was timed as the other's latency.
 A spy on arcscan/v1/+/ack and +/event counts any message on one rig's topics that answers
 another rig's command (cross-talk); a driver counts any ack or event it did not ask for.
 """
@@ -252,12 +253,14 @@ def run_phase(broker: EmbeddedBroker, rig_ids: list[str], args, work: Path,
 HOSTD_RIG = "hrig-"  # rig ids of the hostd phases' rig-sims
 
 
-class RigSpy:
+class RigSpyRecorder:
     """The hostd phases' rig traffic: each command's first arrival on arcscan/v1/<rig>/cmd and
     its first ack, as this client receives them; an ack whose id was never sent on that rig's
-    cmd topic is cross-talk (or a stray)."""
+    cmd topic is cross-talk (or a stray). It runs in a process of its own (`--rig-spy`, see
+    RigSpy): in the bench's process its network thread would wait for the GIL behind the job API
+    clients' threads, and that wait would be timed as the rigs' latency."""
 
-    def __init__(self, broker: EmbeddedBroker) -> None:
+    def __init__(self, broker: str) -> None:
         self.lock = threading.Lock()
         self.sent: dict[tuple[str, str], float] = {}
         self.acked: set[tuple[str, str]] = set()
@@ -272,9 +275,11 @@ class RigSpy:
         self.client.on_connect = lambda c, u, f, rc, pr: c.subscribe(
             [(f"arcscan/v1/+/{n}", 0) for n in ("cmd", "ack")])
         self.client.on_subscribe = lambda c, u, mid, rcs, pr: done.set()
-        self.client.connect(broker.host, broker.port, keepalive=10)
+        host, port = broker.rsplit(":", 1)
+        self.client.connect(host, int(port), keepalive=10)
         self.client.loop_start()
-        done.wait(10)
+        if not done.wait(10):
+            raise SystemExit("fleet rig spy: no subscription in 10 s")
 
     def _on_message(self, c, u, msg) -> None:
         t = time.perf_counter()
@@ -306,9 +311,41 @@ class RigSpy:
                     "stray": self.stray.pop(r, 0)} for r in rigs]
         return out
 
-    def close(self) -> None:
+    def serve(self) -> None:
+        """`--rig-spy`: "ready", then one JSON line for each "take RIG,RIG" line on stdin, until
+        stdin ends."""
+        print("ready", flush=True)
+        for line in sys.stdin:
+            op, _, rigs = line.strip().partition(" ")
+            if op != "take":
+                break
+            print(json.dumps(self.take(rigs.split(",") if rigs else [])), flush=True)
         self.client.loop_stop()
         self.client.disconnect()
+
+
+class RigSpy:
+    """RigSpyRecorder in its own process, asked over a pipe."""
+
+    def __init__(self, broker: EmbeddedBroker) -> None:
+        self.proc = subprocess.Popen([sys.executable, __file__, "--rig-spy", "--broker", broker.address],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        if line.strip() != "ready":
+            self.proc.kill()
+            raise SystemExit(f"fleet: the rig spy failed before it was ready: {line[-500:]}")
+
+    def take(self, rigs: list[str]) -> list[dict]:
+        self.proc.stdin.write(f"take {','.join(rigs)}\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
 
 
 def _hostd_children(pid: int) -> list[int]:
@@ -352,7 +389,7 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
             start_new_session=True))
         log.close()
         dirs.append(data)
-    apis: list[ApiClient] = []
+    drivers: list[subprocess.Popen] = []
     try:
         deadline = time.monotonic() + 300
         for proc, data, name in zip(procs, dirs, names):
@@ -362,13 +399,16 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
                     raise SystemExit(f"fleet: hostd {name} exited {proc.returncode}: {' | '.join(tail)}")
                 info = read_runtime(data)
                 if info and info.get("pid") == proc.pid and time.monotonic() < deadline:
+                    api = None
                     try:
                         api = ApiClient(broker.host, broker.port, hostd_id=name).connect()
                         api.request("status", timeout=10)
-                        apis.append(api)
                         break
                     except Exception:
                         pass
+                    finally:
+                        if api is not None:
+                            api.close()
                 if time.monotonic() > deadline:
                     raise SystemExit(f"fleet: hostd {name} did not answer in 300 s")
                 time.sleep(0.2)
@@ -383,51 +423,35 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
         sims = [c for pid in pids for c in _hostd_children(pid) if _cmdline(c).startswith("rig-sim")
                 or "/rig-sim" in _cmdline(c)]
         idle = _cpu_shares(pids, args.idle)  # each hostd waiting for a request
+        # The job API's clients: one process (a thread each), apart from the bench's own and the
+        # rig spy's, so that neither's wait for a GIL is timed as the other's latency.
+        driver = subprocess.Popen([sys.executable, __file__, "--api-driver", ",".join(names), "--broker",
+                                   broker.address, "--seconds", str(args.seconds),
+                                   "--hostd-views", str(args.hostd_views), "--stagger",
+                                   str(args.stagger), "--seed", str(args.seed)],
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        drivers.append(driver)
+        line = driver.stdout.readline()
+        if line.strip() != "ready":
+            driver.wait(30)
+            raise SystemExit(f"fleet: the job API driver failed ({driver.returncode}) before it was "
+                             f"ready: {(line + driver.stdout.read())[-500:]}")
         spy.take([f"{HOSTD_RIG}{n}" for n in names])  # what came before the scanning is not counted
         cpu0 = [cpu_seconds(pid) for pid in pids]
         sim0 = {pid: cpu_seconds(pid) for pid in sims}
         t0 = time.monotonic()
-        api_ms: list[list[float]] = [[] for _ in range(count)]
-        start_ms: list[float] = []  # the start requests alone (each writes a job to SQLite)
-        jobs = [0] * count
-        frames = [0] * count
-        errors: list[str] = []
-        lock = threading.Lock()
-
-        def scan(i: int) -> None:
-            time.sleep(start_delay(names[i], args.stagger, args.seed))
-            api, end, n = apis[i], time.monotonic() + args.seconds, 0
-            try:
-                while time.monotonic() < end:
-                    n += 1
-                    t = time.perf_counter()
-                    job = api.request("start", timeout=30, views=args.hostd_views, name=f"j{n}")["job"]
-                    took = [(time.perf_counter() - t) * 1000]
-                    while True:
-                        time.sleep(0.25)
-                        t = time.perf_counter()
-                        rec = api.request("status", timeout=30, job=job)["job"]
-                        took.append((time.perf_counter() - t) * 1000)
-                        if rec["state"] in ("done", "failed", "cancelled", "paused", "stopped"):
-                            break
-                    if rec["state"] != "done":
-                        raise SystemExit(f"job {job} of hostd {names[i]} ended {rec['state']}: {rec.get('error')}")
-                    with lock:
-                        api_ms[i].extend(took)
-                        start_ms.append(took[0])
-                        jobs[i] += 1
-                        frames[i] += rec["done"]
-            except BaseException as exc:
-                errors.append(f"{names[i]}: {exc}")
-
-        threads = [threading.Thread(target=scan, args=(i,), daemon=True) for i in range(count)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        driver.stdin.write("go\n")
+        driver.stdin.close()
+        out = driver.stdout.read()
+        driver.wait(args.seconds + args.stagger + 300)
+        if driver.returncode != 0:
+            raise SystemExit(f"fleet: the job API driver failed ({driver.returncode}): {out[-500:]}")
+        done = json.loads(out.strip().splitlines()[-1])
+        api_ms = [r["api_ms"] for r in done["results"]]
+        start_ms = [x for r in done["results"] for x in r["start_ms"]]
+        jobs = sum(r["jobs"] for r in done["results"])
+        frames = sum(r["frames"] for r in done["results"])
         wall = time.monotonic() - t0
-        if errors:
-            raise SystemExit(f"fleet: {errors[0]}")
         busy = [(cpu_seconds(pid) - c) / wall for pid, c in zip(pids, cpu0)]
         sim_busy = [(cpu_seconds(pid) - c) / wall for pid, c in sim0.items() if Path(f"/proc/{pid}").exists()]
         results = spy.take([f"{HOSTD_RIG}{n}" for n in names])
@@ -439,16 +463,19 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
                  "api_p99_ms_worst": round(max(percentile(one, 0.99) for one in api_ms if one), 3),
                  "api_start_median_ms": round(statistics.median(start_ms), 3),
                  "api_start_p99_ms": round(percentile(start_ms, 0.99), 3),
-                 "api_requests": len(every), "jobs": sum(jobs), "frames": sum(frames),
+                 "api_requests": len(every), "jobs": jobs, "frames": frames,
                  "started_s": round(started_s, 1),
                  "cpu": {"hostd_idle": round(statistics.median(idle), 4),
                          "hostd": round(statistics.median(busy), 4), "hostds_total": round(sum(busy), 4),
                          "sim_scanning": round(statistics.median(sim_busy), 4) if sim_busy else 0.0,
-                         "sims_total": round(sum(sim_busy), 4)}}
+                         "sims_total": round(sum(sim_busy), 4),
+                         "api_client": round(done["cpu_s"] / done["wall_s"], 4)}}
         return results, extra
     finally:
-        for api in apis:
-            api.close()
+        for d in drivers:
+            if d.poll() is None:
+                d.kill()
+                d.wait()
         for proc in procs:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -458,6 +485,73 @@ def run_hostd_phase(broker: EmbeddedBroker, spy: RigSpy, count: int, args, work:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def drive_hostd(api: ApiClient, name: str, seconds: float, views: int, delay: float) -> dict:
+    """One hostd's scanning through its job API: after `delay`, start a job, then ask its status
+    every 0.25 s until it ends, again, for `seconds`; each request's round trip, the starts'
+    alone, jobs and frames."""
+    time.sleep(delay)
+    end, n = time.monotonic() + seconds, 0
+    api_ms: list[float] = []
+    start_ms: list[float] = []
+    jobs = frames = 0
+    while time.monotonic() < end:
+        n += 1
+        t = time.perf_counter()
+        job = api.request("start", timeout=30, views=views, name=f"j{n}")["job"]
+        took = [(time.perf_counter() - t) * 1000]
+        while True:
+            time.sleep(0.25)
+            t = time.perf_counter()
+            rec = api.request("status", timeout=30, job=job)["job"]
+            took.append((time.perf_counter() - t) * 1000)
+            if rec["state"] in ("done", "failed", "cancelled", "paused", "stopped"):
+                break
+        if rec["state"] != "done":
+            raise SystemExit(f"job {job} of hostd {name} ended {rec['state']}: {rec.get('error')}")
+        api_ms += took
+        start_ms.append(took[0])
+        jobs += 1
+        frames += rec["done"]
+    return {"api_ms": api_ms, "start_ms": start_ms, "jobs": jobs, "frames": frames}
+
+
+def drive_hostds(broker: str, names: list[str], seconds: float, views: int, stagger: float,
+                 seed: int) -> dict:
+    """`--api-driver`: the hostds' job API clients, a thread and an ApiClient each in this one
+    process (as one lab script driving them all), apart from the rig spy's process so that the
+    two do not share a GIL. Prints "ready" once every client has its hostd's answer, and scans
+    after a line on stdin. Each hostd's figures, and this process's CPU time over its wall time."""
+    host, port = broker.rsplit(":", 1)
+    apis = [ApiClient(host, int(port), hostd_id=name).connect() for name in names]
+    try:
+        for api in apis:
+            api.request("status", timeout=30)
+        print("ready", flush=True)
+        sys.stdin.readline()
+        cpu0, t0 = time.process_time(), time.monotonic()
+        results: list[dict | None] = [None] * len(names)
+        errors: list[BaseException] = []
+
+        def one(i: int) -> None:
+            try:
+                results[i] = drive_hostd(apis[i], names[i], seconds, views,
+                                         start_delay(names[i], stagger, seed))
+            except BaseException as exc:  # SystemExit too: reported, not lost in a thread
+                errors.append(exc)
+
+        threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(len(names))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise SystemExit(f"fleet job API driver: {errors[0]}")
+        return {"results": results, "cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0}
+    finally:
+        for api in apis:
+            api.close()
 
 
 def _cmdline(pid: int) -> str:
@@ -518,11 +612,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the --stagger waits")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--driver", help=argparse.SUPPRESS)
+    ap.add_argument("--api-driver", help=argparse.SUPPRESS)
+    ap.add_argument("--rig-spy", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--broker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.driver:
         print(json.dumps(drive_all(args.broker, args.driver.split(","), args.seconds, args.pings,
                                    args.stagger, args.seed)))
+        return 0
+    if args.api_driver:
+        print(json.dumps(drive_hostds(args.broker, args.api_driver.split(","), args.seconds,
+                                      args.hostd_views, args.stagger, args.seed)))
+        return 0
+    if args.rig_spy:
+        RigSpyRecorder(args.broker).serve()
         return 0
     if args.rigs < 1 or args.hostds < 1 or args.hostd_views < 1:
         ap.error("--rigs, --hostds and --hostd-views must be at least 1")
@@ -637,8 +740,9 @@ def main(argv: list[str] | None = None) -> int:
         print("The hostd phases: each hostd scans jobs through its own job API; the rigs' acks as a "
               "spy on cmd/ack receives them, the job API's as the bench's client does:")
         print("| run | hostds | started in s | jobs | frames | job API requests | API median ms | "
-              "API p99 ms | worst hostd's p99 ms | hostd CPU idle | scanning | all hostds | all rig-sims |")
-        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+              "API p99 ms | worst hostd's p99 ms | hostd CPU idle | scanning | all hostds | all rig-sims | "
+              "API clients |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for ph in phases:
             if ph["kind"] != "hostd":
                 continue
@@ -646,7 +750,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {name(ph)} | {ph['rigs']} | {ph['started_s']} | {ph['jobs']} | {ph['frames']} | "
                   f"{ph['api_requests']} | {ph['api_median_ms']} | {ph['api_p99_ms']} | "
                   f"{ph['api_p99_ms_worst']} | "
-                  f"{c['hostd_idle'] * 100:.1f} % | {c['hostd'] * 100:.1f} % | {c['hostds_total'] * 100:.0f} % | {c['sims_total'] * 100:.0f} % |")
+                  f"{c['hostd_idle'] * 100:.1f} % | {c['hostd'] * 100:.1f} % | {c['hostds_total'] * 100:.0f} % | {c['sims_total'] * 100:.0f} % | "
+                  f"{c['api_client'] * 100:.0f} % |")
         print(f"job API p99 fleet / single hostd: {api}; the start requests alone: " + ", ".join(
             f"median {ph['api_start_median_ms']} ms, p99 {ph['api_start_p99_ms']} ms ({name(ph)})"
             for ph in phases if ph["kind"] == "hostd"))
