@@ -43,7 +43,8 @@ import numpy as np
 
 from hostd.cli import main as arcscan
 from hostd.calibration import REFINED_PRINCIPAL
-from hostd.poses_refine import INTRINSICS, MASKS, METHODS, REFINED, RIG_PRIORS, RefineError, refine, rings, write_refined
+from hostd.poses_refine import (DISTORTIONS, INTRINSICS, MASKS, METHODS, REFINED, RIG_PRIORS, RefineError, refine, rings,
+                                write_refined)
 
 ROOM_LEVEL = 238  # the simulated room is 245 (0.96); the table at most ~227, the object is in alpha
 
@@ -174,6 +175,8 @@ def _row(method: str, seconds: float, report: dict | None, why: str | None, mask
             row[f"{where}.{key}.aligned.camera_turn_deg"] = e["aligned"]["camera_turn_deg"]
     if "intrinsics" in report:
         row["intrinsics_after"] = report["intrinsics"]["after"]
+        if "distortion" in report["intrinsics"]:
+            row["distortion"] = report["intrinsics"]["distortion"]
     return row
 
 
@@ -197,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
                          "point from the rig: poses refine --principal-from-rig)")
     ap.add_argument("--rig-prior", default="fitted",
                     help="rig+colmap's priors, comma-separated: fitted (the default), kinematic (poses refine --rig-prior)")
+    ap.add_argument("--distortion", default="held", choices=DISTORTIONS,
+                    help="rig+colmap's lens distortion: held (the default) or k1 (poses refine --distortion)")
     args = ap.parse_args(argv)
     methods = args.methods.split(",")
     priors = args.rig_prior.split(",")
@@ -244,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 result = refine(scans[masks], method, threads=args.threads, workdir=work, masks=masks,
                                 intrinsics=fit if method == "rig+colmap" and fit != "rig" else "focal",
-                                principal_from_rig=fit == "rig", seed=seed, rig_prior=prior)
+                                principal_from_rig=fit == "rig", seed=seed, rig_prior=prior,
+                                distortion=args.distortion if method == "rig+colmap" else "held")
                 report, why = result.report, None
                 if args.write and method != "rig" and scans[masks] == folder:
                     name = ("transforms_refined_colmap.json" if method == "colmap"
@@ -259,8 +265,10 @@ def main(argv: list[str] | None = None) -> int:
             rows[-1]["seed"] = seed
             if report is not None:
                 rows[-1].update(worst_ring(scans[masks], result.poses))
+            lens = rows[-1].get("intrinsics_after", {})
+            lens = "".join(f", {k} {lens[k]:.4g}" for k in ("fl_x", "cx", "cy", "k1") if k in lens)
             print(f"{method} ({masks}, {label}, {rows[-1]['prior']} prior, seed {seed}): "
-                  f"{'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s", file=sys.stderr)
+                  f"{'refused' if why else 'done'} in {rows[-1]['seconds']:.0f} s{lens}", file=sys.stderr)
             if args.json:  # as it goes: a long run cut short keeps its rows
                 Path(args.json).write_text(json.dumps(rows, indent=2))
             if masks == "background" and quality is None and (work / "masks").is_dir():

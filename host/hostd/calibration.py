@@ -503,8 +503,8 @@ def check_refined_intrinsics(path: Path, doc: dict[str, Any], configured: Any) -
         raise CalibrationError(f"{path}: no image size (w, h) for the refine's intrinsics") from None
     values: dict[str, float] = {}
     for key, v in after.items():
-        if key not in ("fl_x", "fl_y", "cx", "cy"):
-            raise CalibrationError(f"{path}: {field_}.{key}: not an intrinsic a refine fits (fl_x fl_y cx cy)")
+        if key not in ("fl_x", "fl_y", "cx", "cy", "k1"):
+            raise CalibrationError(f"{path}: {field_}.{key}: not an intrinsic a refine fits (fl_x fl_y cx cy k1)")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise CalibrationError(f"{path}: {field_}.{key} must be a finite number, got {v!r}")
         values[key] = float(v)
@@ -594,14 +594,16 @@ def calibrate_lens(folder: Path | str, poses: Path | str, believed: RigGeometry,
     values = check_refined_intrinsics(path, doc, configured)
     sx, sy = configured.width / int(doc["w"]), configured.height / int(doc["h"])
     raw_sigma = doc["arcscan"]["refine"]["intrinsics"].get("sigma", {})
-    scale = {"fl_x": sx, "cx": sx, "fl_y": sy, "cy": sy}
+    scale = {"fl_x": sx, "cx": sx, "fl_y": sy, "cy": sy, "k1": 1.0}
     taken = {k: v * scale[k] for k, v in values.items()}
-    # The refine fitted its focal length with the distortion its images' transforms.json gave; on
-    # another lens's distortion that focal length is not this lens's, so the base's stays.
-    same_distortion = all(abs(float(doc.get(k, 0.0)) - getattr(base, k)) <= 1e-9 for k in _DISTORTION)
+    # The refine fitted its focal length with the distortion its images' transforms.json gave (and
+    # k1 where it fitted that too, poses refine --distortion k1); on another lens's distortion that
+    # focal length is not this lens's, so the base's stays, and so does the base's k1.
+    same_distortion = all(abs(float(doc.get(k, 0.0)) - getattr(base, k)) <= 1e-9 for k in _DISTORTION
+                          if k not in taken)
     kept = []
     if not same_distortion:
-        kept = [k for k in ("fl_x", "fl_y") if k in taken]
+        kept = [k for k in ("fl_x", "fl_y", "k1") if k in taken]
         for k in kept:
             taken.pop(k)
     sigma = {k: v for k, v in base_sigma.items() if k not in taken}

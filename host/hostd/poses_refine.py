@@ -63,6 +63,22 @@ RIG_PRIOR_MIN_MM = 0.1  # the fitted prior's sigma is never tighter than this
 # the rotation target itself, 1 mm twice the centres' target.
 PRINCIPAL_MAX_FIT_DEG = 0.1
 PRINCIPAL_MAX_FIT_MM = 1.0
+# What rig+colmap fits of the lens's distortion: "held" (the dataset's k1, k2, p1, p2 as they are:
+# a lens from `arcscan camera calibrate` is held so) or "k1" (the first radial term alone, freed
+# with the focal length, k2 and the tangential terms at 0; COLMAP's SIMPLE_RADIAL). Freeing k1 and
+# k2 together diverged on tg96 (k2 -9.6 for a true 0.02): an object in mid-frame puts no features
+# far enough out for the second term, which moves a point r^5 against the first's r^3.
+DISTORTIONS = ("held", "k1")
+# The fitted k1 is refused, and the last adjustment run again with the dataset's, where it leaves
+# +-K1_MAX (a lens that bends a 640x480 frame's corner by 0.3 r^2 = 3 % of its radius is a
+# wide-angle lens, to calibrate with the board) or its 1-sigma is above K1_MAX_SIGMA. The sigma
+# says less than it seems: on tg96 (96 views at 640x480, features within about a third of the
+# frame's half-diagonal) k1 came out -0.242 +- 0.019 for a true -0.080, the focal length 1234.7 for
+# 1230.1 (the two trade: over the object's radii they give the same image), and the field trained
+# on that refine scored 27.07 dB against 28.89 with the lens held (bench/poses_training.py, 1200
+# steps). 0.01 refuses that; the 48-view scan at 320x240 found +0.021 +- 0.158.
+K1_MAX = 0.3
+K1_MAX_SIGMA = 0.01
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
@@ -388,7 +404,7 @@ def _observations(image: Any) -> int:
 def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: int, prior_mm: float,
                 intrinsics: str = "focal", masks: str = "auto",
                 background: tuple[Path, ...] = (), principal_from_rig: bool = False,
-                seed: int = 0, rig_prior: str = "fitted") -> tuple[Any, dict[str, Any]]:
+                seed: int = 0, rig_prior: str = "fitted", distortion: str = "held") -> tuple[Any, dict[str, Any]]:
     """Triangulate from the rig poses, adjust with the rig centres as priors (twice: the second
     triangulation uses the adjusted poses and focal length, with COLMAP's usual 4 px bounds; with
     `intrinsics` "principal" a third adjustment frees the principal point too), then with
@@ -409,6 +425,8 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     # One extraction thread: with more, COLMAP numbers the images in the order their features come
     # out, which changes from run to run, and so does everything after (the pairs, the tracks).
     db = colmap_features(dataset, work, 1, mask_path=mask_path, match=False, camera_model="RADIAL")
+    if distortion == "k1":
+        _simple_radial(db)
     pycolmap.set_random_seed(seed)
     matching = _match(db, dataset, threads, seed)
     rec = _rig_reconstruction(db, rig)
@@ -426,13 +444,16 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     rec = pycolmap.triangulate_points(rec, db, dataset.folder, work / "model", options=tri)
     first = {"points": rec.num_points3D(), "reprojection_px": float(rec.compute_mean_reprojection_error())}
     sigma: dict[str, float] = {}
+    adjuster, last = None, (rig, prior_mm, False)
     for round_ in range(2 if intrinsics == "focal" else 3):
         # The focal length from the second round: a focal length fitted to wrong poses is wrong.
         # The principal point is held by default: fitted on a 48-view hobby scan it came out 5 px
         # off (cy 113, true 118); "principal" frees it last, on the settled poses (on 96 views at
         # 640x480: 328.3, 235.5 for a true 326, 236). The distortion stays held: freed, k2 came out
         # -9.6 for a true 0.02, with no features far enough out on an object in mid-frame.
-        adjuster = _adjust(rec, rig, prior_mm, focal=round_ > 0, principal=round_ == 2)
+        adjuster = _adjust(rec, rig, prior_mm, focal=round_ > 0, principal=round_ == 2,
+                           k1=distortion == "k1" and round_ > 0)
+        last = (rig, prior_mm, round_ == 2)
         if adjuster is None:
             break
         if round_ == 2:
@@ -445,11 +466,15 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
     if rig_prior == "fitted":
         model, info["rig_prior"] = _fitted_rig_prior(dataset, rec)
         if model is not None:
-            adjuster = _adjust(rec, model, info["rig_prior"]["sigma_mm"], focal=True, principal=intrinsics == "principal")
+            adjuster = _adjust(rec, model, info["rig_prior"]["sigma_mm"], focal=True, principal=intrinsics == "principal",
+                               k1=distortion == "k1")
+            last = (model, info["rig_prior"]["sigma_mm"], intrinsics == "principal")
             if adjuster is not None and intrinsics == "principal":
                 sigma = _intrinsics_sigma(rec, adjuster)
     else:
         info["rig_prior"] = {"used": False, "why": "rig_prior 'kinematic': the configured rig's centres only"}
+    if distortion == "k1":
+        info["distortion"] = _fit_k1(rec, adjuster, last, dataset.intrinsics.k1)
     if sigma:
         info["intrinsics_sigma"] = sigma
     if principal_from_rig:
@@ -458,16 +483,16 @@ def _rig_colmap(dataset: Any, work: Path, rig: dict[str, np.ndarray], threads: i
 
 
 def _adjust(rec: Any, rig: dict[str, np.ndarray], prior_mm: float, focal: bool,
-            principal: bool) -> Any:
+            principal: bool, k1: bool = False) -> Any:
     """One bundle adjustment of the registered views' poses and the points (and the focal length,
-    principal point when asked) with the rig's camera centres as priors; the adjuster, or None
-    with fewer than 3 views to adjust."""
+    principal point, the distortion's one term of a SIMPLE_RADIAL camera when asked) with the
+    rig's camera centres as priors; the adjuster, or None with fewer than 3 views to adjust."""
     import pycolmap
 
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = focal
     options.refine_principal_point = principal
-    options.refine_extra_params = False
+    options.refine_extra_params = k1
     options.print_summary = False
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.solver_options.max_num_iterations = 300
@@ -492,6 +517,98 @@ def _adjust(rec: Any, rig: dict[str, np.ndarray], prior_mm: float, focal: bool,
     if not summary.is_solution_usable():
         raise RefineError(f"bundle adjustment failed ({summary.termination_type}); kinematic poses kept")
     return adjuster
+
+
+_LENS = ("fl_x", "fl_y", "cx", "cy", "k1", "k2", "p1", "p2")
+
+
+def _given_lens(dataset: Any, camera: Path | str) -> dict[str, Any]:
+    """refine's `camera`: the calibrated camera of the geometry config `camera`, at the dataset's
+    image size, made the dataset's intrinsics (what features, triangulation and adjustments start
+    from; the distortion is then held unless distortion "k1"); the report's words. Refused by name
+    where the file has no calibrated camera or one of another shape of image."""
+    import tomllib
+
+    from hostd.geometry import GeometryError, load_geometry
+
+    path = Path(camera)
+    try:
+        table = tomllib.loads(path.read_text()).get("geometry", {}).get("camera", {})
+        own = load_geometry(path).camera
+    except FileNotFoundError:
+        raise RefineError(f"{path}: no such camera file") from None
+    except (OSError, tomllib.TOMLDecodeError, GeometryError, AttributeError) as exc:
+        raise RefineError(f"{path}: not a camera file ({exc})") from None
+    if not isinstance(table, dict) or "fl_x" not in table:
+        raise RefineError(f"{path}: no calibrated camera ([geometry.camera] fl_x ...: what arcscan camera calibrate "
+                          f"writes)")
+    cam = dataset.intrinsics
+    if abs(own.width * cam.height - own.height * cam.width) > 0.01 * own.width * cam.height:
+        raise RefineError(f"{path}: the camera was calibrated at {own.width}x{own.height}, the scan's images are "
+                          f"{cam.width}x{cam.height}, another shape: not this camera's lens")
+    dataset.intrinsics = own.scaled(cam.width, cam.height)
+    return {"from": str(path), **{k: float(getattr(dataset.intrinsics, k)) for k in _LENS}}
+
+
+def _check_k1_lens(dataset: Any) -> None:
+    """distortion "k1" fits k1 with the other terms at 0: refused by name on a lens that has them
+    (one from `arcscan camera calibrate`, to be held as it is)."""
+    cam = dataset.intrinsics
+    others = {k: getattr(cam, k) for k in ("k2", "p1", "p2") if getattr(cam, k) != 0.0}
+    if others:
+        listed = ", ".join(f"{k} {v:g}" for k, v in others.items())
+        raise RefineError(f"{dataset.folder}: distortion 'k1' fits k1 alone with k2, p1 and p2 at 0, but the dataset's "
+                          f"lens has {listed} (a calibrated lens?); hold it with distortion 'held'")
+
+
+def _simple_radial(db: Path) -> None:
+    """The database's one camera as COLMAP's SIMPLE_RADIAL (f, cx, cy, k1) from the RADIAL one
+    colmap_features wrote (f, cx, cy, k1, k2 with k2 0, _check_k1_lens): extra params then means k1
+    alone."""
+    import pycolmap
+
+    database = pycolmap.Database.open(db)
+    try:
+        for camera in database.read_all_cameras():
+            f, cx, cy, k1 = (float(v) for v in camera.params[:4])
+            simple = pycolmap.Camera(model="SIMPLE_RADIAL", width=camera.width, height=camera.height,
+                                     params=[f, cx, cy, k1], camera_id=camera.camera_id)
+            simple.has_prior_focal_length = camera.has_prior_focal_length
+            database.update_camera(simple)
+    finally:
+        database.close()
+
+
+def _fit_k1(rec: Any, adjuster: Any, last: tuple[dict[str, np.ndarray], float, bool],
+            held: float) -> dict[str, Any]:
+    """distortion "k1": the k1 the adjustments found (the camera's last parameter), kept within
+    K1_MAX and K1_MAX_SIGMA; else set back to the dataset's (`held`) and the last adjustment
+    (`last`: its priors, their sigma, whether it freed the principal point) run again with it
+    held. The report's words."""
+    camera = next(iter(rec.cameras.values()))
+    k1 = float(camera.params[3])
+    sd = None if adjuster is None else _camera_sigma(rec, adjuster)
+    sigma = None if sd is None else float(sd[-1])  # the freed parameters in order: k1 the last
+    found = {"fitted": "k1", "k1": k1, "k1_sigma": sigma, "bound": {"k1_abs": K1_MAX, "k1_sigma": K1_MAX_SIGMA}}
+    why = None
+    if adjuster is None:
+        why = "no adjustment ran (fewer than 3 views)"
+    elif not abs(k1) <= K1_MAX:
+        why = f"k1 {k1:+.4f} is beyond the bound +-{K1_MAX}"
+    elif sigma is None:
+        why = "COLMAP gave no covariance to tell k1's uncertainty"
+    elif not sigma <= K1_MAX_SIGMA:
+        why = f"k1 {k1:+.4f} has a 1-sigma of {sigma:.4f}, above the bound {K1_MAX_SIGMA}"
+    if why is None:
+        return {"used": True, **found}
+    params = np.array(camera.params, dtype=np.float64)
+    params[3] = held
+    camera.params = params
+    if adjuster is not None:
+        priors, prior_mm, principal = last
+        _adjust(rec, priors, prior_mm, focal=True, principal=principal)
+    return {"used": False, "why": f"{why}; the lens's distortion stays the dataset's, the poses adjusted again "
+                                  f"with it", **found}
 
 
 def _registered_poses(rec: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -605,10 +722,10 @@ def _principal_from_rig(dataset: Any, poses: dict[str, np.ndarray], registered: 
     return {"used": True, **found, "principal_before": before}
 
 
-def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
-    """1-sigma of the focal length and principal point (px) from the last adjustment's covariance,
-    scaled by the residuals' own spread (COLMAP's covariance takes a 1 px error a point); empty
-    when COLMAP cannot estimate it."""
+def _camera_sigma(rec: Any, adjuster: Any) -> np.ndarray | None:
+    """1-sigma of the camera's freed parameters, in their order (f, cx, cy, k1 as freed), from the
+    last adjustment's covariance, scaled by the residuals' own spread (COLMAP's covariance takes a
+    1 px error a point); None when COLMAP cannot estimate it."""
     import pycolmap
 
     try:
@@ -617,11 +734,19 @@ def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
         block = None if cov is None else cov.get_other_params_cov(camera.params)
     except (RuntimeError, TypeError, ValueError) as exc:
         log.info("poses refine: no covariance of the intrinsics (%s)", exc)
-        return {}
-    if block is None or np.shape(block) != (3, 3):  # RADIAL with k1, k2 held: f, cx, cy
-        return {}
+        return None
+    if block is None or np.ndim(block) != 2 or len(block) < 1:
+        return None
     rms = float(rec.compute_mean_reprojection_error())
-    sd = np.sqrt(np.clip(np.diag(np.asarray(block)), 0.0, None)) * max(rms, 1e-6)
+    return np.sqrt(np.clip(np.diag(np.asarray(block)), 0.0, None)) * max(rms, 1e-6)
+
+
+def _intrinsics_sigma(rec: Any, adjuster: Any) -> dict[str, float]:
+    """1-sigma of the focal length and principal point (px) of an adjustment that freed them
+    (`_camera_sigma`); empty when COLMAP cannot estimate it."""
+    sd = _camera_sigma(rec, adjuster)
+    if sd is None or len(sd) not in (3, 4):  # f, cx, cy (and a freed k1 last)
+        return {}
     return {"fl_x": float(sd[0]), "fl_y": float(sd[0]), "cx": float(sd[1]), "cy": float(sd[2])}
 
 
@@ -683,7 +808,8 @@ def _work_folder(scan: Path, workdir: Path | str | None) -> Any:
 def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str | None = None, threads: int = 1,
            bounds: RefineBounds = RefineBounds(), prior_mm: float = 30.0, intrinsics: str = "focal",
            masks: str = "auto", background: list[Path | str] | tuple[Path | str, ...] = (),
-           principal_from_rig: bool = False, seed: int = 0, rig_prior: str = "fitted") -> RefineResult:
+           principal_from_rig: bool = False, seed: int = 0, rig_prior: str = "fitted",
+           distortion: str = "held", camera: Path | str | None = None) -> RefineResult:
     """Refined poses of the dataset in `folder` (nothing written), or RefineError naming the bound
     a solution broke. The report has the registered views, reprojection error, change against the
     kinematics and, when the dataset has a transforms_true.json, the error against the truth
@@ -700,7 +826,16 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
 
     `seed` seeds COLMAP's random sampling (the two-view checks' and the triangulation's RANSAC):
     the same input and seed give the same poses, whatever the threads (`threads` is the matcher's;
-    the features are extracted and the solver runs on one, since more reorder their results)."""
+    the features are extracted and the solver runs on one, since more reorder their results).
+
+    `distortion` (rig+colmap, DISTORTIONS): "k1" fits the lens's first radial term with the focal
+    length (`_fit_k1`), written as the refined file's k1; refused beyond K1_MAX or K1_MAX_SIGMA,
+    the report's `intrinsics.distortion` says why and k1 stays the dataset's.
+
+    `camera`: a geometry config with a calibrated camera (`arcscan camera calibrate`'s file, or a
+    rig calibration): its lens (focal length, principal point and distortion, at the images' size)
+    in place of the dataset's, the distortion held (`_given_lens`), as a scan taken with that
+    camera configured would have it; the written file has the whole lens, the refine's fit on it."""
     from hostd.commands.poses import pose_error, umeyama
     from hostd.dataset import TRUE_TRANSFORMS, load_dataset, load_truth
 
@@ -712,6 +847,10 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         raise RefineError(f"poses refine: masks must be one of {', '.join(MASKS)}, got {masks!r}")
     if rig_prior not in RIG_PRIORS:
         raise RefineError(f"poses refine: rig_prior must be one of {', '.join(RIG_PRIORS)}, got {rig_prior!r}")
+    if distortion not in DISTORTIONS:
+        raise RefineError(f"poses refine: distortion must be one of {', '.join(DISTORTIONS)}, got {distortion!r}")
+    if distortion != "held" and method != "rig+colmap":
+        raise RefineError(f"poses refine: distortion {distortion!r} is fitted by rig+colmap only, not {method}")
     if intrinsics == "principal-from-rig":
         intrinsics, principal_from_rig = "focal", True
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
@@ -726,10 +865,15 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         if not photo.is_file():
             raise RefineError(f"{photo}: no such background photo")
     dataset = load_dataset(folder)
+    lens = _given_lens(dataset, camera) if camera is not None else None
+    if distortion == "k1":
+        _check_k1_lens(dataset)
     rig = {f.file_path: f.transform_matrix for f in dataset.frames}
     n = len(rig)
     need = max(bounds.min_registered, math.ceil(bounds.min_registered_share * n))
     report: dict[str, Any] = {"method": method, "views": n, "bounds": asdict(bounds)}
+    if lens is not None:
+        report["lens"] = lens
     fitted: dict[str, float] = {}
     if method == "rig":
         poses, registered = dict(rig), list(rig)
@@ -741,7 +885,7 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
         with _work_folder(dataset.folder, workdir) as work:
             if method == "rig+colmap":
                 rec, info = _rig_colmap(dataset, work, rig, threads, prior_mm, intrinsics, masks, photos,
-                                        principal_from_rig, seed, rig_prior)
+                                        principal_from_rig, seed, rig_prior, distortion)
             else:
                 rec, info = _colmap_alone(dataset, work, threads, masks, photos, seed)
             report.update(info)
@@ -771,6 +915,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
             moved = info.get("principal_from_rig", {}).get("used", False)
             if (intrinsics == "principal" or moved) and method == "rig+colmap":  # RADIAL: f, cx, cy, k1, k2
                 fitted.update(cx=float(camera.params[1]), cy=float(camera.params[2]))
+            if info.get("distortion", {}).get("used"):  # SIMPLE_RADIAL: f, cx, cy, k1
+                fitted["k1"] = float(camera.params[3])
         # Back onto the rig: the similarity that best puts the solved centres on the kinematic ones.
         src = np.stack([solved[k][:3, 3] for k in registered])
         dst = np.stack([rig[k][:3, 3] for k in registered])
@@ -800,10 +946,16 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
     report["per_frame"] = {k: {"registered": k in done, "rotation_change_deg": change[k][0],
                                "centre_change_mm": change[k][1]} for k in rig}
     sigma = report.pop("intrinsics_sigma", {})
-    if fitted:
+    k1_fit = report.pop("distortion", None)
+    given = report.pop("lens", None)
+    if fitted or k1_fit or given:
         report["intrinsics"] = {"before": {k: getattr(dataset.intrinsics, k) for k in fitted}, "after": fitted}
         if sigma:  # the adjustment's own 1-sigma: noise only, not the bias of the held distortion
             report["intrinsics"]["sigma"] = {k: v for k, v in sigma.items() if k in fitted}
+        if k1_fit:
+            report["intrinsics"]["distortion"] = k1_fit
+        if given:
+            report["intrinsics"]["lens"] = given
     if (dataset.folder / TRUE_TRANSFORMS).is_file():
         truth = {f.file_path: f.transform_matrix for f in load_truth(dataset.folder, check_images=False).frames}
         # Over every view (the unregistered keep their kinematic pose) and over the registered alone.
@@ -815,6 +967,8 @@ def refine(folder: Path | str, method: str = "rig+colmap", workdir: Path | str |
                     e.pop("per_frame")
                     report[where][key] = e
     log.info("poses refine %s: %s, %d of %d views registered", dataset.folder, method, len(registered), n)
+    if given:  # the whole lens goes into the written file, the fit on top of it
+        fitted = {**{k: v for k, v in given.items() if k in _LENS}, **fitted}
     return RefineResult(method, poses, registered, report, fitted)
 
 
@@ -843,6 +997,8 @@ def write_refined(folder: Path | str, result: RefineResult, name: str = REFINED)
     out = output_path(folder, name)
     doc = json.loads((folder / TRANSFORMS).read_text())
     doc.update(result.intrinsics)
+    if "k1" in result.intrinsics and doc.get("camera_model") == "PINHOLE":
+        doc["camera_model"] = "OPENCV"  # a pinhole has no distortion (hostd.dataset refuses one with it)
     for frame in doc["frames"]:
         key = frame["file_path"]
         frame["transform_matrix"] = result.poses[key].tolist()
@@ -852,6 +1008,6 @@ def write_refined(folder: Path | str, result: RefineResult, name: str = REFINED)
     return atomic_write_json(out, doc)
 
 
-__all__ = ["INTRINSICS", "MASKS", "METHODS", "REFINED", "WORK", "RefineBounds", "RefineError", "RefineResult", "object_mask", "output_path", "refine", "rings",
+__all__ = ["DISTORTIONS", "INTRINSICS", "MASKS", "METHODS", "REFINED", "WORK", "RefineBounds", "RefineError", "RefineResult", "object_mask", "output_path", "refine", "rings",
            "ring_object_masks",
            "write_refined"]

@@ -81,6 +81,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "fitted to the adjusted poses as rig calibrate fits it, holds each camera where the "
                              "fitted rig puts it, sigma the fit's residual; the kinematic priors where the fit is "
                              "refused) or kinematic (the configured rig's centres, 30 mm, only)")
+    refine.add_argument("--camera", default=None, metavar="FILE",
+                        help="rig+colmap: the lens of this camera calibration (arcscan camera calibrate's file) in "
+                             "place of the scan's, its distortion held; the refined file has the whole lens")
+    refine.add_argument("--distortion", choices=("held", "k1"), default="held",
+                        help="rig+colmap: the lens's distortion: held (default: the dataset's k1 k2 p1 p2, e.g. from "
+                             "camera calibrate) or k1 (the first radial term fitted with the focal length, k2 p1 p2 "
+                             "at 0; refused, and held, beyond |k1| 0.3 or a 1-sigma of 0.01)")
     refine.add_argument("--seed", type=int, default=0,
                         help="seed of COLMAP's random sampling (default 0): the same scan and seed give the same "
                              "poses, whatever --threads")
@@ -218,7 +225,8 @@ def run_refine(args: argparse.Namespace) -> int:
                           max_alignment_mm=args.max_alignment, max_rotation_change_deg=args.max_rotation_change)
     result = refine(args.folder, args.method, workdir=args.workdir, threads=args.threads, bounds=bounds,
                     intrinsics=args.intrinsics, masks=args.masks, background=args.background,
-                    principal_from_rig=args.principal_from_rig, seed=args.seed, rig_prior=args.rig_prior)
+                    principal_from_rig=args.principal_from_rig, seed=args.seed, rig_prior=args.rig_prior,
+                    distortion=args.distortion, camera=args.camera)
     path = write_refined(args.folder, result, args.out)
     report = dict(result.report, written=str(path))
     if args.json:
@@ -245,6 +253,14 @@ def run_refine(args: argparse.Namespace) -> int:
         if "cx" in i["after"]:
             print(f"principal point {i['before']['cx']:.2f}, {i['before']['cy']:.2f} -> {i['after']['cx']:.2f}, "
                   f"{i['after']['cy']:.2f} px")
+        if "lens" in i:
+            print(f"lens from {i['lens']['from']}: k1 {i['lens']['k1']:g} k2 {i['lens']['k2']:g} p1 {i['lens']['p1']:g} "
+                  f"p2 {i['lens']['p2']:g} held")
+        lens = i.get("distortion")
+        if lens:
+            sd = "" if lens["k1_sigma"] is None else f" +- {lens['k1_sigma']:.4f}"
+            print(f"distortion k1 {i['before'].get('k1', 0.0):g} -> {i['after']['k1']:+.4f}{sd}" if lens["used"]
+                  else f"distortion k1 not fitted (found {lens['k1']:+.4f}{sd}: {lens['why']})")
     prior = r.get("rig_prior")
     if prior:
         print(f"fitted rig as the prior: sigma {prior['sigma_mm']:.3f} mm (the fit's residual)" if prior["used"]
