@@ -9,6 +9,8 @@
 #include <sys/stat.h>
 #include <time.h>
 
+#include <algorithm>
+
 #include "codec.h"
 #include "config.h"
 #include "log.h"
@@ -46,7 +48,12 @@ namespace {
 
 constexpr double kMinTimeScale = 0.1;
 constexpr double kMaxTimeScale = 200.0;  // 1 ms rig steps: 200k core loops per wall second
-constexpr int kServiceMs = 1;       // socket wait per pass while an axis moves or settles
+constexpr int kServiceMs = 1;       // the shortest socket wait per pass (wall ms)
+// While an axis moves or settles: the socket wait per pass in rig time. When the sim wakes, rig
+// time catches up in 1 ms steps, so the motion is the same; what the rig publishes meanwhile
+// (state, arrived) reaches the wire up to this late, as a Wi-Fi rig's would. A command still
+// wakes it at once. At time scale 1 a 1 ms wait woke each moving rig-sim 1000 times a second.
+constexpr double kMovingServiceRigMs = 5.0;
 constexpr int kIdleServiceMs = 20;  // and while the rig waits for a command: a command still
                                     // wakes it at once, and rig time catches up before it runs
 constexpr uint32_t kMaxTicksPerPass = 2000;  // then serve the socket again
@@ -321,6 +328,7 @@ int main(int argc, char** argv) {
     nanosleep(&pause, nullptr);
   }
 
+  const int moving_wait_ms = std::max(kServiceMs, static_cast<int>(kMovingServiceRigMs / scale));
   bool link_up = true;  // the socket is open (connected or connecting)
   double retry_at = 0;
   double backoff = kBackoffFirstS;
@@ -329,7 +337,7 @@ int main(int argc, char** argv) {
   uint32_t reboots_done = 0;
 
   while (!g_stop) {
-    if (link_up && !mqtt.service(app.idle() ? kIdleServiceMs : kServiceMs)) {
+    if (link_up && !mqtt.service(app.idle() ? kIdleServiceMs : moving_wait_ms)) {
       if (mqtt.fatal()[0]) return fail(mqtt.fatal());
       link_up = false;
       // Before the first CONNACK a hang-up is retried soon: it may be a TLS listener.
