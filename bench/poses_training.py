@@ -4,10 +4,12 @@ the self-calibrated rig, as a table.
 
 Usage: .venv/bin/python bench/poses_training.py [--views 96] [--holdout 8] [--size 640x480]
        [--minutes 2 | --steps N] [--downscale 4] [--threads 2] [--model fast] [--out DIR]
-       [--refine-args "ARGS"] [--refine-out NAME] [--json FILE]
+       [--refine-args "ARGS"] [--refine-out NAME] [--board] [--json FILE]
 Synthesises the scan into DIR (reused when it is there) with `arcscan synth --true-geometry
 hobby`, refines it (`arcscan poses refine` with --refine-args, kept as DIR/scan/NAME, default
-transforms_refined.json), fits the rig to that refine (`arcscan rig calibrate --poses NAME`) and
+transforms_refined.json; with --board the refine is given the lens `arcscan camera calibrate` finds
+from ChArUco board photos rendered through the true lens, as calibrate_second_scan.py makes them,
+`poses refine --camera DIR/camera.toml`), fits the rig to that refine (`arcscan rig calibrate --poses NAME`) and
 writes the calibrated rig's poses with the true intrinsics (what
 `arcscan camera calibrate` gives, README Poses) as DIR/scan/transforms_calibrated.json, and the
 truth as DIR/scan/transforms_truth.json (transforms.json with the true poses and lens). Each pose
@@ -96,6 +98,9 @@ def main() -> int:
                    help='more options for arcscan poses refine, one string (e.g. "--intrinsics principal-from-rig")')
     p.add_argument("--refine-out", default="transforms_refined.json", metavar="NAME",
                    help="the refine's file in the scan folder (default transforms_refined.json); rig calibrate fits it")
+    p.add_argument("--board", action="store_true",
+                   help="give the refine the board's lens (camera calibrate on board photos through the true lens, "
+                        "poses refine --camera)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
     refine_args = shlex.split(args.refine_args)
@@ -110,6 +115,14 @@ def main() -> int:
         assert arcscan(["synth", "--views", str(args.views), "--holdout", str(args.holdout), "--size", args.size,
                         "--out", str(scan), "--true-geometry", "hobby"]) == 0
         timings["synth_s"] = time.monotonic() - t
+    if args.board:
+        camera_file = work / "camera.toml"
+        if not camera_file.is_file():
+            from calibrate_second_scan import _board_photos  # the second-scan bench's board, same lens
+
+            photos = [str(path) for path in _board_photos(work / "board")]
+            assert arcscan(["camera", "calibrate", *photos, "--rig", "sim", "--out", str(camera_file)]) == 0
+        refine_args += ["--camera", str(camera_file)]
     if not (scan / args.refine_out).is_file():
         t = time.monotonic()
         assert arcscan(["poses", "refine", str(scan), "--threads", str(args.threads), *refine_args,
@@ -144,9 +157,14 @@ def main() -> int:
         share = "" if r["poses"] in ("true", "rig") or x <= 0 else f"{100 * (r['psnr'] - rig_psnr) / x:.0f} %"
         print(f"{r['poses']:<16}{r['aligned_centre_mm']:>9.2f}{r['aligned_rotation_deg']:>9.3f}{r['psnr']:>9.2f}"
               f"{r['ssim']:>8.3f}{r['psnr'] - true_psnr:>+9.2f}{share:>8}{r['step'] or 0:>7}{r['load']:>6.1f}")
+    refined_doc = json.loads((scan / args.refine_out).read_text())
+    true_doc = json.loads((scan / "transforms_true.json").read_text())
+    lens = {k: (float(refined_doc.get(k, 0.0)), float(true_doc.get(k, 0.0))) for k in ("fl_x", "cx", "cy", "k1", "k2")}
+    print("the refine's lens (true): " + ", ".join(f"{k} {a:.4g} ({b:.4g})" for k, (a, b) in lens.items()))
     print(f"X (true - rig) = {x:.2f} dB; work folder {work}")
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "x_db": x, "timings": timings, "load_start": load0, "args": {
+        args.json.write_text(json.dumps({"rows": rows, "x_db": x, "timings": timings, "load_start": load0,
+                                         "refined_lens": {k: a for k, (a, _) in lens.items()}, "args": {
             k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}, indent=1))
     return 0
 
