@@ -625,7 +625,8 @@ def calibrate_lens(folder: Path | str, poses: Path | str, believed: RigGeometry,
         note += f" (not moved by the rig fit's camera mount turn: the fit used other poses, {Path(poses).name})"
     camera = replace(base, **taken)
     if kept:
-        note += (f"; the focal length kept from {camera_file}: the refine fitted it with other distortion "
+        note += (f"; the focal length kept from {camera_file or 'the configured camera'}: the refine fitted it with "
+                 f"other distortion "
                  f"({', '.join(f'{k} {float(doc.get(k, 0.0)):g}' for k in _DISTORTION)})")
     files.insert(0, str(path))
     return LensCalibration(camera, "refine", files, taken, sigma, note)
