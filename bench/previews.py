@@ -79,6 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--views", type=int, default=3, help="held-out views to score (default 3)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-reference", action="store_true", help="skip the torch occupancy-grid renderer")
+    ap.add_argument("--volume-from", type=Path,
+                    help="an earlier previews.json of the same field (a refit's run copied before it): its volume "
+                         "rows are reused instead of rendering the baseline again (the same samples a ray and views "
+                         "are checked); the volume's fps and the speed-ups are then that run's")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     torch.set_num_threads(args.threads)
@@ -109,6 +113,20 @@ def main(argv: list[str] | None = None) -> int:
         return rgb.clamp(0, 1).numpy().reshape(cam.height, cam.width, 3)
 
     renderers = {name: (lambda cam, m=previews[name]: m.render(cam)["rgb"]) for name in ONNX_RENDERERS}
+    reused: dict[str, dict] = {}
+    if args.volume_from is not None:
+        try:
+            earlier = json.loads(args.volume_from.read_text())
+        except (OSError, ValueError) as exc:
+            print(f"bench/previews.py: error: --volume-from {args.volume_from}: {exc}", file=sys.stderr)
+            return 2
+        if earlier.get("views") != views or earlier.get("baseline", {}).get("samples") != meta.get("samples"):
+            print(f"bench/previews.py: error: --volume-from {args.volume_from}: another baseline (views "
+                  f"{earlier.get('views')}, {earlier.get('baseline', {}).get('samples')} samples a ray; this run: "
+                  f"{views}, {meta.get('samples')})", file=sys.stderr)
+            return 2
+        reused = {r["size"]: r for r in earlier.get("results", []) if r["renderer"] == "volume"}
+        del renderers["volume"]
     if not args.no_reference:
         renderers["occupancy (torch)"] = torch_reference
 
@@ -116,6 +134,12 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     t_start, total, done = time.monotonic(), len(sizes) * len(renderers), 0
     for width, height in sizes:
+        if reused and f"{width}x{height}" not in reused:
+            print(f"bench/previews.py: error: --volume-from {args.volume_from} has no volume row at {width}x{height}",
+                  file=sys.stderr)
+            return 2
+        if reused:
+            results.append(dict(reused[f"{width}x{height}"], reused=str(args.volume_from)))
         cams = cameras_for(dataset, views, width, height)
         truth = [ground_truth(dataset, i, width, height) for i in views]
         panels = [label(to_uint8(truth[0]), "ground truth")]
