@@ -202,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="rig+colmap's priors, comma-separated: fitted (the default), kinematic (poses refine --rig-prior)")
     ap.add_argument("--distortion", default="held", choices=DISTORTIONS,
                     help="rig+colmap's lens distortion: held (the default) or k1 (poses refine --distortion)")
+    ap.add_argument("--camera", default=None, metavar="FILE",
+                    help="rig+colmap given this camera calibration's lens (poses refine --camera)")
     args = ap.parse_args(argv)
     methods = args.methods.split(",")
     priors = args.rig_prior.split(",")
@@ -250,7 +252,8 @@ def main(argv: list[str] | None = None) -> int:
                 result = refine(scans[masks], method, threads=args.threads, workdir=work, masks=masks,
                                 intrinsics=fit if method == "rig+colmap" and fit != "rig" else "focal",
                                 principal_from_rig=fit == "rig", seed=seed, rig_prior=prior,
-                                distortion=args.distortion if method == "rig+colmap" else "held")
+                                distortion=args.distortion if method == "rig+colmap" else "held",
+                                camera=args.camera if method == "rig+colmap" else None)
                 report, why = result.report, None
                 if args.write and method != "rig" and scans[masks] == folder:
                     name = ("transforms_refined_colmap.json" if method == "colmap"
