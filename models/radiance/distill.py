@@ -92,7 +92,12 @@ class FitConfig:
     its light deep along every ray on the vase. "jump": in image space, a ray whose median depth
     differs from a 4-neighbour's in its own training view by more than mine_jump box sides
     (outline_rays; a ray with less than half its light counts as at far): the near and the far
-    side of each outline, whatever the light does along the ray. Needs the pool's pixels.
+    side of each outline, whatever the light does along the ray. Needs the pool's pixels. On
+    the glossy object (seed 0, mine_share 0.25, mine_jump 0.03: 4.2 % of the teacher rays) it
+    took the Raymarcher from -0.93 / -1.31 dB (160x120 / 320x240) to -0.71 / -1.15, but AVR
+    from -0.34 / -0.47 to -0.62 / -0.77, outside its bound; with the window head fitted on the
+    batch's uniform rows only, the Raymarcher fell to -1.92 / -2.14 and AVR stayed at -0.63 /
+    -0.81 (README, Previews). Off, as the spread's mining.
 
     subpixel: the export draws each pool ray up to +/- subpixel / 2 pixels off its pixel's
     centre, with the image read there bilinearly (export.jittered_rays); 0: pixel centres."""
@@ -445,14 +450,9 @@ def teacher_targets(
 
 
 def preview_loss(
-    out: dict[str, Tensor], rgb: Tensor, teacher: Teacher, scene: SceneBox, unit: float, cfg: FitConfig,
-    window_rows: int | None = None,
+    out: dict[str, Tensor], rgb: Tensor, teacher: Teacher, scene: SceneBox, unit: float, cfg: FitConfig
 ) -> tuple[Tensor, dict[str, float]]:
-    """The fit objective (see FitConfig); returns the total and its parts for the log.
-    window_rows: only the batch's first rows (its uniform draws, not the mined ones) fit the
-    window head. The head is one linear read-out AVR's window rides on: with a quarter of each
-    batch from the outlines it fits those, and the glossy object's AVR went from -0.34 to -0.62 dB
-    (seed 0, 160x120) while its Raymarcher went from -0.93 to -0.71."""
+    """The fit objective (see FitConfig); returns the total and its parts for the log."""
     img = torch.mean((out["rgb"] - rgb) ** 2)
     fg = (teacher.opacity > 0.5).to(rgb.dtype)
     depth = torch.sum(fg * (out["t"] - teacher.depth).abs()) / (fg.sum() + 1.0) / unit
@@ -472,8 +472,6 @@ def preview_loss(
         want = torch.stack([t - (teacher.near - pad), (teacher.back + pad) - t], dim=-1)
         want = torch.maximum(want, torch.zeros_like(want))
         lit = target * out["hit"].to(rgb.dtype)
-        if window_rows is not None and window_rows < lit.shape[0]:
-            lit = torch.cat([lit[:window_rows], torch.zeros_like(lit[window_rows:])])
         # Pinball loss: a window too short by x costs window_reach * x, one too long (1 -
         # window_reach) * x, so each end lands at that quantile of where the light may reach. Too
         # short loses light to the Raymarcher's blend; too long only spaces the samples wider.
@@ -594,12 +592,10 @@ def fit_raymarcher(
         parts: dict[str, float] = {}
         t_start = time.monotonic()
         for step in range(1, fit.iterations + 1):
-            n = min(fit.batch, k)
-            idx = draw(n)
+            idx = draw(min(fit.batch, k))
             out = render_raymarcher(field, marcher, origins[idx], directions[idx], background,
                                     detach_point=colour is not None, blend=False)
-            loss, parts = preview_loss(out, rgb[idx], seen[idx], scene, marcher.unit, fit,
-                                       window_rows=n - draw.mined(n))
+            loss, parts = preview_loss(out, rgb[idx], seen[idx], scene, marcher.unit, fit)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             # The march's own parameters; the colour copy is not clipped.
@@ -668,17 +664,13 @@ def batch_draw(seen: "Teacher", k: int, scene: SceneBox, fit: FitConfig, gen: to
         log.info("march fit: %d of %d teacher rays cross an outline; %.0f%% of each batch drawn from them",
                  hard.shape[0], k, 100.0 * fit.mine_share)
 
-    def mined(n: int) -> int:
-        return int(round(fit.mine_share * n)) if hard.shape[0] else 0
-
     def draw(n: int) -> Tensor:
-        n_hard = mined(n)
+        n_hard = int(round(fit.mine_share * n)) if hard.shape[0] else 0
         idx = torch.randint(0, k, (n - n_hard,), generator=gen)
         if n_hard:
             idx = torch.cat([idx, hard[torch.randint(0, hard.shape[0], (n_hard,), generator=gen)]])
         return idx
 
-    draw.mined = mined  # how many of a batch of n are the hard rays (its last rows)
     return draw
 
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from radiance.distill import FitConfig, Teacher, batch_draw, hard_rays, outline_rays, preview_loss
+from radiance.distill import FitConfig, Teacher, batch_draw, hard_rays, outline_rays
 from radiance.errors import RadianceError
 from radiance.scene import SceneBox
 
@@ -85,24 +85,3 @@ def test_an_unknown_mining_criterion_is_refused():
         FitConfig(mine_by="edges")
     with pytest.raises(RadianceError, match="mine_jump"):
         FitConfig(mine_jump=0.0)
-
-
-def test_the_window_head_fits_the_uniform_rows_of_a_mined_batch_only():
-    """window_rows: the mined rows (the batch's last) leave the window's loss as if they were not
-    in the batch; every other part still sees them, and without window_rows all rows count."""
-    g = torch.Generator().manual_seed(0)
-    n, k = 12, 8
-    t = 1.0 + torch.rand(n, generator=g)
-    seen = _teacher([1.0] * n, (t - 0.05).tolist(), (t + 0.02 + 0.3 * torch.rand(n, generator=g)).tolist())
-    out = {"rgb": torch.rand(n, 3, generator=g), "t": t, "t_raw": t, "opacity": torch.full((n,), 0.9),
-           "hit": torch.ones(n, dtype=torch.bool), "window": 0.05 + 0.1 * torch.rand(n, 2, generator=g)}
-    rgb = torch.rand(n, 3, generator=g)
-    fit = FitConfig()
-    _, mined = preview_loss(out, rgb, seen, SCENE, 1.0, fit, window_rows=k)
-    _, first = preview_loss({key: v[:k] for key, v in out.items()}, rgb[:k], seen[torch.arange(k)], SCENE, 1.0, fit)
-    _, whole = preview_loss(out, rgb, seen, SCENE, 1.0, fit)
-    assert mined["window"] == pytest.approx(first["window"], rel=1e-6)
-    assert mined["window"] != pytest.approx(whole["window"], rel=1e-3)
-    assert mined["mse"] == pytest.approx(whole["mse"]) and mined["depth"] == pytest.approx(whole["depth"])
-    _, all_rows = preview_loss(out, rgb, seen, SCENE, 1.0, fit, window_rows=n)
-    assert all_rows["window"] == whole["window"]
