@@ -3,7 +3,7 @@ hostd is pointed at the calibration fitted to scan A, against B's true poses and
 
 Usage: .venv/bin/python bench/calibrate_second_scan.py [--views 96] [--holdout 8] [--size 640x480]
        [--minutes 3 | --steps N] [--downscale 4] [--threads 2] [--model fast] [--out DIR] [--scan-a DIR]
-       [--poses NAME] [--intrinsics-from refine|camera-file] [--only ROWS] [--json FILE]
+       [--poses NAME] [--intrinsics-from refine|camera-file] [--only ROWS] [--train-seed N] [--json FILE]
 The simulated truth is the hobby error set against the nominal geometry, held fixed throughout:
 1. scan A: `arcscan synth --true-geometry hobby` with the nominal geometry, `arcscan poses refine`
    (`--intrinsics principal --out transforms_refined_principal.json`);
@@ -160,6 +160,8 @@ def main() -> int:
                         "board's lens alone")
     p.add_argument("--only", default=None, metavar="ROWS",
                    help="train and print only these rows, comma-separated (true, calibrated, nominal, cal.+true lens)")
+    p.add_argument("--train-seed", type=int, default=0,
+                   help="radiance train --seed of every field (default 0; another keeps its runs apart)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
     from hostd.dataset import load_dataset, load_truth
@@ -214,7 +216,8 @@ def main() -> int:
         if args.only and name not in args.only.split(","):
             continue
         t = time.monotonic()
-        runs = work / (f"runs_{args.steps}steps" if args.steps else "runs")
+        runs = work / ((f"runs_{args.steps}steps" if args.steps else "runs")
+                       + (f"_seed{args.train_seed}" if args.train_seed else ""))
         ev = _train_eval(scan_b / file, runs / name.replace(" ", "_").replace("+", "_"), args)
         err = pose_error(_poses(scan_b / file), true_poses)
         rows.append({"poses": name, "file": file, "psnr": ev["psnr"], "ssim": ev["ssim"], "n_views": ev.get("n_views"),

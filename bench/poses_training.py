@@ -4,7 +4,7 @@ the self-calibrated rig, as a table.
 
 Usage: .venv/bin/python bench/poses_training.py [--views 96] [--holdout 8] [--size 640x480]
        [--minutes 2 | --steps N] [--downscale 4] [--threads 2] [--model fast] [--out DIR]
-       [--refine-args "ARGS"] [--refine-out NAME] [--board] [--json FILE]
+       [--refine-args "ARGS"] [--refine-out NAME] [--board] [--train-seed N] [--json FILE]
 Synthesises the scan into DIR (reused when it is there) with `arcscan synth --true-geometry
 hobby`, refines it (`arcscan poses refine` with --refine-args, kept as DIR/scan/NAME, default
 transforms_refined.json; with --board the refine is given the lens `arcscan camera calibrate` finds
@@ -75,7 +75,8 @@ def _train_eval(data: Path, run: Path, args: argparse.Namespace) -> dict:
         budget = ["--steps", str(args.steps)] if getattr(args, "steps", 0) else ["--minutes", f"{args.minutes:g}"]
         subprocess.run([PY, "-m", "radiance", "train", "--data", str(data), "--out", str(run), "--model", args.model,
                         *budget, "--downscale", str(args.downscale), "--threads",
-                        str(args.threads), "--seed", "0", "--progress", "none"], check=True, capture_output=True)
+                        str(args.threads), "--seed", str(getattr(args, "train_seed", 0)), "--progress", "none"],
+                       check=True, capture_output=True)
         out = subprocess.run([PY, "-m", "radiance", "eval", str(run), "--json", "--no-renders", "--threads",
                               str(args.threads)], check=True, capture_output=True, text=True)
         scored.write_text(out.stdout.strip().splitlines()[-1])
@@ -98,6 +99,8 @@ def main() -> int:
                    help='more options for arcscan poses refine, one string (e.g. "--intrinsics principal-from-rig")')
     p.add_argument("--refine-out", default="transforms_refined.json", metavar="NAME",
                    help="the refine's file in the scan folder (default transforms_refined.json); rig calibrate fits it")
+    p.add_argument("--train-seed", type=int, default=0,
+                   help="radiance train --seed of every field (default 0; another keeps its runs in runs_seedN)")
     p.add_argument("--board", action="store_true",
                    help="give the refine the board's lens (camera calibrate on board photos through the true lens, "
                         "poses refine --camera)")
@@ -139,7 +142,8 @@ def main() -> int:
     for name, file in (("true", "transforms_truth.json"), ("rig", "transforms.json"),
                        ("rig+colmap", args.refine_out), ("calibrated rig", "transforms_calibrated.json")):
         t = time.monotonic()
-        ev = _train_eval(scan / file, work / "runs" / name.replace(" ", "_").replace("+", "_"), args)
+        runs = work / ("runs" if not args.train_seed else f"runs_seed{args.train_seed}")
+        ev = _train_eval(scan / file, runs / name.replace(" ", "_").replace("+", "_"), args)
         err = pose_error(_poses(scan / file), truth)["aligned"]
         rows.append({"poses": name, "file": file, "psnr": ev["psnr"], "ssim": ev["ssim"], "n_views": ev.get("n_views"),
                      "aligned_centre_mm": err["centre_mm"]["median"], "aligned_rotation_deg": err["rotation_deg"]["median"],
@@ -149,7 +153,7 @@ def main() -> int:
     x = true_psnr - rig_psnr
     budget = f"{args.steps} steps" if args.steps else f"{args.minutes:g} min"
     print(f"held-out PSNR, {args.views} views + {args.holdout} held out at {args.size}, trained {budget} "
-          f"at 1/{args.downscale} ({args.model}, {args.threads} threads); refine: arcscan poses refine "
+          f"at 1/{args.downscale} ({args.model}, {args.threads} threads, seed {args.train_seed}); refine: arcscan poses refine "
           f"{shlex.join(refine_args + ['--out', args.refine_out])}; load {load0:.1f} at the start")
     print(f"{'poses':<16}{'al. mm':>9}{'al. deg':>9}{'PSNR dB':>9}{'SSIM':>8}{'vs true':>9}{'of X':>8}{'steps':>7}"
           f"{'load':>6}")
