@@ -128,6 +128,7 @@ class FitConfig:
     mine_by: str = "spread"
     mine_jump: float = 0.03
     subpixel: float = 0.0
+    subpixel_colour: str = "bilinear"
     seed: int = 0
     log_every: int = 50
 
@@ -140,6 +141,8 @@ class FitConfig:
             raise RadianceError(f"fit mine_share must be in [0, 1), got {self.mine_share!r}")
         if self.mine_by not in ("spread", "jump"):
             raise RadianceError(f"fit mine_by must be spread or jump, got {self.mine_by!r}")
+        if self.subpixel_colour not in ("bilinear", "pixel"):
+            raise RadianceError(f"fit subpixel_colour must be bilinear or pixel, got {self.subpixel_colour!r}")
         if not 0.0 <= self.subpixel <= 1.0:
             raise RadianceError(f"fit subpixel must be in [0, 1] pixels, got {self.subpixel!r}")
         if not self.mine_jump > 0:

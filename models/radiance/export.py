@@ -298,11 +298,13 @@ BASELINE_CANDIDATES = (32, 64, 96, 128, 192, 256)
 BASELINE_TOLERANCE_DB = 0.1
 
 
-def jittered_rays(batcher: Any, flat: Tensor, jitter: float, generator: torch.Generator) -> Any:
+def jittered_rays(batcher: Any, flat: Tensor, jitter: float, generator: torch.Generator,
+                  colour: str = "bilinear") -> Any:
     """The rays of the training pixels `flat` (RayBatcher's flat index), each moved within its
-    pixel by up to +/- jitter / 2 pixels on both axes, with the image read there bilinearly: the
-    fit then sees rays between the training views' pixel centres, as a preview at a size other
-    than the scan's does."""
+    pixel by up to +/- jitter / 2 pixels on both axes: the fit then sees rays between the
+    training views' pixel centres, as a preview at a size other than the scan's does. colour:
+    "bilinear" reads the image there bilinearly, "pixel" keeps the pixel's own colour (the
+    average over its footprint, which any ray through it samples)."""
     from radiance.data.rays import RayBatch, pixel_rays
 
     h, w = batcher.h, batcher.w
@@ -313,6 +315,8 @@ def jittered_rays(batcher: Any, flat: Tensor, jitter: float, generator: torch.Ge
     v = (torch.rand(flat.shape[0], generator=generator) - 0.5) * jitter
     x, y = px + u, py + v
     origins, dirs = pixel_rays(batcher.c2w[img], batcher.intrinsics[img], x, y)
+    if colour == "pixel":
+        return RayBatch(origins, dirs, batcher.images[img, py.long(), px.long()].to(torch.float32) / 255.0)
     x0, y0 = torch.floor(x), torch.floor(y)
     fx, fy = (x - x0).unsqueeze(-1), (y - y0).unsqueeze(-1)
     x0, y0 = x0.long(), y0.long()
@@ -448,7 +452,8 @@ def export_run(
         flat = torch.randperm(batcher.n * batcher.h * batcher.w, generator=torch.Generator().manual_seed(fit.seed))
         flat = flat[: fit.pool]
         if fit.subpixel > 0:
-            batch = jittered_rays(batcher, flat, fit.subpixel, torch.Generator().manual_seed(fit.seed + 2))
+            batch = jittered_rays(batcher, flat, fit.subpixel, torch.Generator().manual_seed(fit.seed + 2),
+                                  fit.subpixel_colour)
         else:
             batch = batcher._rays(flat)
         marcher_config = marcher_config or RaymarcherConfig()

@@ -454,3 +454,6 @@ def test_jittered_rays_move_within_their_pixel_and_read_the_image_there(small_fa
                           for a in (-1, 0, 1) for b in (-1, 0, 1)])
     assert bool((moved.rgb >= around.amin(0) - 1e-6).all() and (moved.rgb <= around.amax(0) + 1e-6).all())
     assert float((moved.rgb - centre.rgb).abs().max()) > 0.0
+    # colour "pixel": the same moved rays, each with its own pixel's colour
+    own = jittered_rays(batcher, flat, 1.0, torch.Generator().manual_seed(1), colour="pixel")
+    assert torch.equal(own.directions, moved.directions) and torch.equal(own.rgb, centre.rgb)

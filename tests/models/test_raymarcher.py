@@ -545,6 +545,28 @@ def test_only_rays_that_graze_read_a_second_colour_and_mix_it_in(sphere_field):
     assert float((out["rgb"][mixed] - one["rgb"][mixed]).abs().max()) > 0.02  # the mix changed something
 
 
+def test_mix_reach_caps_how_far_behind_the_point_a_grazing_ray_reads_its_second_colour(sphere_field):
+    """mix_reach: t_mix at most that far behind t (and within the box); where the window's back
+    end is nearer, and with mix_reach 0, t_mix is the window's back end as before."""
+    from dataclasses import replace
+
+    o, d, _ = orbit_rays(1, 32, 24, seed=5)
+    marcher = _mixing_marcher(sphere_field)
+    with torch.no_grad():
+        marcher.window_head.bias.fill_(1.0)  # windows of ~0.13 box sides behind the point
+        free = marcher.march(o, d)
+        marcher.config = replace(marcher.config, mix_reach=0.05)
+        capped = marcher.march(o, d)
+    unit = marcher.unit
+    behind = free["window"][:, 1]
+    assert torch.equal(capped["t"], free["t"]) and torch.equal(capped["mix_gate"], free["mix_gate"])
+    want = torch.minimum(free["t"] + torch.clamp(behind, max=0.05 * unit), free["t1"])
+    assert torch.allclose(capped["t_mix"], want)
+    assert float((capped["t_mix"] - capped["t"]).max()) <= 0.05 * unit + 1e-6
+    assert bool((behind > 0.05 * unit).any()) and bool((capped["t_mix"] < free["t_mix"] - 1e-4).any())
+    assert torch.equal(free["t_mix"], torch.minimum(free["t"] + behind, free["t1"]))
+
+
 def test_the_polish_learns_how_much_of_the_colour_behind_an_edge_to_mix_in():
     """A half-transparent red plate before a blue wall, with rays across the gap between them (as
     other views see past an edge): the march stops on the plate, behind which the carved volume is

@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fit-subpixel", type=float,
                    help="fit rays drawn up to +/- half this many pixels off the training pixels' centres "
                         f"(default {FitConfig.subpixel}; 0: the centres)")
+    p.add_argument("--fit-subpixel-colour", choices=("bilinear", "pixel"),
+                   help="a moved fit ray's colour: the image read bilinearly there, or its pixel's own "
+                        f"(default {FitConfig.subpixel_colour})")
     p.add_argument("--colour-iterations", type=int,
                    help=f"steps of the colour copy's polish after the fit (default {FitConfig.colour_iterations}; 0: none)")
     p.add_argument("--fit-pool", type=int,
@@ -57,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--avr-fill", action=argparse.BooleanOptionalAction, default=AVRConfig.fill,
                    help="AVR gives the light its window misses the Raymarcher's colour (default "
                         f"{'on' if AVRConfig.fill else 'off'})")
+    p.add_argument("--mix-reach", type=float,
+                   help="grazing rays read their second colour at most this far behind the point, normalised units "
+                        f"(default {RaymarcherConfig.mix_reach}; 0: at the window's back end)")
     p.add_argument("--grid", type=int, help=f"feature-volume resolution (default {RaymarcherConfig.grid})")
     p.add_argument("--bounded", action=argparse.BooleanOptionalAction, default=None,
                    help="march steps never pass an occupied cell of the feature volume "
@@ -104,9 +110,10 @@ def run(args: argparse.Namespace) -> int:
                           mine_by=args.mine_by or fit.mine_by)
         except RadianceError as exc:
             raise RadianceError(f"--mine-share: {exc}") from None
-    if args.fit_subpixel is not None:
+    if args.fit_subpixel is not None or args.fit_subpixel_colour is not None:
         try:
-            fit = replace(fit, subpixel=args.fit_subpixel)
+            fit = replace(fit, subpixel=fit.subpixel if args.fit_subpixel is None else args.fit_subpixel,
+                          subpixel_colour=args.fit_subpixel_colour or fit.subpixel_colour)
         except RadianceError as exc:
             raise RadianceError(f"--fit-subpixel: {exc}") from None
     if args.teacher_rays is not None:
@@ -126,6 +133,10 @@ def run(args: argparse.Namespace) -> int:
         marcher = replace(marcher, steps=args.steps)
     if args.grid is not None:
         marcher = replace(marcher, grid=args.grid)
+    if args.mix_reach is not None:
+        if args.mix_reach < 0:
+            raise RadianceError(f"--mix-reach must be 0 or more, got {args.mix_reach}")
+        marcher = replace(marcher, mix_reach=args.mix_reach)
     if args.bounded is not None:
         marcher = replace(marcher, bounded=args.bounded)
     timings: dict[str, float] = {}

@@ -209,6 +209,7 @@ class RaymarcherConfig:
     blend_hidden: int = 16
     mix_head: bool = True
     mix_probe: float = 0.05
+    mix_reach: float = 0.0
     mix_hidden: int = 16
 
     def to_dict(self) -> dict[str, float | int]:
@@ -343,7 +344,10 @@ class Raymarcher(nn.Module):
                 probe = self.volume.lookup(table, origins + (t + self.config.mix_probe * self.unit).unsqueeze(-1) * directions)
                 out["mix_gate"] = probe[:, 1] > 0.0
                 out["mix_feats"] = torch.cat([summary, probe * self.feat_scale], dim=-1).detach()
-                out["t_mix"] = torch.minimum(t + out["window"][:, 1], t1).detach()
+                behind = out["window"][:, 1]
+                if self.config.mix_reach > 0:  # the second colour at most mix_reach behind the point
+                    behind = torch.clamp(behind, max=self.config.mix_reach * self.unit)
+                out["t_mix"] = torch.minimum(t + behind, t1).detach()
         if self.blend_head is not None:
             b = self.blend_head(summary.detach())
             out["blend_logits"] = b[:, :3]  # (N, 3): light in front of t, at t, behind it
