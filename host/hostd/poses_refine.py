@@ -525,8 +525,9 @@ _LENS = ("fl_x", "fl_y", "cx", "cy", "k1", "k2", "p1", "p2")
 def _given_lens(dataset: Any, camera: Path | str) -> dict[str, Any]:
     """refine's `camera`: the calibrated camera of the geometry config `camera`, at the dataset's
     image size, made the dataset's intrinsics (what features, triangulation and adjustments start
-    from; the distortion is then held unless distortion "k1"); the report's words. Refused by name
-    where the file has no calibrated camera or one of another shape of image."""
+    from; the distortion is then held unless distortion "k1"; the adjustment's camera is RADIAL,
+    so the file's p1, p2 are written with the lens but take no part in it); the report's words.
+    Refused by name where the file has no calibrated camera or one of another shape of image."""
     import tomllib
 
     from hostd.geometry import GeometryError, load_geometry
