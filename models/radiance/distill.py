@@ -816,8 +816,10 @@ def load_raymarcher(path: Path, field: PointField | None = None) -> tuple[Raymar
     path = Path(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        # A fit from before the window (mix) head had none: it loads as it was fitted.
-        config = RaymarcherConfig(**{"window_head": False, "blend_head": False, "mix_head": False, **ckpt["config"]})
+        # A fit from before the window (mix) head had none, and one from before mix_reach read
+        # its second colour at the window's back end: it loads as it was fitted.
+        config = RaymarcherConfig(**{"window_head": False, "blend_head": False, "mix_head": False, "mix_reach": 0.0,
+                                     **ckpt["config"]})
         scene = SceneBox.from_dict(ckpt["scene"])
         r = config.grid
         volume = FeatureVolume(scene, r, torch.zeros(r**3), torch.zeros(r**3), learned=config.learned,

@@ -113,6 +113,12 @@ def test_saved_raymarcher_round_trips_and_a_damaged_file_is_a_clear_error(sphere
         assert torch.equal(render_raymarcher(sphere_field, loaded, o, d, bg)["rgb"],
                            render_raymarcher(sphere_field, marcher, o, d, bg)["rgb"])
     assert stats == {"fit_s": 1.0}
+    assert loaded.config.mix_reach == marcher.config.mix_reach
+    # A fit saved before mix_reach existed read its second colour at the window's back end: so it loads.
+    old = torch.load(path, weights_only=True)
+    del old["config"]["mix_reach"]
+    torch.save(old, tmp_path / "old.pt")
+    assert load_raymarcher(tmp_path / "old.pt", sphere_field)[0].config.mix_reach == 0.0
     with pytest.raises(RadianceError, match="load it with the run's field"):
         load_raymarcher(path)
     path.write_bytes(b"not a checkpoint")
@@ -550,8 +556,11 @@ def test_mix_reach_caps_how_far_behind_the_point_a_grazing_ray_reads_its_second_
     end is nearer, and with mix_reach 0, t_mix is the window's back end as before."""
     from dataclasses import replace
 
+    from radiance.renderers.raymarcher import RaymarcherConfig
+
+    assert RaymarcherConfig().mix_reach == 0.05  # the default
     o, d, _ = orbit_rays(1, 32, 24, seed=5)
-    marcher = _mixing_marcher(sphere_field)
+    marcher = _mixing_marcher(sphere_field, RaymarcherConfig(hidden=8, steps=6, grid=24, mix_reach=0.0))
     with torch.no_grad():
         marcher.window_head.bias.fill_(1.0)  # windows of ~0.13 box sides behind the point
         free = marcher.march(o, d)
@@ -589,7 +598,9 @@ def test_the_polish_learns_how_much_of_the_colour_behind_an_edge_to_mix_in():
     bg = torch.ones(3)
     with torch.no_grad():
         rgb = render_volume_uniform(field, SCENE, o, d, 256, bg)["rgb"]
-    cfg = RaymarcherConfig(hidden=8, steps=4, grid=16)
+    # The wall lies far behind the plate: the second colour read at the window's back end (mix_reach
+    # 0), not capped near the plate, where it would read the plate's own colour again.
+    cfg = RaymarcherConfig(hidden=8, steps=4, grid=16, mix_reach=0.0)
     marcher, _ = fit_raymarcher(field, SCENE, o, d, rgb, bg, cfg,
                                 FitConfig(iterations=120, batch=256, pool=o.shape[0], teacher_samples=256,
                                           colour_iterations=0, lr=2e-2, window_reach=0.99))

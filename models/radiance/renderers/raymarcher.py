@@ -190,7 +190,16 @@ class RaymarcherConfig:
     Needs the window head. On the glossy object (refit, torch on the 3 held-out views) it took
     the Raymarcher from -0.95 to -0.52 dB at 160x120 and from -1.62 to -0.86 at 320x240 (AVR,
     whose fill takes the mixed colour, -0.37 to -0.32 and -0.48 to -0.42); 23 % of the kept fit
-    rays graze there (README, Previews)."""
+    rays graze there (README, Previews).
+    mix_reach: the second colour is read at most this far (normalised units) behind the point,
+    not at the window's back end itself (0: there). The field spreads the glossy object's light
+    deep behind its surface, so its window's back end lies a median 0.105 box sides behind the
+    point, past the edge the ray grazes. 0.05 against the window's end (refit, ONNX, 3 held-out
+    views): glossy seed 0 -0.93 -> -0.46 dB at 160x120 and -1.31 -> -1.07 at 320x240, seed 1
+    -0.51 -> -0.46 and -1.05 -> -1.05; the demo gear's fresh field -0.84 -> -0.73 and -0.80 ->
+    -0.66 (seeds 0, 1; 160x120); the cup -0.30 -> -0.32 and -0.27 -> -0.31. AVR within 0.04 dB
+    of before on each (README, Previews). A background further behind the edge than mix_reach
+    is then not what the second read sees (tests: the plate before a far wall needs 0)."""
 
     hidden: int = 8
     steps: int = 10
@@ -209,7 +218,7 @@ class RaymarcherConfig:
     blend_hidden: int = 16
     mix_head: bool = True
     mix_probe: float = 0.05
-    mix_reach: float = 0.0
+    mix_reach: float = 0.05
     mix_hidden: int = 16
 
     def to_dict(self) -> dict[str, float | int]:
