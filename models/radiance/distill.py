@@ -100,7 +100,11 @@ class FitConfig:
     -0.81 (README, Previews). Off, as the spread's mining.
 
     subpixel: the export draws each pool ray up to +/- subpixel / 2 pixels off its pixel's
-    centre, with the image read there bilinearly (export.jittered_rays); 0: pixel centres."""
+    centre, with the image read there bilinearly (subpixel_colour "bilinear") or the pixel's own
+    colour ("pixel"; export.jittered_rays); 0: pixel centres. Off: on the glossy object (seed 0)
+    1.0 bilinear took the Raymarcher from -1.31 to -0.93 dB at 320x240, whose truth is the scan's
+    image resized, but from -0.93 to -1.56 at 160x120; "pixel" gave -3.16 / -3.10 (README,
+    Previews)."""
 
     iterations: int = 1000
     batch: int = 1024
