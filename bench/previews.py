@@ -6,8 +6,12 @@ Usage: .venv/bin/python bench/previews.py RUN [--sizes 160x120,320x240] [--repea
 Needs RUN/onnx from `python -m radiance export RUN`. Writes RUN/bench/previews.json and
 RUN/bench/previews_<WxH>.png (ground truth and every renderer side by side for the first view).
 fps is 1 / the median over --repeats renders of each view; quality is the mean over held-out views.
-Ground truth at a size other than the scan's is the scan's image resized with cv2 (INTER_AREA
-down, INTER_CUBIC up): say so when quoting the other size.
+Ground truth at a size other than the training's is the scan's own image loaded as the training
+loads it (undistorted, then INTER_AREA) at the whole downscale of the source that gives that size:
+for a 640x480 scan trained at 160x120, 320x240 is the source halved, not the 160x120 image blown
+up (which the renderers, fitted to those pixels, were scored against before: -0.24 dB on the
+glossy object's Raymarcher). Only where no whole downscale gives the size is the training image
+resized (INTER_AREA down, INTER_CUBIC up); the table says which.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import logging
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -26,9 +31,11 @@ import torch
 
 from radiance.atomic import atomic_write_bytes, atomic_write_json
 from radiance.errors import RadianceError
+from radiance.data.loader import load_dataset
 from radiance.evaluation import load_run
 from radiance.metrics import psnr, ssim
 from radiance.preview import Camera, label, load_previews, to_uint8
+from radiance.training import load_options, read_config
 
 log = logging.getLogger("bench.previews")
 ONNX_RENDERERS = ("volume", "raymarcher", "avr")
@@ -55,6 +62,24 @@ def ground_truth(dataset, i: int, width: int, height: int) -> np.ndarray:
         interp = cv2.INTER_AREA if width < img.shape[1] else cv2.INTER_CUBIC
         img = cv2.resize(img, (width, height), interpolation=interp)
     return img.astype(np.float64) / 255.0
+
+
+def truth_at(run: Path, dataset, width: int, height: int):
+    """The dataset whose held-out images are the truth at width x height, and where they come
+    from: the training's own at its size; else the scan loaded again at the whole downscale of its
+    source images that gives that size (the same views, as the training loads them); else the
+    training's, to be resized by ground_truth."""
+    if (dataset.width, dataset.height) == (width, height):
+        return dataset, "the training's images"
+    cfg = read_config(run)
+    options = load_options(cfg)
+    source_w, source_h = dataset.width * options.downscale, dataset.height * options.downscale
+    factor = source_w // width if width and source_w % width == 0 else 0
+    if factor >= 1 and max(1, round(source_h / factor)) == height:
+        again = load_dataset(cfg.data, replace(options, downscale=factor))
+        if (again.width, again.height) == (width, height) and len(again) == len(dataset):
+            return again, f"the scan's images at downscale {factor}"
+    return dataset, "the training's images resized"
 
 
 def time_renders(render, cams: list[Camera], repeats: int) -> tuple[list[np.ndarray], float]:
@@ -132,16 +157,26 @@ def main(argv: list[str] | None = None) -> int:
 
     sizes = [_size(s) for s in args.sizes.split(",")]
     results = []
+    truth_from: dict[str, str] = {}
     t_start, total, done = time.monotonic(), len(sizes) * len(renderers), 0
     for width, height in sizes:
         if reused and f"{width}x{height}" not in reused:
             print(f"bench/previews.py: error: --volume-from {args.volume_from} has no volume row at {width}x{height}",
                   file=sys.stderr)
             return 2
+        size = f"{width}x{height}"
+        truths, truth_from[size] = truth_at(args.run, dataset, width, height)
         if reused:
-            results.append(dict(reused[f"{width}x{height}"], reused=str(args.volume_from)))
+            # Its volume rows were scored against its truth: the same one, or none of them is comparable.
+            theirs = earlier.get("truth", {}).get(size, "the training's images" if (width, height) == (
+                dataset.width, dataset.height) else "the training's images resized")
+            if theirs != truth_from[size]:
+                print(f"bench/previews.py: error: --volume-from {args.volume_from} scored {size} against "
+                      f"{theirs}, this run against {truth_from[size]}", file=sys.stderr)
+                return 2
+            results.append(dict(reused[size], reused=str(args.volume_from)))
         cams = cameras_for(dataset, views, width, height)
-        truth = [ground_truth(dataset, i, width, height) for i in views]
+        truth = [ground_truth(truths, i, width, height) for i in views]
         panels = [label(to_uint8(truth[0]), "ground truth")]
         for name, render in renderers.items():
             images, sec = time_renders(render, cams, args.ref_repeats if name.endswith("(torch)") else args.repeats)
@@ -167,13 +202,14 @@ def main(argv: list[str] | None = None) -> int:
           f"median of {args.repeats} renders a view")
     print(f"volume baseline: {meta.get('samples')} uniform samples/ray ({baseline.get('rule', '')}; field's own "
           f"renderer {baseline.get('own_psnr', float('nan')):.2f} dB on the export's check rays)")
+    print("ground truth: " + ", ".join(f"{size} {src}" for size, src in truth_from.items()))
     print(f"{'size':>8} {'renderer':<18} {'PSNR dB':>8} {'dPSNR':>7} {'SSIM':>6} {'ms/frame':>9} {'fps':>7} {'speed-up':>9}")
     for r in results:
         print(f"{r['size']:>8} {r['renderer']:<18} {r['psnr']:8.2f} {r['dpsnr']:+7.2f} {r['ssim']:6.3f} "
               f"{r['ms']:9.1f} {r['fps']:7.1f} {r['speedup']:8.1f}x")
     atomic_write_json(args.run / "bench" / "previews.json",
                       {"run": str(args.run), "threads": args.threads, "repeats": args.repeats, "views": views,
-                       "baseline": baseline, "results": results})
+                       "baseline": baseline, "truth": truth_from, "results": results})
     print(f"wrote {args.run / 'bench' / 'previews.json'} and previews_<size>.png")
     return 0
 
