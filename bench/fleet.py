@@ -130,6 +130,31 @@ def drive(broker: str, rig_id: str, seconds: float, pings_per_pose: int,
     return {"rig": rig_id, "latencies_ms": latencies, "poses": poses, "stray": stray}
 
 
+def in_threads(count: int, work, on_error=None) -> list:
+    """work(i) for i in range(count), each in a thread of this process; their results in order.
+    The first exception (SystemExit too: not lost in a thread) is raised as SystemExit once every
+    thread has ended; on_error() runs when one fails (to release the others)."""
+    results: list = [None] * count
+    errors: list[BaseException] = []
+
+    def one(i: int) -> None:
+        try:
+            results[i] = work(i)
+        except BaseException as exc:
+            errors.append(exc)
+            if on_error is not None:
+                on_error()
+
+    threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(count)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise SystemExit(str(errors[0]))
+    return results
+
+
 def drive_all(broker: str, rig_ids: list[str], seconds: float, pings_per_pose: int,
               stagger: float = 0.0, seed: int = 0) -> dict:
     """drive() each rig in a thread of this process (its own paho client and network thread,
@@ -137,8 +162,6 @@ def drive_all(broker: str, rig_ids: list[str], seconds: float, pings_per_pose: i
     time from the start. Once every rig's client is connected it prints "ready" and waits for a
     line on stdin: the phase's clock starts when every driver process is ready, so no driver
     scans while others are still importing and connecting."""
-    results: list[dict | None] = [None] * len(rig_ids)
-    errors: list[BaseException] = []
     clock: dict[str, float] = {}
 
     def start() -> None:  # the barrier's action: runs once, when every rig's client is connected
@@ -148,21 +171,12 @@ def drive_all(broker: str, rig_ids: list[str], seconds: float, pings_per_pose: i
 
     ready = threading.Barrier(len(rig_ids), action=start)
 
-    def one(i: int, rid: str) -> None:
-        try:
-            results[i] = drive(broker, rid, seconds, pings_per_pose, ready,
-                               start_delay(rid, stagger, seed))
-        except BaseException as exc:  # SystemExit from drive() too: reported, not lost in a thread
-            errors.append(exc)
-            ready.abort()
-
-    threads = [threading.Thread(target=one, args=(i, rid), daemon=True) for i, rid in enumerate(rig_ids)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    if errors:
-        raise SystemExit(f"fleet driver: {errors[0]}")
+    try:
+        results = in_threads(len(rig_ids), lambda i: drive(broker, rig_ids[i], seconds, pings_per_pose, ready,
+                                                           start_delay(rig_ids[i], stagger, seed)),
+                             on_error=ready.abort)
+    except SystemExit as exc:
+        raise SystemExit(f"fleet driver: {exc}") from None
     return {"results": results, "cpu_s": time.process_time() - clock["cpu0"],
             "wall_s": time.monotonic() - clock["t0"]}
 
@@ -531,23 +545,11 @@ def drive_hostds(broker: str, names: list[str], seconds: float, views: int, stag
         print("ready", flush=True)
         sys.stdin.readline()
         cpu0, t0 = time.process_time(), time.monotonic()
-        results: list[dict | None] = [None] * len(names)
-        errors: list[BaseException] = []
-
-        def one(i: int) -> None:
-            try:
-                results[i] = drive_hostd(apis[i], names[i], seconds, views,
-                                         start_delay(names[i], stagger, seed))
-            except BaseException as exc:  # SystemExit too: reported, not lost in a thread
-                errors.append(exc)
-
-        threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(len(names))]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        if errors:
-            raise SystemExit(f"fleet job API driver: {errors[0]}")
+        try:
+            results = in_threads(len(names), lambda i: drive_hostd(apis[i], names[i], seconds, views,
+                                                                   start_delay(names[i], stagger, seed)))
+        except SystemExit as exc:
+            raise SystemExit(f"fleet job API driver: {exc}") from None
         return {"results": results, "cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - t0}
     finally:
         for api in apis:
