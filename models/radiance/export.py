@@ -449,13 +449,12 @@ def export_run(
         # The pool in random order, as RayBatcher.distinct draws it, with each ray's pixel kept
         # (outline mining compares a ray with its neighbours in its training view).
         batcher = RayBatcher(dataset)
-        flat = torch.randperm(batcher.n * batcher.h * batcher.w, generator=torch.Generator().manual_seed(fit.seed))
-        flat = flat[: fit.pool]
+        flat = batcher.distinct_pixels(fit.pool, torch.Generator().manual_seed(fit.seed))
         if fit.subpixel > 0:
             batch = jittered_rays(batcher, flat, fit.subpixel, torch.Generator().manual_seed(fit.seed + 2),
                                   fit.subpixel_colour)
         else:
-            batch = batcher._rays(flat)
+            batch = batcher.rays_at(flat)
         marcher_config = marcher_config or RaymarcherConfig()
         t = time.monotonic()
         # The fit's teacher, rendered here in two runs side by side (teacher_in_parts): the rays

@@ -429,7 +429,7 @@ def test_jittered_rays_move_within_their_pixel_and_read_the_image_there(small_fa
     _, dataset, _ = load_run(small_fast_run)
     batcher = RayBatcher(dataset)
     flat = torch.randperm(batcher.n * batcher.h * batcher.w, generator=torch.Generator().manual_seed(0))[:3000]
-    centre = batcher._rays(flat)
+    centre = batcher.rays_at(flat)
     still = jittered_rays(batcher, flat, 0.0, torch.Generator().manual_seed(1))
     assert torch.equal(still.rgb, centre.rgb) and torch.allclose(still.directions, centre.directions, atol=1e-6)
     moved = jittered_rays(batcher, flat, 1.0, torch.Generator().manual_seed(1))

@@ -60,14 +60,18 @@ class RayBatcher:
 
     def sample(self, batch_size: int, generator: torch.Generator) -> RayBatch:
         """`batch_size` rays drawn with replacement."""
-        return self._rays(torch.randint(0, self.n * self.h * self.w, (batch_size,), generator=generator))
+        return self.rays_at(torch.randint(0, self.n * self.h * self.w, (batch_size,), generator=generator))
 
     def distinct(self, count: int, generator: torch.Generator) -> RayBatch:
         """`count` different rays in random order; every training ray when there are no more."""
-        order = torch.randperm(self.n * self.h * self.w, generator=generator)
-        return self._rays(order[:count])
+        return self.rays_at(self.distinct_pixels(count, generator))
 
-    def _rays(self, flat: Tensor) -> RayBatch:
+    def distinct_pixels(self, count: int, generator: torch.Generator) -> Tensor:
+        """The flat indices (view * h * w + row * w + column) of the pixels `distinct` draws."""
+        return torch.randperm(self.n * self.h * self.w, generator=generator)[:count]
+
+    def rays_at(self, flat: Tensor) -> RayBatch:
+        """The rays through the training pixels at the flat indices `flat`, with their colours."""
         img = flat // (self.h * self.w)
         pix = flat % (self.h * self.w)
         py, px = pix // self.w, pix % self.w
